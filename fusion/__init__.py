@@ -1,0 +1,1 @@
+"""citrusmap.fusion: the GTSAM factor graph, data association and the persistent map store."""

@@ -1,0 +1,64 @@
+"""The ``citrusmap`` command: a thin front over the library.
+
+Each subcommand lives in ``pipeline/commands/<name>.py`` with ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``.  Command modules import heavy libraries
+inside ``run`` so that ``citrusmap --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import CitrusmapError
+
+# (subcommand, module) in the order a user meets them.
+COMMANDS = [
+    ("calibrate", "calibrate"),
+    ("simulate", "simulate"),
+    ("train-detector", "train_detector"),
+    ("detect", "detect"),
+    ("map", "map"),
+    ("export", "export"),
+    ("pick", "pick"),
+    ("plan", "plan"),
+    ("evaluate", "evaluate"),
+    ("demo", "demo"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="citrusmap",
+        description="3D map of citrus fruit from a stereo rig, and the order and paths to pick them.",
+        epilog="Run 'citrusmap COMMAND --help' for a command's options. Units: metres, radians.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, module_name in COMMANDS:
+        try:
+            module = importlib.import_module(f"pipeline.commands.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"pipeline.commands.{module_name}":
+                raise
+            continue  # command not built into this installation
+        p = sub.add_parser(name, help=module.HELP, description=getattr(module, "DESCRIPTION", module.HELP),
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except CitrusmapError as exc:
+        print(f"citrusmap {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"citrusmap {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

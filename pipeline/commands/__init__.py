@@ -1,0 +1,1 @@
+"""One module per ``citrusmap`` subcommand (see :mod:`pipeline.cli`)."""

@@ -1,0 +1,1 @@
+"""citrusmap.planning: obstacles, collision-free paths (OMPL) and picking order (TSP)."""
