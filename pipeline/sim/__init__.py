@@ -1,0 +1,1 @@
+"""Canopy simulator: scenes of fruit, leaves and branches rendered into capture sessions."""
