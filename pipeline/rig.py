@@ -76,6 +76,17 @@ class Camera:
         r = np.column_stack([xy, np.ones(len(xy))])
         return r / np.linalg.norm(r, axis=1, keepdims=True)
 
+    def back_project(self, uv_ideal: np.ndarray, depth: np.ndarray | float) -> np.ndarray:
+        """Camera-frame points (N,3) at depth ``z`` (metres, along the optical axis) through ideal pixels (N,2)."""
+        uv = np.asarray(uv_ideal, float).reshape(-1, 2)
+        z = np.broadcast_to(np.asarray(depth, float).reshape(-1), (len(uv),))
+        xy = (uv - [self.cx, self.cy]) / [self.fx, self.fy]
+        return np.column_stack([xy * z[:, None], z])
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        """The image resampled into ideal pixels of the same K (see :func:`undistort_image`)."""
+        return undistort_image(self, image)
+
 
 @dataclass
 class StereoRig:
@@ -106,6 +117,33 @@ class StereoRig:
     def image_size(self) -> tuple[int, int]:
         """(width, height) in pixels."""
         return (self.left.width, self.left.height)
+
+    @property
+    def is_stereo(self) -> bool:
+        return self.right is not None
+
+    def camera(self, which: str) -> Camera:
+        """``'left'`` or ``'right'``; raises CalibrationError for the right camera of a mono rig."""
+        if which == "left":
+            return self.left
+        if which == "right":
+            if self.right is None:
+                raise CalibrationError("the rig is monocular: it has no right camera")
+            return self.right
+        raise ValueError(f"camera must be 'left' or 'right', got {which!r}")
+
+    def to_right(self, points_left: np.ndarray) -> np.ndarray:
+        """Map (N,3) left-camera points into the right-camera frame: ``R · X + T``."""
+        p = np.asarray(points_left, float).reshape(-1, 3)
+        return p @ np.asarray(self.R).T + np.asarray(self.T).reshape(3)
+
+    def project(self, points_left: np.ndarray, camera: str = "left", distort: bool = True) -> np.ndarray:
+        """Project (N,3) left-camera points (metres) into ``camera``'s raw (or, with
+        ``distort=False``, ideal) pixels, (N,2)."""
+        p = np.asarray(points_left, float).reshape(-1, 3)
+        if camera == "right":
+            p = self.to_right(p)
+        return self.camera(camera).project(p, distort=distort)
 
 
 def _read_matrix(fs: cv2.FileStorage, key: str, path: Path, shape=None, optional=False):
@@ -211,3 +249,268 @@ def thesis_rig() -> StereoRig:
     R, _ = cv2.Rodrigues(np.array([-0.00015, 0.01950, 0.00452]))
     T = np.array([-0.151757, -0.0028838, -0.00245389])
     return StereoRig(left=left, right=right, R=R, T=T)
+
+
+# ----------------------------------------------------------------------------------------
+# Undistortion and stereo rectification
+# ----------------------------------------------------------------------------------------
+
+def undistort_image(camera: Camera, image: np.ndarray) -> np.ndarray:
+    """Resample a raw image (H, W[, C]) into ideal pixels of the same camera matrix K.
+
+    Pixels that fall outside the recorded image are black.  The result is the image a
+    distortion-free camera with matrix ``camera.K`` would have taken.
+    """
+    return cv2.undistort(image, camera.K, camera.D)
+
+
+@dataclass
+class Rectification:
+    """Row-aligned ("rectified") stereo geometry of a rig, from ``cv2.stereoRectify``.
+
+    Frames: the *rectified-left* frame is the left camera frame turned by ``R1`` so that
+    both image planes are coplanar and rows are epipolar lines (``X_rect = R1 · X_left``).
+    The rectified right camera sits at ``(baseline, 0, 0)`` in the rectified-left frame, so
+    a point at depth Z has ``u_left - cx_left - (u_right - cx_right) = fx · baseline / Z``
+    (rectified pixels; ``cx_left == cx_right`` with ``CALIB_ZERO_DISPARITY``).
+
+    Attributes
+    ----------
+    R1, R2 : (3, 3) rotations taking left/right camera coordinates into the rectified frames.
+    P1, P2 : (3, 4) projection matrices of the rectified cameras (rectified pixels).
+    Q : (4, 4) disparity-to-depth matrix: ``[X Y Z W]ᵀ = Q · [u v d 1]ᵀ`` in the rectified-left
+        frame, with ``d = u_left - u_right``.
+    roi_left, roi_right : (x, y, w, h) all-valid-pixel rectangles of the rectified images.
+    image_size : (width, height) of the rectified images, pixels.
+    alpha : free-scaling parameter passed to ``cv2.stereoRectify`` (0 = only valid pixels,
+        1 = all source pixels kept).
+    """
+
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    roi_left: tuple[int, int, int, int]
+    roi_right: tuple[int, int, int, int]
+    image_size: tuple[int, int]
+    alpha: float
+    rig: StereoRig = field(repr=False)
+    _maps: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def roi(self) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+        """(roi_left, roi_right)."""
+        return (self.roi_left, self.roi_right)
+
+    @property
+    def fx(self) -> float:
+        """Focal length of both rectified cameras, pixels (fx = fy)."""
+        return float(self.P1[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.P1[1, 1])
+
+    @property
+    def cx_left(self) -> float:
+        return float(self.P1[0, 2])
+
+    @property
+    def cx_right(self) -> float:
+        return float(self.P2[0, 2])
+
+    @property
+    def cy(self) -> float:
+        """Principal row, shared by both rectified cameras (pixels)."""
+        return float(self.P1[1, 2])
+
+    @property
+    def baseline(self) -> float:
+        """Rectified baseline, metres (positive when the right camera is to the right)."""
+        return float(-self.P2[0, 3] / self.P2[0, 0])
+
+    @property
+    def left_T_rect(self) -> np.ndarray:
+        """4×4: rectified-left frame → left camera frame (``R1`` maps the other way)."""
+        return make_transform(self.R1.T, np.zeros(3))
+
+    @property
+    def rect_T_left(self) -> np.ndarray:
+        """4×4: left camera frame → rectified-left frame."""
+        return make_transform(self.R1, np.zeros(3))
+
+    def maps(self, camera: str = "left") -> tuple[np.ndarray, np.ndarray]:
+        """``cv2.remap`` maps (float32 x, y) of one camera, built on first use and cached."""
+        if camera not in self._maps:
+            cam = self.rig.camera(camera)
+            R, P = (self.R1, self.P1) if camera == "left" else (self.R2, self.P2)
+            self._maps[camera] = cv2.initUndistortRectifyMap(cam.K, cam.D, R, P, self.image_size, cv2.CV_32FC1)
+        return self._maps[camera]
+
+
+def rectify(rig: StereoRig, alpha: float = 0.0, image_size: tuple[int, int] | None = None) -> Rectification:
+    """Stereo-rectify ``rig`` (``cv2.stereoRectify`` with ``CALIB_ZERO_DISPARITY``).
+
+    Parameters
+    ----------
+    rig : a stereo rig (a monocular rig raises CalibrationError).
+    alpha : 0 crops to valid pixels only, 1 keeps every source pixel; -1 is OpenCV's default.
+    image_size : (width, height) of the rectified images; default the calibration's size.
+    """
+    if rig.right is None:
+        raise CalibrationError("cannot rectify a monocular rig: the calibration has no right camera")
+    size = tuple(int(x) for x in (image_size or rig.image_size))
+    R1, R2, P1, P2, Q, roi1, roi2 = cv2.stereoRectify(
+        rig.left.K, rig.left.D, rig.right.K, rig.right.D, rig.image_size,
+        np.asarray(rig.R, float), np.asarray(rig.T, float).reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha, newImageSize=size)
+    return Rectification(R1, R2, P1, P2, Q, tuple(int(v) for v in roi1), tuple(int(v) for v in roi2),
+                         size, float(alpha), rig)
+
+
+def rectify_images(rect: Rectification, left: np.ndarray, right: np.ndarray | None,
+                   interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, np.ndarray | None]:
+    """Resample a raw stereo pair into rectified pixels (rows are epipolar lines)."""
+    out_left = cv2.remap(left, *rect.maps("left"), interpolation)
+    out_right = None if right is None else cv2.remap(right, *rect.maps("right"), interpolation)
+    return out_left, out_right
+
+
+def rectify_points(rect: Rectification, uv_raw: np.ndarray, camera: str = "left") -> np.ndarray:
+    """Map (N,2) raw pixels of ``camera`` to (N,2) rectified pixels."""
+    cam = rect.rig.camera(camera)
+    R, P = (rect.R1, rect.P1) if camera == "left" else (rect.R2, rect.P2)
+    uv = np.asarray(uv_raw, float).reshape(-1, 1, 2)
+    return cv2.undistortPoints(uv, cam.K, cam.D, R=R, P=P).reshape(-1, 2)
+
+
+def ideal_to_rectified(rect: Rectification, uv_ideal: np.ndarray, camera: str = "left") -> np.ndarray:
+    """Map (N,2) ideal (undistorted) pixels of ``camera`` to (N,2) rectified pixels."""
+    cam = rect.rig.camera(camera)
+    R, P = (rect.R1, rect.P1) if camera == "left" else (rect.R2, rect.P2)
+    uv = np.asarray(uv_ideal, float).reshape(-1, 1, 2)
+    return cv2.undistortPoints(uv, cam.K, None, R=R, P=P).reshape(-1, 2)
+
+
+def project_rectified(rect: Rectification, points_left: np.ndarray) -> np.ndarray:
+    """Project (N,3) left-camera points (metres) into the rectified pair: (N,3) ``(u_left, u_right, v)``."""
+    p = np.asarray(points_left, float).reshape(-1, 3) @ rect.R1.T
+    z = p[:, 2]
+    u_left = rect.fx * p[:, 0] / z + rect.cx_left
+    u_right = rect.fx * (p[:, 0] - rect.baseline) / z + rect.cx_right
+    v = rect.fy * p[:, 1] / z + rect.cy
+    return np.column_stack([u_left, u_right, v])
+
+
+def triangulate_rectified(rect: Rectification, stereo_px: np.ndarray) -> np.ndarray:
+    """Left-camera points (N,3), metres, from (N,3) rectified ``(u_left, u_right, v)``.
+
+    The inverse of :func:`project_rectified`; points with zero disparity come out at infinity.
+    """
+    s = np.asarray(stereo_px, float).reshape(-1, 3)
+    disparity = (s[:, 0] - rect.cx_left) - (s[:, 1] - rect.cx_right)
+    with np.errstate(divide="ignore"):
+        z = rect.fx * rect.baseline / disparity
+    x = (s[:, 0] - rect.cx_left) * z / rect.fx
+    y = (s[:, 2] - rect.cy) * z / rect.fy
+    return np.column_stack([x, y, z]) @ rect.R1  # R1ᵀ applied to row vectors
+
+
+# ----------------------------------------------------------------------------------------
+# Epipolar geometry
+# ----------------------------------------------------------------------------------------
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3×3 cross-product matrix ``[v]×`` so that ``[v]× · w = v × w``."""
+    x, y, z = np.asarray(v, float).reshape(3)
+    return np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+
+
+def normalize_fundamental(F: np.ndarray) -> np.ndarray:
+    """Scale a fundamental (or essential) matrix to unit Frobenius norm with a fixed sign.
+
+    The sign makes the entry of largest magnitude positive, so two estimates of the same F
+    compare equal element-wise.
+    """
+    F = np.asarray(F, float)
+    F = F / np.linalg.norm(F)
+    return F if F.flat[np.argmax(np.abs(F))] > 0 else -F
+
+
+def essential_from_calibration(rig: StereoRig) -> np.ndarray:
+    """Essential matrix ``E = [T]× R`` with ``x_rightᵀ E x_left = 0`` (normalised camera coordinates)."""
+    if rig.right is None:
+        raise CalibrationError("a monocular rig has no essential matrix")
+    return skew(rig.T) @ np.asarray(rig.R, float)
+
+
+def fundamental_from_calibration(rig: StereoRig) -> np.ndarray:
+    """Fundamental matrix of the rig between **ideal** (undistorted) pixels.
+
+    ``F = K2⁻ᵀ [T]× R K1⁻¹`` so that ``x_rightᵀ F x_left = 0`` for homogeneous ideal pixels
+    ``x = (u, v, 1)`` of the same scene point (ideal = undistorted with the camera's own K,
+    see :mod:`pipeline.observation`).  Raw (distorted) pixels do not obey a fundamental
+    matrix exactly; undistort them first (:meth:`Camera.undistort_pixels`).  Scaled with
+    :func:`normalize_fundamental`.
+    """
+    E = essential_from_calibration(rig)
+    F = np.linalg.inv(rig.right.K).T @ E @ np.linalg.inv(rig.left.K)
+    return normalize_fundamental(F)
+
+
+def _hartley_normalization(x: np.ndarray) -> np.ndarray:
+    """3×3 similarity moving the centroid of (N,2) points to the origin and their RMS distance to √2."""
+    c = x.mean(axis=0)
+    rms = np.sqrt(np.mean(np.sum((x - c) ** 2, axis=1)))
+    if not np.isfinite(rms) or rms <= 0:
+        raise ValueError("points are all identical; the fundamental matrix is undetermined")
+    s = np.sqrt(2.0) / rms
+    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+
+
+def eight_point_fundamental(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Normalised 8-point estimate of F from point matches (Hartley 1997).
+
+    Parameters
+    ----------
+    x1, x2 : (N, 2) matching pixels in image 1 and image 2, N ≥ 8, not all on one plane
+        seen edge-on (degenerate configurations give a meaningless F).
+
+    Returns
+    -------
+    (3, 3) F with ``x2ᵀ F x1 = 0``, rank 2, scaled by :func:`normalize_fundamental`.
+
+    Each image's points are moved to centroid 0 and RMS distance √2 from it, the linear
+    system is solved by SVD, rank 2 is enforced by zeroing the smallest singular value and
+    the normalisation is undone: ``F = T2ᵀ F̂ T1``.
+    """
+    x1 = np.asarray(x1, float).reshape(-1, 2)
+    x2 = np.asarray(x2, float).reshape(-1, 2)
+    if len(x1) != len(x2):
+        raise ValueError(f"x1 has {len(x1)} points, x2 has {len(x2)}")
+    if len(x1) < 8:
+        raise ValueError(f"the 8-point algorithm needs at least 8 matches, got {len(x1)}")
+    T1, T2 = _hartley_normalization(x1), _hartley_normalization(x2)
+    h1 = np.column_stack([x1, np.ones(len(x1))]) @ T1.T
+    h2 = np.column_stack([x2, np.ones(len(x2))]) @ T2.T
+    # Row i of A is kron(x2_i, x1_i), so A · vec(F) = x2ᵀ F x1 with F in row-major order.
+    A = (h2[:, :, None] * h1[:, None, :]).reshape(-1, 9)
+    _, _, Vt = np.linalg.svd(A)
+    F_hat = Vt[-1].reshape(3, 3)
+    U, S, Vt = np.linalg.svd(F_hat)
+    F_hat = U @ np.diag([S[0], S[1], 0.0]) @ Vt
+    return normalize_fundamental(T2.T @ F_hat @ T1)
+
+
+def epipolar_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Symmetric point-to-epipolar-line distance (N,), pixels: mean of the distance of x2
+    to ``F x1`` and of x1 to ``Fᵀ x2``."""
+    h1 = np.column_stack([np.asarray(x1, float).reshape(-1, 2), np.ones(len(x1))])
+    h2 = np.column_stack([np.asarray(x2, float).reshape(-1, 2), np.ones(len(x2))])
+    l2 = h1 @ F.T  # lines in image 2
+    l1 = h2 @ F    # lines in image 1
+    r = np.sum(h2 * l2, axis=1)
+    d2 = np.abs(r) / np.hypot(l2[:, 0], l2[:, 1])
+    d1 = np.abs(r) / np.hypot(l1[:, 0], l1[:, 1])
+    return 0.5 * (d1 + d2)

@@ -1,14 +1,19 @@
 """Capture sessions: the folder format ``citrus-session/1`` (see ``docs/session-format.md``).
 
-Reading validates everything but the image pixels up front (file existence, poses, ids,
-format version) and loads images lazily, one view at a time, so a session with thousands
-of views opens quickly.  Every error is a :class:`SessionError` whose message names the
-file, the view and the key at fault.
+Reading validates everything but the image pixels up front (format version, calibration,
+view ids, poses, pose sigmas, and each image's existence, type and size from its header
+bytes) and decodes images lazily, one view at a time, so a session with thousands of views
+opens quickly.  :func:`validate_images` decodes every image when that is wanted.  Every
+error is a :class:`SessionError` whose message names the file, the view and the key at
+fault, e.g. ``S/left/v003.png: view 'v003', key 'left': image is 320×240, calibration
+calibration.yaml says 640×480``.
 """
 from __future__ import annotations
 
 import csv
 import math
+import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +26,56 @@ from .frames import make_transform, matrix_to_quaternion, quaternion_to_matrix
 from .rig import CalibrationError, StereoRig, load_calibration, save_calibration
 
 FORMAT = "citrus-session/1"
+# libyaml's C parser reads a 2000-view session.yaml ~10× faster than the pure-Python one.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+QUATERNION_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted (then renormalised): 4-decimal hand-typed q pass
+
+
+def image_header(path: Path) -> tuple[str, int, int, int]:
+    """``(kind, width, height, bits per channel)`` of a PNG or JPEG file from its first bytes.
+
+    Reads at most the JPEG segments before the first frame header, so it costs one small
+    read per image instead of decoding it (a 2000-view session opens in well under a second).
+
+    Raises
+    ------
+    ValueError
+        The file is neither a PNG nor a baseline/progressive JPEG, or is truncated.
+    """
+    with open(path, "rb") as f:
+        head = f.read(26)
+        if head[:8] == b"\x89PNG\r\n\x1a\n":
+            if len(head) < 25 or head[12:16] != b"IHDR":
+                raise ValueError("PNG without an IHDR header (truncated or corrupt)")
+            width, height = struct.unpack(">II", head[16:24])
+            return "png", width, height, head[24]
+        if head[:2] != b"\xff\xd8":
+            raise ValueError(f"not a PNG or JPEG file (starts with {head[:8]!r})")
+        f.seek(2)
+        while True:
+            byte = f.read(1)
+            while byte and byte != b"\xff":  # garbage between segments: skip to the next marker
+                byte = f.read(1)
+            while byte == b"\xff":  # fill bytes
+                byte = f.read(1)
+            if not byte:
+                raise ValueError("JPEG ends before its frame header (truncated or corrupt)")
+            marker = byte[0]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                continue  # markers without a length
+            if marker in (0xD9, 0xDA):
+                raise ValueError("JPEG has no frame header before its image data (corrupt)")
+            length_bytes = f.read(2)
+            if len(length_bytes) < 2:
+                raise ValueError("JPEG segment truncated")
+            length = struct.unpack(">H", length_bytes)[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn
+                sof = f.read(5)
+                if len(sof) < 5:
+                    raise ValueError("JPEG frame header truncated")
+                precision, height, width = struct.unpack(">BHH", sof)
+                return "jpeg", width, height, precision
+            f.seek(length - 2, os.SEEK_CUR)
 
 
 class SessionError(CitrusmapError):
@@ -57,9 +112,12 @@ class View:
     image_size: tuple[int, int] | None = field(default=None, repr=False)  # (w, h) expected
 
     def _load(self, path: Path, which: str) -> np.ndarray:
+        if path is None or not Path(path).is_file():
+            raise SessionError(f"{path}: view '{self.id}', key '{which}': image file not found")
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
-            raise SessionError(f"{path}: view '{self.id}', key '{which}': image cannot be read")
+            raise SessionError(f"{path}: view '{self.id}', key '{which}': image cannot be read "
+                               f"(not a decodable PNG/JPEG)")
         if self.image_size is not None and (image.shape[1], image.shape[0]) != tuple(self.image_size):
             raise SessionError(
                 f"{path}: view '{self.id}', key '{which}': image is {image.shape[1]}×{image.shape[0]}, "
@@ -90,10 +148,16 @@ class Session:
     calibration_path: Path
 
     def view(self, view_id: str) -> View:
-        for v in self.views:
-            if v.id == view_id:
-                return v
-        raise KeyError(f"{self.root / 'session.yaml'}: no view '{view_id}'")
+        """The view with id ``view_id`` (KeyError naming the session if there is none)."""
+        index = self.__dict__.get("_index")
+        if index is None or len(index) != len(self.views):
+            index = self.__dict__["_index"] = {v.id: v for v in self.views}
+        if view_id not in index:
+            raise KeyError(f"{self.root / 'session.yaml'}: no view '{view_id}'")
+        return index[view_id]
+
+    def __len__(self) -> int:
+        return len(self.views)
 
     @property
     def ground_truth_path(self) -> Path:
@@ -107,6 +171,8 @@ class Session:
 def _finite_list(value, n, where):
     if not isinstance(value, (list, tuple)) or len(value) != n:
         raise SessionError(f"{where}: expected a list of {n} numbers, got {value!r}")
+    if any(isinstance(x, bool) for x in value):
+        raise SessionError(f"{where}: expected numbers, got {value!r}")
     try:
         out = np.array([float(x) for x in value])
     except (TypeError, ValueError):
@@ -118,13 +184,14 @@ def _finite_list(value, n, where):
 
 def _parse_pose(pose, where) -> np.ndarray:
     if not isinstance(pose, dict) or "t" not in pose or "q" not in pose:
-        raise SessionError(f"{where}: 'pose' needs keys 't' and 'q'")
+        raise SessionError(f"{where}, key 'pose': needs keys 't' (metres) and 'q' (w x y z), got {pose!r}")
     t = _finite_list(pose["t"], 3, f"{where}, key 'pose.t'")
     q = _finite_list(pose["q"], 4, f"{where}, key 'pose.q'")
-    try:
-        R = quaternion_to_matrix(q)
-    except ValueError as exc:
-        raise SessionError(f"{where}, key 'pose.q': {exc}") from None
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+        raise SessionError(f"{where}, key 'pose.q': quaternion {q.tolist()} is not unit length "
+                           f"(norm {norm:.6g}; w x y z order, |norm − 1| ≤ {QUATERNION_TOLERANCE:g})")
+    R = quaternion_to_matrix(q / norm)
     return make_transform(R, t)
 
 
@@ -132,10 +199,12 @@ def _parse_sigma(sigma, where) -> PoseSigma | None:
     if sigma is None:
         return None
     if not isinstance(sigma, dict) or "t" not in sigma or "r" not in sigma:
-        raise SessionError(f"{where}: 'pose_sigma' needs keys 't' and 'r'")
+        raise SessionError(f"{where}, key 'pose_sigma': needs keys 't' (metres) and 'r' (radians), got {sigma!r}")
     values = {}
     for key in ("t", "r"):
         try:
+            if isinstance(sigma[key], bool):
+                raise TypeError
             values[key] = float(sigma[key])
         except (TypeError, ValueError):
             raise SessionError(f"{where}, key 'pose_sigma.{key}': not a number: {sigma[key]!r}") from None
@@ -144,60 +213,94 @@ def _parse_sigma(sigma, where) -> PoseSigma | None:
     return PoseSigma(values["t"], values["r"])
 
 
-def load_session(root: str | Path) -> Session:
-    """Open and validate a session folder (images are read later, per view).
+def _check_image(path: Path, vid: str, which: str, size: tuple[int, int] | None, calib_path: Path) -> None:
+    """Raise SessionError if ``path`` is missing, not a PNG/JPEG, or of the wrong size (header only)."""
+    if not path.is_file():
+        raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
+    try:
+        kind, w, h, bits = image_header(path)
+    except (OSError, ValueError) as exc:
+        raise SessionError(f"{path}: view '{vid}', key '{which}': unreadable image: {exc}") from None
+    if bits != 8:
+        raise SessionError(f"{path}: view '{vid}', key '{which}': {bits}-bit {kind.upper()}, "
+                           f"the format wants 8 bits per channel")
+    if size is not None and (w, h) != tuple(size):
+        raise SessionError(f"{path}: view '{vid}', key '{which}': image is {w}×{h}, "
+                           f"calibration {calib_path.name} says {size[0]}×{size[1]}")
+
+
+def load_session(root: str | Path, check_images: bool = True) -> Session:
+    """Open and validate a session folder (image pixels are read later, per view).
+
+    Parameters
+    ----------
+    root : the session folder (with ``session.yaml``).
+    check_images : also read each image's header (a few bytes) to check that it is a PNG or
+        JPEG of the calibration's size.  The pixels are not decoded; use
+        :func:`validate_images` for that.
 
     Raises
     ------
     SessionError
-        Naming the file, the view and the key at fault.
+        One error, whose message names the file, the view and the key at fault.
     """
     root = Path(root)
     meta_path = root / "session.yaml"
+    if not root.is_dir():
+        raise SessionError(f"{root}: session folder not found")
     if not meta_path.is_file():
-        raise SessionError(f"{meta_path}: session.yaml not found")
+        raise SessionError(f"{meta_path}: session.yaml not found (is {root} a session folder?)")
     try:
-        meta = yaml.safe_load(meta_path.read_text())
-    except yaml.YAMLError as exc:
+        meta = yaml.load(meta_path.read_text(), Loader=_YAML_LOADER)
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise SessionError(f"{meta_path}: not valid YAML ({exc})") from None
     if not isinstance(meta, dict):
-        raise SessionError(f"{meta_path}: expected a mapping at the top level")
+        raise SessionError(f"{meta_path}: expected a mapping with keys 'format', 'calibration', 'views'")
     fmt = meta.get("format")
     if fmt != FORMAT:
         raise SessionError(f"{meta_path}: key 'format': unknown format version {fmt!r}, expected '{FORMAT}'")
     calib_name = meta.get("calibration")
-    if not isinstance(calib_name, str):
-        raise SessionError(f"{meta_path}: key 'calibration' must name the calibration file")
+    if not isinstance(calib_name, str) or not calib_name:
+        raise SessionError(f"{meta_path}: key 'calibration' must name the calibration file, got {calib_name!r}")
     calib_path = root / calib_name
+    if not calib_path.is_file():
+        raise SessionError(f"{calib_path}: calibration file not found (key 'calibration' in {meta_path})")
     try:
         rig = load_calibration(calib_path)
     except CalibrationError as exc:
-        raise SessionError(str(exc)) from None
+        raise SessionError(f"{exc} (key 'calibration' in {meta_path})") from None
     raw_views = meta.get("views")
     if not isinstance(raw_views, list) or not raw_views:
         raise SessionError(f"{meta_path}: key 'views' must be a non-empty list")
     views: list[View] = []
-    seen: set[str] = set()
+    seen: dict[str, int] = {}
     for i, rv in enumerate(raw_views):
-        if not isinstance(rv, dict) or "id" not in rv:
+        if not isinstance(rv, dict):
+            raise SessionError(f"{meta_path}: views[{i}]: expected a mapping, got {rv!r}")
+        if rv.get("id") is None or str(rv["id"]) == "":
             raise SessionError(f"{meta_path}: views[{i}]: key 'id' is missing")
         vid = str(rv["id"])
         where = f"{meta_path}: view '{vid}'"
         if vid in seen:
-            raise SessionError(f"{where}: key 'id': duplicate view id")
-        seen.add(vid)
-        if "left" not in rv:
-            raise SessionError(f"{where}: key 'left' is missing")
-        left = root / str(rv["left"])
-        if not left.is_file():
-            raise SessionError(f"{left}: view '{vid}', key 'left': image file not found")
+            raise SessionError(f"{where}: key 'id': duplicate view id (views[{seen[vid]}] and views[{i}])")
+        seen[vid] = i
+        if not isinstance(rv.get("left"), str) or not rv["left"]:
+            raise SessionError(f"{where}: key 'left' is missing or not a path")
+        left = root / rv["left"]
         right = None
         if rv.get("right") is not None:
-            right = root / str(rv["right"])
-            if not right.is_file():
-                raise SessionError(f"{right}: view '{vid}', key 'right': image file not found")
+            if not isinstance(rv["right"], str) or not rv["right"]:
+                raise SessionError(f"{where}: key 'right' is not a path: {rv['right']!r}")
+            right = root / rv["right"]
             if rig.right is None:
                 raise SessionError(f"{where}: key 'right': the calibration {calib_path} has no right camera")
+        for which, path in (("left", left), ("right", right)):
+            if path is None:
+                continue
+            if check_images:
+                _check_image(path, vid, which, rig.image_size, calib_path)
+            elif not path.is_file():
+                raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
         if "pose" not in rv:
             raise SessionError(f"{where}: key 'pose' is missing")
         pose = _parse_pose(rv["pose"], where)
@@ -205,6 +308,8 @@ def load_session(root: str | Path) -> Session:
         stamp = rv.get("stamp")
         if stamp is not None:
             try:
+                if isinstance(stamp, bool):
+                    raise TypeError
                 stamp = float(stamp)
             except (TypeError, ValueError):
                 raise SessionError(f"{where}: key 'stamp': not a number: {stamp!r}") from None
@@ -212,6 +317,34 @@ def load_session(root: str | Path) -> Session:
                 raise SessionError(f"{where}: key 'stamp': NaN or infinity")
         views.append(View(vid, left, right, pose, sigma, stamp, rig.image_size))
     return Session(root=root, rig=rig, views=views, calibration_path=calib_path)
+
+
+def validate_images(session: Session, show_progress: bool = True) -> None:
+    """Decode every image of ``session`` once and check its size (slow: reads all pixels).
+
+    Raises
+    ------
+    SessionError
+        For the first image that cannot be decoded or has the wrong size.
+    """
+    from .progress import progress
+
+    views = progress(session.views, desc="checking images") if show_progress else session.views
+    for view in views:
+        view.load_left()
+        view.load_right()
+
+
+class _SessionDumper(yaml.SafeDumper):
+    """Writes short number lists in flow style (``t: [0.1, 0.0, 0.5]``), like the spec."""
+
+
+def _represent_list(dumper, data):
+    flow = len(data) <= 4 and all(isinstance(x, (int, float)) for x in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+_SessionDumper.add_representer(list, _represent_list)
 
 
 def pose_to_yaml(world_T_left: np.ndarray) -> dict:
@@ -242,7 +375,9 @@ def write_session(root: str | Path, rig: StereoRig, views: list[dict],
             entry["pose_sigma"] = {"t": float(v["pose_sigma"].t), "r": float(v["pose_sigma"].r)}
         out_views.append(entry)
     meta = {"format": FORMAT, "calibration": "calibration.yaml", "views": out_views}
-    (root / "session.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    tmp = root / "session.yaml.tmp"
+    tmp.write_text(yaml.dump(meta, Dumper=_SessionDumper, sort_keys=False, allow_unicode=True))
+    tmp.replace(root / "session.yaml")  # a reader never sees a half-written file
     if ground_truth is not None:
         write_ground_truth(root / "ground_truth.csv", ground_truth)
     return root
@@ -261,7 +396,11 @@ def write_ground_truth(path: Path, fruits: list[GroundTruthFruit]) -> None:
 def read_ground_truth(path: Path) -> list[GroundTruthFruit]:
     out = []
     with open(path, newline="") as f:
-        for row in csv.DictReader(f):
+        reader = csv.DictReader(f)
+        missing = [k for k in ("id", "x", "y", "z") if k not in (reader.fieldnames or [])]
+        if missing:
+            raise SessionError(f"{path}: header lacks column(s) {', '.join(missing)} (want id,x,y,z[,a,b,c])")
+        for row in reader:
             try:
                 c = np.array([float(row["x"]), float(row["y"]), float(row["z"])])
                 axes = None

@@ -1,0 +1,468 @@
+"""Ingest views into the map: associate, update the factor graph, write one store transaction.
+
+The graph lives in memory and is rebuilt on start-up by replaying the stored views in ingest
+order with their stored association decisions, so a map that was closed and reopened continues
+exactly as an uninterrupted run would.
+
+Typical use (the demo's picking loop does the same without the CLI)::
+
+    with MapStore("map.sqlite") as store:
+        mapper = Mapper(store, session.rig, session="canopy")
+        for view in session.views:
+            mapper.ingest(view, perceive_view(view, session.rig).observations)
+        fruits = store.fruits()
+"""
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.errors import CitrusmapError
+from pipeline.observation import Observation
+from pipeline.rig import StereoRig
+
+from .associate import AssociationConfig, MapCandidate, associate
+from .graph import FruitGraph, GraphConfig, ObsRecord, RigModel, landmark_link_factor, observation_factors, \
+    pose_prior_factor, rig_model
+from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
+
+
+@dataclass
+class MapperConfig:
+    """Map-building policy.
+
+    confirm_views : a tentative fruit is confirmed once seen in this many views …
+    confirm_quality : … or by one stereo observation of at least this quality.
+    lost_after_misses : a tentative fruit predicted visible but not seen this many times is 'lost'.
+    merge_distance_m : two fruits closer than this that were never seen in the same view are merged.
+    merge_sigma_m : σ of the tight link that merges them.
+    epoch_link_sigma_m : σ of the loose link from a moved fruit's old landmark to its new one.
+    default_radius_m : fruit radius used when observations give none.
+    """
+
+    association: AssociationConfig = field(default_factory=AssociationConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    confirm_views: int = 2
+    confirm_quality: float = 0.8
+    lost_after_misses: int = 3
+    merge_distance_m: float = 0.025
+    merge_sigma_m: float = 1e-4
+    epoch_link_sigma_m: float = 0.1
+    default_radius_m: float = 0.041
+
+
+@dataclass
+class IngestResult:
+    """What one :meth:`Mapper.ingest` did."""
+
+    view_id: str
+    skipped: bool = False
+    n_observations: int = 0
+    matched: int = 0
+    new: int = 0
+    moved: int = 0
+    absorbed: int = 0
+    merged: int = 0
+    seconds: float = 0.0
+    update_seconds: float = 0.0
+
+
+@dataclass
+class _Fruit:
+    id: str
+    landmark: int
+    status: str
+    epoch: int
+    first_seen: str
+    last_seen: str
+    views: set[int]
+    radius_sum: float
+    radius_n: int
+    n_missed: int
+    position: np.ndarray
+    covariance: np.ndarray
+    picked_at: float | None = None
+
+    @property
+    def radius(self) -> float:
+        return self.radius_sum / self.radius_n if self.radius_n else 0.0
+
+
+def _fruit_number(fid: str) -> int:
+    m = re.search(r"(\d+)$", fid)
+    return int(m.group(1)) if m else 0
+
+
+def _record_from_row(row) -> ObsRecord:
+    (view_idx, landmark, method, bu, bv, bs, sul, sur, sv, ssul, ssur, ssv, rm, rs) = row
+    stereo = None if sul is None else np.array([sul, sur, sv])
+    stereo_sigma = None if ssul is None else np.array([ssul, ssur, ssv])
+    return ObsRecord(view_idx, landmark, method, np.array([bu, bv]), bs, stereo, stereo_sigma, rm, rs)
+
+
+class Mapper:
+    """Incremental fruit map over a :class:`MapStore`.
+
+    Parameters
+    ----------
+    store : the open map.
+    rig : the session's rig (needed the first time a session is ingested; later read from the map).
+    config : :class:`MapperConfig`.
+    session : name of the session the views belong to (view ids are unique within it).
+    """
+
+    def __init__(self, store: MapStore, rig: StereoRig | None = None, config: MapperConfig | None = None,
+                 session: str = "default"):
+        self.store = store
+        self.config = config or MapperConfig()
+        self.session = session
+        self.rig = rig if rig is not None else store.session_rig(session)
+        self._models: dict[str, RigModel] = {}
+        self._rebuild()
+
+    # -- start-up -------------------------------------------------------------------------
+    def _model(self, session: str) -> RigModel:
+        if session not in self._models:
+            rig = self.rig if session == self.session and self.rig is not None else self.store.session_rig(session)
+            if rig is None:
+                raise MapStoreError(f"{self.store.path}: session '{session}' has no rig; pass the rig to Mapper")
+            self._models[session] = rig_model(rig)
+        return self._models[session]
+
+    def _rebuild(self) -> None:
+        """Replay every stored view into a fresh graph and load the fruits' state."""
+        db = self.store.db
+        self.graph = FruitGraph(self.config.graph)
+        self._view_index = {}
+        views = db.execute("SELECT idx, session, view_id, reported_pose, sigma_t, sigma_r FROM views ORDER BY idx").fetchall()
+        for idx, session, view_id, reported, st, sr in views:
+            self._view_index[idx] = view_id
+            model = self._model(session)
+            records = [_record_from_row(r) for r in db.execute(
+                "SELECT view_idx, landmark, method, bearing_u, bearing_v, bearing_sigma, stereo_ul, stereo_ur, "
+                "stereo_v, stereo_sul, stereo_sur, stereo_sv, range_m, range_sigma FROM observations "
+                "WHERE view_idx=? AND landmark IS NOT NULL ORDER BY id", (idx,))]
+            new_points = {j: np.array([x, y, z]) for j, x, y, z in db.execute(
+                "SELECT idx, x, y, z FROM landmarks WHERE created_view=? ORDER BY idx", (idx,))}
+            links = db.execute("SELECT stage, a, b, sigma FROM links WHERE view_idx=? ORDER BY id", (idx,)).fetchall()
+            T = np.array(json.loads(reported)).reshape(4, 4)
+            self._apply(idx, T, st, sr, records, new_points, [l[1:] for l in links if l[0] == 0], model)
+            merges = [l[1:] for l in links if l[0] == 1]
+            if merges:
+                self.graph.update([landmark_link_factor(a, b, s) for a, b, s in merges], {}, {})
+        self._load_fruits()
+
+    def _load_fruits(self) -> None:
+        db = self.store.db
+        self.fruits: dict[str, _Fruit] = {}
+        views_of: dict[str, set[int]] = {}
+        radius: dict[str, tuple[float, int]] = {}
+        for fid, v, r in db.execute(
+                "SELECT l.fruit_id, o.view_idx, o.radius FROM observations o JOIN landmarks l ON o.landmark=l.idx"):
+            views_of.setdefault(fid, set()).add(v)
+            if r is not None:
+                s, n = radius.get(fid, (0.0, 0))
+                radius[fid] = (s + r, n + 1)
+        for row in db.execute("SELECT id, x, y, z, cov, status, first_seen, last_seen, epoch, landmark, "
+                              "n_missed, picked_at FROM fruits ORDER BY id"):
+            fid = row[0]
+            s, n = radius.get(fid, (0.0, 0))
+            self.fruits[fid] = _Fruit(fid, row[9], row[5], row[8], row[6], row[7], views_of.get(fid, set()), s, n,
+                                      row[10], np.array(row[1:4]), np.array(json.loads(row[4])).reshape(3, 3),
+                                      row[11])
+        self._next_fruit = int(self.store.get_meta("next_fruit", "1"))
+        self._next_landmark = int(self.store.get_meta("next_landmark", "0"))
+        self._next_view = int(self.store.get_meta("next_view", "0"))
+
+    # -- graph ----------------------------------------------------------------------------
+    def _apply(self, idx: int, world_T_left: np.ndarray, sigma_t, sigma_r, records: list[ObsRecord],
+               new_points: dict[int, np.ndarray], epoch_links, model: RigModel) -> None:
+        """The one ISAM2 update of a view (same code on ingest and on replay, so both agree)."""
+        factors = [pose_prior_factor(idx, world_T_left, sigma_t, sigma_r)]
+        for rec in records:
+            factors += observation_factors(rec, model, self.config.graph.huber_k)
+        factors += [landmark_link_factor(a, b, s) for a, b, s in epoch_links]
+        self.graph.update(factors, {idx: world_T_left}, dict(sorted(new_points.items())))
+
+    # -- ingest ---------------------------------------------------------------------------
+    def ingest(self, view, observations: list[Observation], on_before_commit=None) -> IngestResult:
+        """Add one view and its observations to the map, in one store transaction.
+
+        Parameters
+        ----------
+        view : a :class:`pipeline.session.View` (id, reported ``world_T_left``, ``pose_sigma``, ``stamp``).
+        observations : perception's observations of that view; when a detection has both a stereo and a
+            statistical observation the stereo one is used.
+        on_before_commit : optional callable run inside the transaction just before COMMIT (tests and
+            progress hooks).
+
+        Returns
+        -------
+        IngestResult ; ``skipped`` is True (and nothing changed) when the view was already in the map.
+        """
+        t0 = time.perf_counter()
+        if self.store.has_view(self.session, view.id):
+            return IngestResult(view.id, skipped=True)
+        if self.rig is None:
+            raise CitrusmapError(f"{self.store.path}: session '{self.session}' is new to this map; "
+                                 f"Mapper needs its rig")
+        cfg = self.config
+        model = self._model(self.session)
+        sigma_t = None if view.pose_sigma is None else float(view.pose_sigma.t)
+        sigma_r = None if view.pose_sigma is None else float(view.pose_sigma.r)
+        world_T_left = np.asarray(view.world_T_left, float)
+        if not np.all(np.isfinite(world_T_left)):
+            raise CitrusmapError(f"view '{view.id}': pose is not finite")
+        # Someone may have picked fruit since the last view (another process, the CLI).
+        for fid, status in self.store.fruit_status().items():
+            if fid in self.fruits:
+                self.fruits[fid].status = status
+
+        obs = self._select(observations)
+        idx = self._next_view
+        result = IngestResult(view.id, n_observations=len(obs))
+        fruit_list = list(self.fruits.values())
+        candidates = [MapCandidate(f.id, f.position, f.covariance, f.status) for f in fruit_list]
+        assoc = associate(np.array([o.p_world for o in obs]).reshape(-1, 3),
+                          np.array([o.cov_world for o in obs]).reshape(-1, 3, 3), candidates, world_T_left,
+                          sigma_t, sigma_r, np.asarray(self.rig.left.K), model.width, model.height, cfg.association)
+
+        # Decisions → landmarks, links, records (in observation order, the replay order).
+        action: dict[int, tuple[str, int | None, str | None]] = {}
+        new_points: dict[int, np.ndarray] = {}
+        new_landmarks: list[tuple[int, str, int]] = []   # (idx, fruit id, epoch)
+        epoch_links: list[tuple[int, int, float]] = []
+        new_fruits: list[_Fruit] = []
+        touched: dict[str, _Fruit] = {}
+        for k, m in assoc.matches:
+            f = fruit_list[m]
+            action[k] = ("match", f.landmark, f.id)
+            touched[f.id] = f
+        for k, m in assoc.moved:
+            f = fruit_list[m]
+            j = self._next_landmark
+            self._next_landmark += 1
+            new_points[j] = obs[k].p_world
+            epoch_links.append((f.landmark, j, cfg.epoch_link_sigma_m))
+            new_landmarks.append((j, f.id, f.epoch + 1))
+            action[k] = ("move", j, f.id)
+            touched[f.id] = f
+        for k in assoc.absorbed:
+            action[k] = ("absorbed", None, None)
+        for k in assoc.new:
+            j = self._next_landmark
+            self._next_landmark += 1
+            fid = f"F{self._next_fruit:04d}"
+            self._next_fruit += 1
+            new_points[j] = obs[k].p_world
+            new_landmarks.append((j, fid, 0))
+            f = _Fruit(fid, j, "tentative", 0, view.id, view.id, set(), 0.0, 0, 0, obs[k].p_world, obs[k].cov_world)
+            new_fruits.append(f)
+            action[k] = ("new", j, fid)
+            touched[fid] = f
+        records = [ObsRecord(idx, action[k][1], o.method, o.bearing_px, o.bearing_sigma_px, o.stereo_px,
+                             o.stereo_sigma_px, o.range_m, o.range_sigma_m)
+                   for k, o in enumerate(obs) if action[k][1] is not None]
+
+        # Work on copies so a failure before COMMIT leaves the in-memory state untouched.
+        t1 = time.perf_counter()
+        try:
+            self._apply(idx, world_T_left, sigma_t, sigma_r, records, new_points, epoch_links, model)
+            result.update_seconds = time.perf_counter() - t1
+            for f in new_fruits:
+                self.fruits[f.id] = f
+            for (k, m) in assoc.moved:
+                f = fruit_list[m]
+                f.landmark = action[k][1]
+                f.epoch += 1
+            for k, o in enumerate(obs):
+                kind, j, fid = action[k]
+                if fid is None:
+                    continue
+                f = self.fruits[fid]
+                f.views.add(idx)
+                f.last_seen = view.id
+                f.n_missed = 0
+                r = self._radius(o)
+                if r is not None:
+                    f.radius_sum += r
+                    f.radius_n += 1
+                if f.status == "tentative" and (len(f.views) >= cfg.confirm_views or (
+                        o.method == "stereo" and o.quality >= cfg.confirm_quality)):
+                    f.status = "confirmed"
+            # Missed: predicted visible, active, not seen in this view.
+            for m, f in enumerate(fruit_list):
+                if assoc.visible[m] and f.status in ("tentative", "confirmed") and f.id not in touched:
+                    f.n_missed += 1
+                    if f.status == "tentative" and f.n_missed >= cfg.lost_after_misses:
+                        f.status = "lost"
+            self._refresh_estimates(touched.values())
+            merged, merge_links = self._merge_duplicates(touched.values())
+            if merge_links:
+                self.graph.update([landmark_link_factor(a, b, s) for a, b, s in merge_links], {}, {})
+                self._refresh_estimates([self.fruits[k] for k, _ in merged])
+            result.merged = len(merged)
+            result.matched, result.moved = len(assoc.matches), len(assoc.moved)
+            result.absorbed, result.new = len(assoc.absorbed), len(assoc.new)
+            self._write(idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,
+                        epoch_links, merge_links, merged, on_before_commit)
+        except BaseException:
+            # The graph or the fruit state may hold this view while the store does not: rebuild.
+            self._rebuild()
+            raise
+        self._view_index[idx] = view.id
+        result.seconds = time.perf_counter() - t0
+        return result
+
+    @staticmethod
+    def _select(observations: list[Observation]) -> list[Observation]:
+        """One observation per left detection: stereo when there is one."""
+        best: dict[int, Observation] = {}
+        for o in observations:
+            if not (np.all(np.isfinite(o.p_world)) and np.all(np.isfinite(o.cov_world))):
+                continue
+            cur = best.get(o.det_id)
+            if cur is None or (cur.method != "stereo" and o.method == "stereo"):
+                best[o.det_id] = o
+        return [best[k] for k in sorted(best)]
+
+    def _radius(self, o: Observation) -> float | None:
+        """Fruit radius from the silhouette's mean semi-axis and the estimated depth."""
+        try:
+            a = float(np.mean(o.left.semi_axes))
+            z = float(o.p_left[2])
+        except (AttributeError, TypeError, ValueError):
+            return None
+        fx = float(self.rig.left.K[0, 0])
+        r = a * z / fx
+        return r if np.isfinite(r) and 0.005 < r < 0.2 else None
+
+    def _refresh_estimates(self, touched) -> None:
+        """All positions from the estimate; covariances only for the fruits this view touched."""
+        for f in self.fruits.values():
+            if self.graph.has_point(f.landmark):
+                f.position = self.graph.point(f.landmark)
+        for f in touched:
+            if f.id in self.fruits and self.graph.has_point(f.landmark):
+                f.covariance = self.graph.point_covariance(f.landmark)
+
+    def _merge_duplicates(self, touched) -> tuple[list[tuple[str, str]], list[tuple[int, int, float]]]:
+        """Merge pairs of active fruits closer than ``merge_distance_m`` never seen in one view.
+
+        Returns (kept id, removed id) pairs and the tight links to add.
+        """
+        cfg = self.config
+        active = [f for f in self.fruits.values() if f.status in ("tentative", "confirmed")]
+        merged: list[tuple[str, str]] = []
+        links: list[tuple[int, int, float]] = []
+        gone: set[str] = set()
+        for f in sorted(touched, key=lambda f: f.id):
+            if f.id in gone or f.status not in ("tentative", "confirmed"):
+                continue
+            for g in active:
+                if g.id == f.id or g.id in gone or f.id in gone:
+                    continue
+                if np.linalg.norm(f.position - g.position) >= cfg.merge_distance_m or (f.views & g.views):
+                    continue
+                keep, drop = (f, g) if _fruit_number(f.id) < _fruit_number(g.id) else (g, f)
+                links.append((keep.landmark, drop.landmark, cfg.merge_sigma_m))
+                keep.views |= drop.views
+                keep.radius_sum += drop.radius_sum
+                keep.radius_n += drop.radius_n
+                keep.n_missed = min(keep.n_missed, drop.n_missed)
+                if drop.status == "confirmed" or len(keep.views) >= cfg.confirm_views:
+                    keep.status = "confirmed"
+                gone.add(drop.id)
+                merged.append((keep.id, drop.id))
+        for _, d in merged:
+            del self.fruits[d]
+        return merged, links
+
+    # -- store ----------------------------------------------------------------------------
+    def _write(self, idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,
+               epoch_links, merge_links, merged, on_before_commit) -> None:
+        db = self.store.db
+        now = time.time()
+        with self.store.transaction():
+            if db.execute("SELECT 1 FROM sessions WHERE name=?", (self.session,)).fetchone() is None:
+                db.execute("INSERT INTO sessions(name, rig, created_at) VALUES (?, ?, ?)",
+                           (self.session, rig_to_json(self.rig), now))
+            db.execute("INSERT INTO views(idx, session, view_id, reported_pose, fused_pose, sigma_t, sigma_r, stamp, "
+                       "ingested_at, n_observations) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                       (idx, self.session, view.id, pose_to_json(world_T_left), None, sigma_t, sigma_r,
+                        getattr(view, "stamp", None), now, len(obs)))
+            for j, fid, epoch in new_landmarks:
+                p = new_points[j]
+                db.execute("INSERT INTO landmarks(idx, fruit_id, epoch, created_view, x, y, z) VALUES (?,?,?,?,?,?,?)",
+                           (j, fid, epoch, idx, float(p[0]), float(p[1]), float(p[2])))
+            for a, b, s in epoch_links:
+                db.execute("INSERT INTO links(view_idx, stage, a, b, sigma, kind) VALUES (?, 0, ?, ?, ?, 'epoch')",
+                           (idx, a, b, s))
+            for a, b, s in merge_links:
+                db.execute("INSERT INTO links(view_idx, stage, a, b, sigma, kind) VALUES (?, 1, ?, ?, ?, 'merge')",
+                           (idx, a, b, s))
+            for keep, drop in merged:
+                db.execute("UPDATE landmarks SET fruit_id=? WHERE fruit_id=?", (keep, drop))
+                db.execute("UPDATE observations SET fruit_id=? WHERE fruit_id=?", (keep, drop))
+                db.execute("DELETE FROM fruits WHERE id=?", (drop,))
+            for k, o in enumerate(obs):
+                kind, j, fid = action[k]
+                fid = next((keep for keep, drop in merged if drop == fid), fid)
+                st = o.stereo_px if o.stereo_px is not None else [None] * 3
+                ss = o.stereo_sigma_px if o.stereo_sigma_px is not None else [None] * 3
+                db.execute(
+                    "INSERT INTO observations(view_idx, det_id, method, action, landmark, fruit_id, bearing_u, "
+                    "bearing_v, bearing_sigma, stereo_ul, stereo_ur, stereo_v, stereo_sul, stereo_sur, stereo_sv, "
+                    "range_m, range_sigma, px, py, pz, cov, quality, radius) "
+                    "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    (idx, int(o.det_id), o.method, kind, j, fid, float(o.bearing_px[0]), float(o.bearing_px[1]),
+                     float(o.bearing_sigma_px), *(None if x is None else float(x) for x in st),
+                     *(None if x is None else float(x) for x in ss),
+                     None if o.range_m is None else float(o.range_m),
+                     None if o.range_sigma_m is None else float(o.range_sigma_m),
+                     *(float(x) for x in o.p_world), cov_to_json(o.cov_world), float(o.quality),
+                     self._radius(o) if j is not None else None))
+            for f in self.fruits.values():
+                radius = f.radius if f.radius_n else self.config.default_radius_m
+                db.execute(
+                    "INSERT INTO fruits(id, x, y, z, cov, status, first_seen, last_seen, n_views, epoch, landmark, "
+                    "radius, n_missed, picked_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?) ON CONFLICT(id) DO UPDATE SET "
+                    "x=excluded.x, y=excluded.y, z=excluded.z, cov=excluded.cov, "
+                    "status=CASE WHEN fruits.status='picked' THEN 'picked' ELSE excluded.status END, "
+                    "last_seen=excluded.last_seen, n_views=excluded.n_views, epoch=excluded.epoch, "
+                    "landmark=excluded.landmark, radius=excluded.radius, n_missed=excluded.n_missed",
+                    (f.id, *(float(x) for x in f.position), cov_to_json(f.covariance), f.status, f.first_seen,
+                     f.last_seen, len(f.views), f.epoch, f.landmark, radius, f.n_missed, f.picked_at))
+            for i in list(self._view_index) + [idx]:
+                db.execute("UPDATE views SET fused_pose=? WHERE idx=?", (pose_to_json(self.graph.pose(i)), i))
+            self.store.set_meta("next_fruit", self._next_fruit)
+            self.store.set_meta("next_landmark", self._next_landmark)
+            self.store.set_meta("next_view", idx + 1)
+            if on_before_commit is not None:
+                on_before_commit()
+        self._next_view = idx + 1
+
+    # -- batch ----------------------------------------------------------------------------
+    def optimize_batch(self) -> None:
+        """Levenberg–Marquardt over the whole graph; writes positions, covariances and fused poses.
+
+        For offline runs: association still used the incremental estimates.  A later
+        :meth:`ingest` continues from ISAM2's estimate again.
+        """
+        if not self.fruits and not self._view_index:
+            return
+        self.graph.batch_optimize()
+        db = self.store.db
+        with self.store.transaction():
+            for f in self.fruits.values():
+                if self.graph.has_point(f.landmark):
+                    f.position = self.graph.point(f.landmark)
+                    f.covariance = self.graph.point_covariance(f.landmark)
+                    db.execute("UPDATE fruits SET x=?, y=?, z=?, cov=? WHERE id=?",
+                               (*(float(x) for x in f.position), cov_to_json(f.covariance), f.id))
+            for i in self._view_index:
+                db.execute("UPDATE views SET fused_pose=? WHERE idx=?", (pose_to_json(self.graph.pose(i)), i))

@@ -1,0 +1,293 @@
+"""The persistent map: one SQLite file (stdlib ``sqlite3``, WAL journal), versioned schema.
+
+Tables
+------
+``sessions``      name, rig (JSON calibration, so a map can be rebuilt without the session folder)
+``views``         ingest order ``idx`` (= pose key ``X(idx)``), session, view id, reported and fused
+                  pose (JSON 4×4), pose σ, stamp, ingested_at
+``observations``  every field a factor needs, the association decision (``action``) and the
+                  landmark it was attached to — enough to rebuild the graph exactly
+``landmarks``     ``idx`` (= point key ``L(idx)``), fruit, epoch, view that created it, initial value
+``links``         Point3 between factors (epoch links, duplicate merges) and the view that added them
+``fruits``        current state: position, covariance, status, first/last seen, n_views, epoch …
+``clouds``        named point clouds (N×3 float32 blobs) for the planner
+``meta``          counters and settings
+
+``PRAGMA user_version`` holds the schema version; opening a newer map fails with a clear error,
+an older one is migrated.  Every view is written in one transaction (``BEGIN IMMEDIATE`` …
+``COMMIT``), so a crash mid-write leaves the map as it was before that view.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import CitrusmapError
+from pipeline.rig import Camera, StereoRig
+
+from .model import STATUSES, MapFruit
+
+SCHEMA_VERSION = 1
+
+
+class MapStoreError(CitrusmapError):
+    """The map file is unreadable, from a newer version, or asked for something it does not hold."""
+
+
+_SCHEMA = """
+CREATE TABLE sessions(name TEXT PRIMARY KEY, rig TEXT NOT NULL, created_at REAL NOT NULL);
+CREATE TABLE views(
+    idx INTEGER PRIMARY KEY, session TEXT NOT NULL REFERENCES sessions(name), view_id TEXT NOT NULL,
+    reported_pose TEXT NOT NULL, fused_pose TEXT, sigma_t REAL, sigma_r REAL, stamp REAL,
+    ingested_at REAL NOT NULL, n_observations INTEGER NOT NULL, UNIQUE(session, view_id));
+CREATE TABLE landmarks(
+    idx INTEGER PRIMARY KEY, fruit_id TEXT NOT NULL, epoch INTEGER NOT NULL,
+    created_view INTEGER NOT NULL REFERENCES views(idx), x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL);
+CREATE TABLE links(
+    id INTEGER PRIMARY KEY, view_idx INTEGER NOT NULL REFERENCES views(idx), stage INTEGER NOT NULL,
+    a INTEGER NOT NULL, b INTEGER NOT NULL, sigma REAL NOT NULL, kind TEXT NOT NULL);
+CREATE TABLE observations(
+    id INTEGER PRIMARY KEY, view_idx INTEGER NOT NULL REFERENCES views(idx), det_id INTEGER NOT NULL,
+    method TEXT NOT NULL, action TEXT NOT NULL, landmark INTEGER, fruit_id TEXT,
+    bearing_u REAL NOT NULL, bearing_v REAL NOT NULL, bearing_sigma REAL NOT NULL,
+    stereo_ul REAL, stereo_ur REAL, stereo_v REAL, stereo_sul REAL, stereo_sur REAL, stereo_sv REAL,
+    range_m REAL, range_sigma REAL, px REAL NOT NULL, py REAL NOT NULL, pz REAL NOT NULL,
+    cov TEXT NOT NULL, quality REAL NOT NULL, radius REAL);
+CREATE INDEX observations_view ON observations(view_idx);
+CREATE INDEX observations_landmark ON observations(landmark);
+CREATE TABLE fruits(
+    id TEXT PRIMARY KEY, x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL, cov TEXT NOT NULL,
+    status TEXT NOT NULL, first_seen TEXT NOT NULL, last_seen TEXT NOT NULL, n_views INTEGER NOT NULL,
+    epoch INTEGER NOT NULL, landmark INTEGER NOT NULL, radius REAL NOT NULL, n_missed INTEGER NOT NULL,
+    picked_at REAL);
+CREATE TABLE clouds(name TEXT PRIMARY KEY, n INTEGER NOT NULL, points BLOB NOT NULL);
+CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+# Migrations from version v to v+1, applied in order when an older map is opened.
+_MIGRATIONS: dict[int, str] = {}
+
+
+@dataclass
+class MapView:
+    """One ingested view as the map holds it."""
+
+    index: int
+    session: str
+    view_id: str
+    reported_pose: np.ndarray
+    fused_pose: np.ndarray | None
+    sigma_t: float | None
+    sigma_r: float | None
+    stamp: float | None
+    ingested_at: float
+    n_observations: int
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(4, 4) best pose: fused when available, else reported."""
+        return self.fused_pose if self.fused_pose is not None else self.reported_pose
+
+
+def pose_to_json(T: np.ndarray) -> str:
+    return json.dumps([float(x) for x in np.asarray(T, float).ravel()])
+
+
+def pose_from_json(text: str | None) -> np.ndarray | None:
+    return None if text is None else np.array(json.loads(text), float).reshape(4, 4)
+
+
+def cov_to_json(C: np.ndarray) -> str:
+    return json.dumps([float(x) for x in np.asarray(C, float).ravel()])
+
+
+def cov_from_json(text: str) -> np.ndarray:
+    return np.array(json.loads(text), float).reshape(3, 3)
+
+
+def rig_to_json(rig: StereoRig) -> str:
+    def cam(c: Camera | None):
+        return None if c is None else {"K": c.K.tolist(), "D": np.asarray(c.D).tolist(), "width": c.width,
+                                       "height": c.height}
+    return json.dumps({"left": cam(rig.left), "right": cam(rig.right), "R": np.asarray(rig.R).tolist(),
+                       "T": np.asarray(rig.T).ravel().tolist()})
+
+
+def rig_from_json(text: str) -> StereoRig:
+    d = json.loads(text)
+
+    def cam(c):
+        return None if c is None else Camera(np.array(c["K"]), np.array(c["D"]), int(c["width"]), int(c["height"]))
+    return StereoRig(cam(d["left"]), cam(d["right"]), np.array(d["R"]), np.array(d["T"]))
+
+
+class MapStore:
+    """A map file.  Use as a context manager, or :meth:`open` / :meth:`close`.
+
+    Parameters
+    ----------
+    path : the SQLite file; created with the current schema when absent.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if self.path.exists() and self.path.is_dir():
+            raise MapStoreError(f"{self.path}: is a directory, expected a map file (.sqlite)")
+        if not self.path.parent.exists():
+            raise MapStoreError(f"{self.path}: folder {self.path.parent} does not exist")
+        try:
+            self.db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
+            self.db.execute("PRAGMA journal_mode=WAL")
+            # NORMAL is durable against a killed process in WAL mode (only power loss may drop
+            # the last commit, never corrupt the file).
+            self.db.execute("PRAGMA synchronous=NORMAL")
+            self.db.execute("PRAGMA foreign_keys=ON")
+            self._check_schema()
+        except sqlite3.DatabaseError as exc:
+            raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
+
+    @classmethod
+    def open(cls, path: str | Path) -> "MapStore":
+        return cls(path)
+
+    def close(self) -> None:
+        if self.db is not None:
+            self.db.close()
+            self.db = None
+
+    def __enter__(self) -> "MapStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- schema ---------------------------------------------------------------------------
+    def _check_schema(self) -> None:
+        version = self.db.execute("PRAGMA user_version").fetchone()[0]
+        tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if version == 0 and not tables:
+            with self.transaction():
+                for stmt in _SCHEMA.strip().split(";"):
+                    if stmt.strip():
+                        self.db.execute(stmt)
+                self.db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            return
+        if version == 0:
+            raise MapStoreError(f"{self.path}: an SQLite file without a citrusmap schema (tables {sorted(tables)})")
+        if version > SCHEMA_VERSION:
+            raise MapStoreError(f"{self.path}: map schema version {version} is newer than this citrusmap "
+                                f"understands ({SCHEMA_VERSION}); upgrade citrusmap")
+        while version < SCHEMA_VERSION:
+            if version not in _MIGRATIONS:
+                raise MapStoreError(f"{self.path}: no migration from map schema version {version}")
+            with self.transaction():
+                for stmt in _MIGRATIONS[version].split(";"):
+                    if stmt.strip():
+                        self.db.execute(stmt)
+                version += 1
+                self.db.execute(f"PRAGMA user_version={version}")
+
+    @contextmanager
+    def transaction(self):
+        """``BEGIN IMMEDIATE`` … ``COMMIT``; rolls back on any exception."""
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            yield self.db
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        self.db.execute("COMMIT")
+
+    # -- meta -----------------------------------------------------------------------------
+    def get_meta(self, key: str, default: str | None = None) -> str | None:
+        row = self.db.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+        return default if row is None else row[0]
+
+    def set_meta(self, key: str, value) -> None:
+        self.db.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, str(value)))
+
+    # -- sessions and views ---------------------------------------------------------------
+    def session_rig(self, name: str) -> StereoRig | None:
+        row = self.db.execute("SELECT rig FROM sessions WHERE name=?", (name,)).fetchone()
+        return None if row is None else rig_from_json(row[0])
+
+    def has_view(self, session: str, view_id: str) -> bool:
+        return self.db.execute("SELECT 1 FROM views WHERE session=? AND view_id=?",
+                               (session, view_id)).fetchone() is not None
+
+    def views(self, session: str | None = None) -> list[MapView]:
+        """Ingested views in ingest order (optionally of one session)."""
+        q = ("SELECT idx, session, view_id, reported_pose, fused_pose, sigma_t, sigma_r, stamp, ingested_at, "
+             "n_observations FROM views")
+        rows = self.db.execute(q + (" WHERE session=? ORDER BY idx" if session else " ORDER BY idx"),
+                               (session,) if session else ()).fetchall()
+        return [MapView(r[0], r[1], r[2], pose_from_json(r[3]), pose_from_json(r[4]), r[5], r[6], r[7], r[8], r[9])
+                for r in rows]
+
+    # -- fruits ---------------------------------------------------------------------------
+    def fruits(self, include_picked: bool = True, include_lost: bool = False,
+               include_tentative: bool = True) -> list[MapFruit]:
+        """Map fruits sorted by id.  ``seen_from`` holds the fused left optical centres of the
+        views with a measurement of the fruit."""
+        statuses = ["confirmed"] + (["tentative"] if include_tentative else []) + \
+            (["picked"] if include_picked else []) + (["lost"] if include_lost else [])
+        marks = ",".join("?" * len(statuses))
+        rows = self.db.execute(
+            f"SELECT id, x, y, z, cov, status, n_views, first_seen, last_seen, radius FROM fruits "
+            f"WHERE status IN ({marks}) ORDER BY id", statuses).fetchall()
+        centres: dict[str, list[np.ndarray]] = {}
+        for fid, reported, fused in self.db.execute(
+                "SELECT DISTINCT l.fruit_id, v.reported_pose, v.fused_pose FROM observations o "
+                "JOIN landmarks l ON o.landmark = l.idx JOIN views v ON v.idx = o.view_idx ORDER BY v.idx"):
+            T = pose_from_json(fused if fused is not None else reported)
+            centres.setdefault(fid, []).append(T[:3, 3])
+        return [MapFruit(id=r[0], position=np.array(r[1:4], float), covariance=cov_from_json(r[4]), status=r[5],
+                         n_views=int(r[6]), first_seen=r[7], last_seen=r[8],
+                         seen_from=np.array(centres.get(r[0], np.zeros((0, 3)))).reshape(-1, 3), radius=float(r[9]))
+                for r in rows]
+
+    def fruit_status(self) -> dict[str, str]:
+        return dict(self.db.execute("SELECT id, status FROM fruits").fetchall())
+
+    def mark_picked(self, fruit_id: str) -> None:
+        """Mark a fruit picked: no longer planned for; its empty place spawns no new fruit.
+
+        Raises
+        ------
+        MapStoreError
+            For an id the map does not hold.
+        """
+        with self.transaction():
+            row = self.db.execute("SELECT status FROM fruits WHERE id=?", (fruit_id,)).fetchone()
+            if row is None:
+                raise MapStoreError(f"{self.path}: no fruit '{fruit_id}' in the map")
+            self.db.execute("UPDATE fruits SET status='picked', picked_at=? WHERE id=?", (time.time(), fruit_id))
+
+    def set_status(self, fruit_id: str, status: str) -> None:
+        if status not in STATUSES:
+            raise MapStoreError(f"status '{status}' is not one of {STATUSES}")
+        with self.transaction():
+            if self.db.execute("UPDATE fruits SET status=? WHERE id=?", (status, fruit_id)).rowcount == 0:
+                raise MapStoreError(f"{self.path}: no fruit '{fruit_id}' in the map")
+
+    # -- clouds ---------------------------------------------------------------------------
+    def put_cloud(self, name: str, points: np.ndarray) -> None:
+        """Store (replace) a named (N, 3) point cloud, world metres, as float32."""
+        pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        with self.transaction():
+            self.db.execute("INSERT OR REPLACE INTO clouds(name, n, points) VALUES (?, ?, ?)",
+                            (name, len(pts), pts.tobytes()))
+
+    def get_cloud(self, name: str) -> np.ndarray | None:
+        """The (N, 3) float32 cloud stored under ``name``, or None."""
+        row = self.db.execute("SELECT n, points FROM clouds WHERE name=?", (name,)).fetchone()
+        return None if row is None else np.frombuffer(row[1], np.float32).reshape(row[0], 3).copy()
+
+    def cloud_names(self) -> list[str]:
+        return [r[0] for r in self.db.execute("SELECT name FROM clouds ORDER BY name")]

@@ -1,0 +1,36 @@
+"""``citrusmap demo``: the whole loop in simulation, logged to Rerun, with an evaluation report."""
+from __future__ import annotations
+
+HELP = "simulate a canopy, map it, plan, pick fruit by fruit and re-map; writes a Rerun log and a report"
+DESCRIPTION = (
+    "On embedded defaults: simulate a stereo scan of a canopy (OUT/session), fuse the map "
+    "(OUT/map.sqlite), plan the picking (OUT/plan.json), then pick the plan's next fruit, re-render "
+    "the scene without it (neighbours displaced 1-3 cm), ingest the new view and replan until every "
+    "fruit is picked or unreachable. Writes OUT/demo.rrd (open with 'rerun OUT/demo.rrd') and "
+    "OUT/report.md. A second run into the same folder continues that run; a run with another seed or "
+    "configuration is refused unless --fresh.")
+
+
+def add_arguments(parser) -> None:
+    from ..demo import DEFAULT_SEED
+
+    parser.add_argument("--out", default="out", help="output folder")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="simulator seed")
+    parser.add_argument("--fruits", type=int, default=None, help="number of fruit (default: the scenario's)")
+    parser.add_argument("--views", type=int, default=None, help="number of scan views (default: the scenario's)")
+    parser.add_argument("--scale", type=float, default=1.0, help="image scale of the simulated rig (1 = 640x480)")
+    parser.add_argument("--spawn", action="store_true", help="also open the Rerun viewer and stream to it")
+    parser.add_argument("--serve-web", action="store_true", help="also serve the Rerun web viewer")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--fresh", action="store_true", help="delete this demo's outputs in --out first")
+    group.add_argument("--continue", dest="cont", action="store_true",
+                       help="continue the run in --out (refuse if there is none)")
+
+
+def run(args) -> int:
+    from ..demo import DemoConfig, run_demo
+
+    config = DemoConfig(n_fruits=args.fruits, n_views=args.views, scale=args.scale)
+    mode = "fresh" if args.fresh else "continue" if args.cont else "auto"
+    result = run_demo(args.out, args.seed, config, mode=mode, spawn=args.spawn, serve_web=args.serve_web)
+    return 0 if result.status in ("done", "already complete") else 1

@@ -1,0 +1,57 @@
+"""``citrusmap detect``: per-view fruit observations of a session → observations.csv."""
+from __future__ import annotations
+
+HELP = "detect fruit in every view of a session and write per-view 3D observations (observations.csv)"
+DESCRIPTION = (
+    "Detect fruit in every view of SESSION (Fisher-LDA segmentation, ellipse fits), estimate each "
+    "fruit's 3D centre by stereo and/or from the known fruit size, and write DIR/observations.csv "
+    "(columns view,det,method,u,v,major_px,minor_px,angle_deg,x,y,z,sx,sy,sz,quality; u,v raw "
+    "left-image pixels, x,y,z world metres, sx,sy,sz 1-sigma metres). See docs/perception.md.")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("session", metavar="SESSION", help="session folder (with session.yaml)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--method", default="both", choices=["stereo", "statistical", "both", "best"],
+                        help="3D estimate: stereo, statistical (known fruit size), both (a row each), "
+                             "best (stereo where matched, else statistical)")
+    parser.add_argument("--statistical-mode", default="cone", choices=["cone", "thesis"],
+                        help="statistical model: silhouette cone (default) or the thesis's Z = f·P_o/P_i")
+    parser.add_argument("--matching", default="hungarian", choices=["hungarian", "greedy"],
+                        help="stereo matching: global Hungarian or the thesis's greedy minimum distance")
+    parser.add_argument("--triangulation", default="midpoint", choices=["midpoint", "opencv", "rectified"],
+                        help="stereo triangulation")
+    parser.add_argument("--model", default=None, metavar="PATH",
+                        help="detector model file (default: the shipped configs/ model)")
+    parser.add_argument("--overlays", action="store_true",
+                        help="also write DIR/overlays/<view>.png (mask and fitted ellipses on the left image)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from pipeline.observations_io import write_observations
+    from pipeline.perceive import PerceptionConfig, perceive_view
+    from pipeline.progress import progress
+    from pipeline.segment import load_model
+    from pipeline.session import load_session
+
+    session = load_session(args.session)
+    model = load_model(args.model)
+    config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
+                              matching=args.matching, triangulation=args.triangulation,
+                              keep_masks=bool(args.overlays))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    observations = []
+    n_det = 0
+    for view in progress(session.views, desc="detect"):
+        result = perceive_view(view, session.rig, model, config)
+        observations.extend(result.observations)
+        n_det += len(result.left_detections)
+        if args.overlays:
+            from pipeline.overlay import draw_overlay, write_png
+            write_png(out / "overlays" / f"{view.id}.png", draw_overlay(view.load_left(), result, session.rig.left))
+    path = write_observations(out / "observations.csv", observations)
+    print(f"{len(session.views)} views, {n_det} left detections, {len(observations)} observations → {path}")
+    return 0

@@ -1,0 +1,40 @@
+"""``citrusmap evaluate SESSION --db map.sqlite [--out DIR]``."""
+from __future__ import annotations
+
+HELP = "score a map against the session's ground_truth.csv: thesis-style tables and plots"
+DESCRIPTION = (
+    "Match the map's fruits to the session's true fruits (Hungarian on distance, gated), then "
+    "write DIR/report.md (per-axis mean absolute error and standard deviation, mean percentage "
+    "error in depth, map recall/precision, count error, share of errors within 3 sigma) and "
+    "PNG plots (error vs distance, estimated vs actual, top view). Needs ground_truth.csv.")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("session", help="session folder (with ground_truth.csv)")
+    parser.add_argument("--db", required=True, help="map store (SQLite) to evaluate")
+    parser.add_argument("--out", default="evaluation", help="folder for report.md and the plots")
+    parser.add_argument("--gate", type=float, default=0.045, help="matching gate, metres")
+    parser.add_argument("--confirmed-only", action="store_true",
+                        help="evaluate confirmed fruit only (default: confirmed and tentative)")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from ..evaluate import load_and_evaluate, report_markdown, write_plots
+
+    statuses = ("confirmed",) if args.confirmed_only else ("confirmed", "tentative")
+    ev, session, fruits, truth = load_and_evaluate(args.session, args.db, args.gate, statuses)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(ev, out, prefix="", truth=truth, fruits=[f for f in fruits if f.status in statuses])
+    text = report_markdown(ev, title=f"Map evaluation: {Path(args.db).name} vs {session.root.name}", plots=plots)
+    (out / "report.md").write_text(text)
+    s = ev.summary()
+    print(f"matched {s['n_matched']} of {s['n_map']} map fruit to {s['n_truth']} true fruit; "
+          f"count error {s['count_error']:+d}")
+    if s["n_matched"]:
+        print(f"mean depth error {s['depth_error_pct']:.3f} %, RMS 3D error {s['rms_3d_mm']:.2f} mm, "
+              f"within 3σ {100 * s['within_3sigma_mahalanobis']:.1f} % (Mahalanobis)")
+    print(f"wrote {out / 'report.md'}")
+    return 0

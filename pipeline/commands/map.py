@@ -1,0 +1,94 @@
+"""``citrusmap map``: ingest a session's views into a persistent fruit map (SQLite)."""
+from __future__ import annotations
+
+HELP = "fuse a session's views into the fruit map (GTSAM factor graph, SQLite map file)"
+DESCRIPTION = (
+    "Run perception on each view of SESSION and fuse its fruit observations into the map in DB "
+    "(created if absent): data association across views, one ISAM2 update and one store "
+    "transaction per view. Views already in the map are skipped, so the command can be run "
+    "again and again as more views arrive; a map reopened later continues as if never closed. "
+    "--method both uses stereo where a fruit is matched in both images and the statistical "
+    "(known fruit size) estimate elsewhere. See docs/fusion.md.")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("session", metavar="SESSION", help="session folder (with session.yaml)")
+    parser.add_argument("--db", required=True, metavar="FILE", help="map file (SQLite), created if absent")
+    parser.add_argument("--method", default="both", choices=["stereo", "statistical", "both"],
+                        help="per-view 3D estimate fed to the graph")
+    parser.add_argument("--views", default=None, metavar="FIRST:LAST",
+                        help="only views FIRST..LAST (0-based positions in session.yaml, LAST included; "
+                             "either side may be empty)")
+    parser.add_argument("--batch", action="store_true",
+                        help="after ingesting, re-optimise the whole graph with Levenberg-Marquardt (offline)")
+    parser.add_argument("--session-name", default=None, metavar="NAME",
+                        help="name of the session inside the map (default: the folder name)")
+    parser.add_argument("--model", default=None, metavar="PATH", help="detector model file (default: shipped)")
+
+
+def parse_view_range(text: str | None, n: int) -> range:
+    """``'FIRST:LAST'`` (inclusive, 0-based, either side optional) → a range over ``n`` views."""
+    from pipeline.errors import CitrusmapError
+
+    if text is None:
+        return range(n)
+    parts = text.split(":")
+    try:
+        if len(parts) == 1:
+            first = last = int(parts[0])
+        elif len(parts) == 2:
+            first = int(parts[0]) if parts[0].strip() else 0
+            last = int(parts[1]) if parts[1].strip() else n - 1
+        else:
+            raise ValueError
+    except ValueError:
+        raise CitrusmapError(f"--views {text!r}: expected FIRST:LAST with integers, e.g. 0:7") from None
+    if first < 0 or last < first or first >= n:
+        raise CitrusmapError(f"--views {text!r}: the session has views 0..{n - 1}")
+    return range(first, min(last, n - 1) + 1)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+    from pipeline.perceive import PerceptionConfig, perceive_view
+    from pipeline.progress import progress
+    from pipeline.segment import load_model
+    from pipeline.session import load_session
+
+    session = load_session(args.session)
+    name = args.session_name or Path(args.session).resolve().name
+    views = [session.views[i] for i in parse_view_range(args.views, len(session.views))]
+    perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
+    config = PerceptionConfig(method=perception_method)
+    model = load_model(args.model)
+    totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
+              "absorbed": 0, "merged": 0}
+    update_s = []
+    with MapStore(args.db) as store:
+        mapper = Mapper(store, session.rig, session=name)
+        for view in progress(views, desc="map"):
+            if store.has_view(name, view.id):
+                totals["skipped"] += 1
+                continue
+            observations = perceive_view(view, session.rig, model, config).observations
+            r = mapper.ingest(view, observations)
+            totals["ingested"] += 1
+            totals["observations"] += r.n_observations
+            for key in ("new", "matched", "moved", "absorbed", "merged"):
+                totals[key] += getattr(r, key)
+            update_s.append(r.update_seconds)
+        if args.batch:
+            mapper.optimize_batch()
+        fruits = store.fruits(include_lost=True)
+        n_views = len(store.views())
+    by_status = {s: sum(f.status == s for f in fruits) for s in ("confirmed", "tentative", "picked", "lost")}
+    mean_ms = 1000 * sum(update_s) / len(update_s) if update_s else 0.0
+    print(f"{args.db}: ingested {totals['ingested']} views ({totals['skipped']} already in the map), "
+          f"{totals['observations']} observations: {totals['matched']} matched, {totals['new']} new, "
+          f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged")
+    print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
+          + f"); mean ISAM2 update {mean_ms:.1f} ms" + (", batch LM re-optimised" if args.batch else ""))
+    return 0

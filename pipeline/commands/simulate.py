@@ -1,0 +1,47 @@
+"""``citrusmap simulate``: render a scenario into a session folder with ground truth."""
+from __future__ import annotations
+
+HELP = "render a simulated scenario (thesis experiments or a canopy) into a session folder"
+DESCRIPTION = (
+    "Render a simulated scene through the thesis's stereo rig (or a mono variant) and write a "
+    "complete session folder: session.yaml, calibration.yaml, left/, right/, ground_truth.csv, plus "
+    "ground_truth_poses.csv (true poses) and ground_truth_views.csv (per-view visibility). "
+    "Scenarios: exp1 (block at 25 distances 0.3-1.5 m), exp2 (4 fruits, 6 views backing away), "
+    "exp3 (1 fruit, 5 robot viewpoints, poses off by 3 mm / 0.1 deg), exp4 (3 fruits partly hidden "
+    "by leaves), canopy (30+ fruits, lateral scan), canopy-mono (no right images). "
+    "The same scenario and seed always give the same files.")
+
+SCENARIO_NAMES = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--scenario", default="canopy", choices=SCENARIO_NAMES, help="what to simulate")
+    parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same session")
+    parser.add_argument("--out", default=None, help="output session folder (default: out/sim-SCENARIO-SEED)")
+    parser.add_argument("--fruits", type=int, default=None, help="number of fruits (canopy scenarios)")
+    parser.add_argument("--views", type=int, default=None, help="number of views (default per scenario)")
+    parser.add_argument("--format", choices=("png", "jpg"), default="png", help="image file format")
+    parser.add_argument("--scale", type=float, default=None,
+                        help="image scale, e.g. 0.5 for 320x240 (the calibration is scaled to match)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="write into a non-empty folder, replacing a previous simulated session there")
+
+
+def run(args) -> int:
+    import time
+    from pathlib import Path
+
+    from ..sim import SimulationError, build_scenario, describe, write_scenario
+
+    if args.fruits is not None and not args.scenario.startswith("canopy"):
+        raise SimulationError(f"--fruits {args.fruits}: only the canopy scenarios take a number of fruits")
+    if args.scale is not None and not (0.05 <= args.scale <= 4):
+        raise SimulationError(f"--scale {args.scale}: must be between 0.05 and 4")
+    out = Path(args.out) if args.out else Path("out") / f"sim-{args.scenario}-{args.seed}"
+    t0 = time.perf_counter()
+    spec = build_scenario(args.scenario, args.seed, n_fruits=args.fruits, n_views=args.views,
+                          image_format=args.format, scale=args.scale)
+    print(describe(spec))
+    root = write_scenario(spec, out, overwrite=args.overwrite)
+    print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
+    return 0

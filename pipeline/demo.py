@@ -1,0 +1,497 @@
+"""The whole loop in simulation: scan a canopy, fuse the map, plan, pick fruit by fruit, re-map.
+
+:func:`run_demo` is what ``citrusmap demo`` runs.  Steps:
+
+1. simulate a stereo scan of a canopy into ``OUT/session`` (``pipeline.sim``);
+2. perceive every view and ingest it into the map ``OUT/map.sqlite`` (``fusion.Mapper``);
+3. build the canopy obstacle cloud (dense stereo) and plan the picking order and paths
+   (``planning``), written to ``OUT/plan.json``;
+4. picking loop: take the plan's next fruit, mark it picked in the map, remove it from the
+   simulated scene and move its neighbours 1–3 cm (branches spring back), render a view of
+   the spot from the side the rig saw it from, append that view to the session, perceive and
+   ingest it, replan — until every fruit is picked or reported unreachable;
+5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
+   loop's record, the recording's size and the wall time.
+
+Everything is logged to ``OUT/demo.rrd`` (:mod:`pipeline.rerun_log`).  ``OUT/run.json`` is the
+run manifest (seed, configuration, steps done): a second run into the same folder continues
+the same run or refuses a different one, so two runs are never mixed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CitrusmapError
+from .frames import invert_transform, make_transform
+
+MANIFEST = "run.json"
+MANIFEST_VERSION = 1
+#: What the demo writes into its folder (``--fresh`` removes exactly these).
+OUTPUTS = ("session", "map.sqlite", "map.sqlite-wal", "map.sqlite-shm", "plan.json", "demo.rrd", "report.md",
+           MANIFEST, "report-error-vs-distance.png", "report-estimated-vs-actual.png", "report-top-view.png")
+DEFAULT_SEED = 7
+
+
+class DemoError(CitrusmapError):
+    """The output folder holds another run, or a step of the demo cannot go on."""
+
+
+@dataclass
+class DemoConfig:
+    """The demo's embedded defaults (all SI units).
+
+    scenario : simulator scenario of the scan.
+    n_fruits, n_views : scenario size (None: the scenario's default).
+    scale : image scale of the simulated rig (1 = 640×480).
+    method : perception method (see ``pipeline.perceive.METHODS``).
+    neighbour_radius_m : fruit within this distance of a picked one move when it is picked …
+    displacement_m : … by a random offset of this length range (metres).
+    view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
+        the nearest scan view).
+    ee_radius_m : end-effector radius for the planner.
+    max_steps_factor : safety stop after this many steps per initial map fruit.
+    jpeg_quality : quality of the images in the recording.
+    """
+
+    scenario: str = "canopy"
+    n_fruits: int | None = None
+    n_views: int | None = None
+    scale: float = 1.0
+    method: str = "both"
+    neighbour_radius_m: float = 0.15
+    displacement_m: tuple[float, float] = (0.01, 0.03)
+    view_distance_m: float | None = None
+    ee_radius_m: float = 0.03
+    max_steps_factor: float = 2.0
+    jpeg_quality: int = 75
+    canopy_voxel_m: float = 0.01
+    detector: str | None = None  # detector model name or path (None: the shipped default)
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["displacement_m"] = list(self.displacement_m)
+        return d
+
+
+@dataclass
+class DemoResult:
+    """What :func:`run_demo` did (figures are measured, not targets)."""
+
+    out_dir: Path
+    seconds: float
+    n_true: int
+    picked: list[str] = field(default_factory=list)          # map ids picked (real fruit)
+    lost: list[str] = field(default_factory=list)            # map ids with no fruit there
+    unreachable: dict = field(default_factory=dict)          # map id -> reason
+    reappeared: list[str] = field(default_factory=list)      # map fruit that came back where one was picked
+    left_on_tree: list[str] = field(default_factory=list)    # true fruit never picked
+    summary: dict = field(default_factory=dict)              # evaluation after the scan
+    rrd_bytes: int = 0
+    status: str = "done"
+
+
+# --------------------------------------------------------------------------- manifest
+def _manifest(seed: int, config: DemoConfig) -> dict:
+    return {"format": f"citrusmap-demo/{MANIFEST_VERSION}", "seed": int(seed), "config": config.as_dict(),
+            "status": "running", "stage": "start", "steps": []}
+
+
+def _write_manifest(out: Path, m: dict) -> None:
+    tmp = out / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(m, indent=1))
+    tmp.replace(out / MANIFEST)  # atomic: a killed run leaves the old or the new manifest
+
+
+def prepare_output(out: Path, seed: int, config: DemoConfig, mode: str = "auto") -> dict:
+    """Decide what to do with ``out`` and return the manifest to work with.
+
+    ``mode``: 'auto' continues a matching run and refuses a different one; 'fresh' deletes the
+    demo's outputs in ``out`` first; 'continue' requires a run to continue.
+
+    Raises
+    ------
+    DemoError
+        When ``out`` holds another run (different seed or configuration), files of an unknown
+        run, or nothing to continue.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DemoError(f"{out}: exists and is not a folder")
+    path = out / MANIFEST
+    if mode == "fresh":
+        for name in OUTPUTS:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    wanted = _manifest(seed, config)
+    if path.is_file():
+        try:
+            have = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise DemoError(f"{path}: unreadable run manifest ({exc}); delete {out} or pass --fresh") from None
+        differs = [k for k in ("format", "seed", "config") if have.get(k) != wanted[k]]
+        if differs:
+            detail = "; ".join(f"{k}: folder has {have.get(k)!r}, asked for {wanted[k]!r}" for k in differs
+                               if k != "config")
+            if "config" in differs:
+                keys = sorted(k for k in wanted["config"] if (have.get("config") or {}).get(k) != wanted["config"][k])
+                detail = (detail + "; " if detail else "") + f"configuration differs in {', '.join(keys)}"
+            raise DemoError(f"{out}: holds another demo run ({detail}); pass --fresh to replace it, "
+                            f"or choose another --out")
+        return have
+    if mode == "continue":
+        raise DemoError(f"{path}: no run to continue; run without --continue to start one")
+    leftovers = [name for name in OUTPUTS if (out / name).exists()]
+    if leftovers:
+        raise DemoError(f"{out}: holds demo outputs ({', '.join(leftovers)}) but no {MANIFEST}, so they may "
+                        f"belong to another run; pass --fresh to replace them, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    _write_manifest(out, wanted)
+    return wanted
+
+
+# --------------------------------------------------------------------------- helpers
+def _true_fruit_of(map_fruit, scene, gate: float = 0.045) -> str | None:
+    """Id of the scene's true fruit at a map fruit (nearest centre within ``gate``), or None."""
+    if not scene.fruits:
+        return None
+    centres = np.array([f.center for f in scene.fruits])
+    d = np.linalg.norm(centres - map_fruit.position, axis=1)
+    k = int(np.argmin(d))
+    return scene.fruits[k].id if d[k] <= gate else None
+
+
+def neighbour_displacements(scene, picked_center: np.ndarray, radius: float, lengths: tuple[float, float],
+                            rng: np.random.Generator) -> dict:
+    """Random offsets (metres) of the fruit within ``radius`` of a picked fruit: {id: (3,)}."""
+    out = {}
+    for f in scene.fruits:
+        if np.linalg.norm(f.center - picked_center) <= radius:
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            out[f.id] = d * rng.uniform(*lengths)
+    return out
+
+
+def verification_pose(fruit_position: np.ndarray, scan_poses: list[np.ndarray], distance: float | None = None
+                      ) -> np.ndarray:
+    """``world_T_left`` of a view centred on ``fruit_position``.
+
+    Takes the orientation of the scan pose that had the fruit nearest to its optical axis (the
+    side the rig saw it from, whose line of sight is free) and moves the camera along its own
+    image plane so that the fruit is on the optical axis, at that view's depth (or
+    ``distance``).
+    """
+    best, best_off = None, np.inf
+    for T in scan_poses:
+        p = invert_transform(T)[:3, :3] @ fruit_position + invert_transform(T)[:3, 3]
+        if p[2] <= 0:
+            continue
+        off = np.hypot(p[0], p[1]) / p[2]
+        if off < best_off:
+            best, best_off, depth = T, off, p[2]
+    if best is None:
+        raise DemoError("no scan view looks towards the fruit")
+    R = best[:3, :3]
+    z = distance if distance is not None else depth
+    return make_transform(R, fruit_position - R[:, 2] * z)
+
+
+def _plan(fruits, workspace, start, drop=None):
+    """Plan with ``planning.planner`` and return (plan, dict for plan.json and the log)."""
+    from planning.planner import plan_picking
+    plan = plan_picking(fruits, workspace, start, drop)
+    return plan, plan_as_dict(plan)
+
+
+def plan_as_dict(plan) -> dict:
+    """A plan object or dict as plain JSON-able data (keys: order, legs, skipped, total_length …)."""
+    if isinstance(plan, dict):
+        d = plan
+    elif hasattr(plan, "to_dict"):
+        d = plan.to_dict()
+    else:
+        d = dataclasses.asdict(plan)
+
+    def plain(v):
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        if isinstance(v, dict):
+            return {str(k): plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, (np.floating, np.integer)):
+            return v.item()
+        return v
+    return plain(d)
+
+
+def _plan_parts(pd: dict, fruits_by_id: dict):
+    """(order ids, legs as (K,3) arrays, target points, skipped {id: reason}) from a plan dict."""
+    order = [str(x) for x in pd.get("order", [])]
+    legs = []
+    for leg in pd.get("legs", []):
+        wp = leg.get("waypoints") if isinstance(leg, dict) else leg
+        if wp is not None and len(wp) >= 2:
+            legs.append(np.asarray(wp, float).reshape(-1, 3))
+    targets = np.array([fruits_by_id[i].position for i in order if i in fruits_by_id]).reshape(-1, 3)
+    skipped = pd.get("skipped") or {}
+    if isinstance(skipped, list):
+        skipped = {str(s.get("id", s.get("fruit"))) if isinstance(s, dict) else str(s):
+                   (s.get("reason", "") if isinstance(s, dict) else "") for s in skipped}
+    return order, legs, targets, {str(k): str(v) for k, v in skipped.items()}
+
+
+# --------------------------------------------------------------------------- the run
+def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: DemoConfig | None = None, *,
+             mode: str = "auto", spawn: bool = False, serve_web: bool = False, echo=print) -> DemoResult:
+    """Run (or continue) the demo into ``out_dir``; see the module docstring.
+
+    Parameters
+    ----------
+    out_dir : output folder.
+    seed : simulator seed (also seeds the neighbour displacements and the picking views).
+    config : :class:`DemoConfig` (defaults when None).
+    mode : 'auto', 'fresh' or 'continue' (see :func:`prepare_output`).
+    spawn, serve_web : also stream to a native viewer / serve the web viewer.
+    echo : where progress lines go.
+    """
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+    from planning.obstacles import Workspace, canopy_cloud_from_session
+
+    from .evaluate import evaluate_map, read_truth_views
+    from .perceive import PerceptionConfig, perceive_view
+    from .progress import progress
+    from .rerun_log import RerunLog
+    from .session import load_session
+    from .sim.writer import append_view, scenario_of_session, simulate_session, write_scene_ground_truth
+
+    t0 = time.perf_counter()
+    config = config or DemoConfig()
+    out = Path(out_dir)
+    manifest = prepare_output(out, seed, config, mode)
+    if manifest.get("status") == "done":
+        echo(f"{out}: this demo run (seed {seed}) is already complete; see {out / 'report.md'} "
+             f"(pass --fresh to run it again)")
+        return DemoResult(out, 0.0, 0, status="already complete")
+    continuing = manifest.get("stage") != "start"
+    session_dir = out / "session"
+    overrides = {k: v for k, v in (("n_fruits", config.n_fruits), ("n_views", config.n_views),
+                                   ("scale", config.scale if config.scale != 1 else None)) if v is not None}
+
+    # 1. simulate the scan
+    if not (session_dir / "session.yaml").is_file():
+        if session_dir.exists():
+            shutil.rmtree(session_dir)  # a half-written scan of this run: render it again
+        echo(f"simulating the {config.scenario} scan (seed {seed}) into {session_dir}")
+        simulate_session(config.scenario, seed, session_dir, **overrides)
+    spec = scenario_of_session(session_dir)
+    scene = spec.scene
+    n_scan = len(spec.view_ids)
+    truth0 = list(spec.ground_truth)
+    # replay the picking steps already done (continue): the scene as it is now
+    for step in manifest["steps"]:
+        if step.get("truth_id"):
+            scene = scene.without([step["truth_id"]])
+        moves = {k: np.array(v) for k, v in (step.get("moved") or {}).items() if k in {f.id for f in scene.fruits}}
+        if moves:
+            scene = scene.with_displacements(moves)
+
+    log = RerunLog(out / "demo.rrd", recording_id=f"citrusmap-demo-{seed}", spawn=spawn, serve_web=serve_web,
+                   jpeg_quality=config.jpeg_quality)
+    for msg in log.messages:
+        echo(msg)
+    pconf = PerceptionConfig(method=config.method, keep_masks=True)
+    from .segment import load_model
+    model = load_model(config.detector)
+    result = DemoResult(out, 0.0, len(truth0))
+    detections_by_view: dict[str, np.ndarray] = {}
+    try:
+        with MapStore(out / "map.sqlite") as store:
+            session = load_session(session_dir)
+            mapper = Mapper(store, session.rig, session="demo")
+
+            def see(view, k, pick_step):
+                """Perceive one view, ingest it (once), log it."""
+                vr = perceive_view(view, session.rig, model=model, config=pconf)
+                detections_by_view[view.id] = np.array([d.raw_centroid for d in vr.left_detections]).reshape(-1, 2)
+                if not store.has_view("demo", view.id):
+                    mapper.ingest(view, vr.observations)
+                log.set_time(view=k, pick=pick_step)
+                log.log_view(view.id, view.world_T_left, session.rig, view.load_left(), view.load_right(),
+                             left_mask=vr.left_mask, right_mask=vr.right_mask, left_detections=vr.left_detections,
+                             right_detections=vr.right_detections, matches=vr.matches,
+                             observations=vr.observations)
+                return vr
+
+            # 2. map the scan (views already in the map are only logged)
+            log.log_truth([t.id for t in truth0], [t.center for t in truth0], [t.semi_axes for t in truth0])
+            for k, view in enumerate(progress(session.views[:n_scan], desc="map scan")):
+                see(view, k, 0)
+                log.log_map(store.fruits(include_lost=True))
+            scan_fruits = store.fruits(include_picked=True, include_lost=True)
+            if not continuing:
+                manifest["scan_map"] = [{"id": f.id, "status": f.status} for f in scan_fruits]
+            truth_views = read_truth_views(session_dir / "ground_truth_views.csv")
+            scan_views = session.views[:n_scan]
+            # picked fruit count too: a continued run has picked some of the scan's fruit already
+            ev = evaluate_map(scan_fruits, truth0, scan_views, session.rig,
+                              [r for r in truth_views if r["view"] in {v.id for v in scan_views}],
+                              statuses=("confirmed", "tentative", "picked"),
+                              detections_by_view={v.id: detections_by_view[v.id] for v in scan_views})
+            result.summary = ev.summary()
+            s = result.summary
+            echo(f"scan mapped: {s['n_map']} fruit in the map for {s['n_truth']} true fruit; mean depth error "
+                 f"{s.get('depth_error_pct', float('nan')):.3f} %")
+            manifest["stage"] = "mapped"
+            _write_manifest(out, manifest)
+
+            # 3. canopy obstacles and the first plan
+            canopy = store.get_cloud("canopy")
+            if canopy is None:
+                echo("dense stereo for the canopy obstacle cloud")
+                canopy = canopy_cloud_from_session(session, views=[v.id for v in scan_views],
+                                                   voxel=config.canopy_voxel_m)
+                store.put_cloud("canopy", canopy)
+            log.log_canopy(canopy)
+            scan_poses = [v.world_T_left for v in scan_views]
+            start = np.mean([T[:3, 3] for T in scan_poses], axis=0)
+
+            def plan_now():
+                live = store.fruits(include_picked=False)
+                ws = Workspace.from_fruits(live, canopy=canopy, ee_radius=config.ee_radius_m)
+                plan, pd = _plan(live, ws, start)
+                (out / "plan.json").write_text(json.dumps(pd, indent=1))
+                by_id = {f.id: f for f in live}
+                order, legs, targets, skipped = _plan_parts(pd, by_id)
+                log.log_plan(legs, order, targets, start=start)
+                return order, skipped
+
+            order, skipped = plan_now()
+            echo(f"plan: {len(order)} fruit in order, {len(skipped)} unreachable")
+
+            # 4. picking loop
+            n_initial = max(1, len(order) + len(skipped))
+            max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2
+            step_no = len(manifest["steps"])
+            picked_places: list[np.ndarray] = [np.array(st["position"]) for st in manifest["steps"]
+                                               if st.get("truth_id")]
+            bar = progress(total=len(order), desc="picking")
+            while order and step_no < max_steps:
+                step_no += 1
+                fid = order[0]
+                fruit = {f.id: f for f in store.fruits()}[fid]
+                truth_id = _true_fruit_of(fruit, scene)
+                rng = np.random.default_rng([seed, 3, step_no])
+                record = {"step": step_no, "map_id": fid, "truth_id": truth_id,
+                          "position": fruit.position.tolist(), "moved": {}}
+                if truth_id is None:
+                    store.set_status(fid, "lost")
+                    result.lost.append(fid)
+                    log.set_time(view=n_scan + step_no - 1, pick=step_no)
+                    log.text(f"step {step_no}: no fruit at {fid}; marked lost", level="WARN")
+                else:
+                    store.mark_picked(fid)
+                    result.picked.append(fid)
+                    true_centre = scene.fruit(truth_id).center.copy()
+                    scene = scene.without([truth_id])
+                    moves = neighbour_displacements(scene, true_centre, config.neighbour_radius_m,
+                                                    config.displacement_m, rng)
+                    if moves:
+                        scene = scene.with_displacements(moves)
+                    record["moved"] = {k: v.tolist() for k, v in moves.items()}
+                    picked_places.append(true_centre)
+                    # look at the emptied spot from the side the rig saw the fruit from
+                    T_true = verification_pose(true_centre, scan_poses, config.view_distance_m)
+                    T_rep = T_true
+                    if spec.pose_sigma is not None:
+                        from .sim.scenarios import perturb_pose
+                        T_rep = perturb_pose(T_true, spec.pose_sigma, rng)
+                    vid = f"p{step_no:03d}"
+                    session_views = load_session(session_dir).views
+                    if vid not in {v.id for v in session_views}:
+                        append_view(session_dir, scene, T_true, view_id=vid, rig=session.rig, reported_pose=T_rep,
+                                    pose_sigma=spec.pose_sigma, seed=np.random.default_rng([seed, 4, step_no]))
+                    session = load_session(session_dir)
+                    before = {f.id for f in store.fruits(include_picked=True, include_lost=True)}
+                    see(session.view(vid), n_scan + step_no - 1, step_no)
+                    log.text(f"step {step_no}: picked {fid} (true {truth_id}); moved {len(moves)} neighbour(s)")
+                    # a new fruit where one was picked means the picked one came back
+                    for f in store.fruits(include_picked=False):
+                        if f.id not in before and _true_fruit_of(f, scene) is None and any(
+                                np.linalg.norm(f.position - p) < 0.045 for p in picked_places):
+                            result.reappeared.append(f.id)
+                manifest["steps"].append(record)
+                _write_manifest(out, manifest)
+                log.log_map(store.fruits(include_lost=True))
+                log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
+                              [f.semi_axes for f in scene.fruits])
+                order, skipped = plan_now()
+                bar.update(1)
+                bar.total = max(bar.total or 0, step_no + len(order))
+            bar.close()
+            result.unreachable = skipped
+            result.left_on_tree = [f.id for f in scene.fruits]
+            write_scene_ground_truth(session_dir, scene, "ground_truth_after_picking.csv")
+            final_fruits = store.fruits(include_picked=True, include_lost=True)
+            log.log_map(final_fruits)
+            manifest["status"] = "done"
+            manifest["stage"] = "done"
+            _write_manifest(out, manifest)
+    finally:
+        log.close()
+    result.seconds = time.perf_counter() - t0
+    result.rrd_bytes = (out / "demo.rrd").stat().st_size if (out / "demo.rrd").exists() else 0
+    write_demo_report(out, result, ev, truth0, scan_fruits, manifest, config, seed, final_fruits, continuing)
+    echo(f"done in {result.seconds:.0f} s: picked {len(result.picked)}, unreachable {len(result.unreachable)}, "
+         f"lost {len(result.lost)}, left on the tree {len(result.left_on_tree)}; recording "
+         f"{result.rrd_bytes / 1e6:.1f} MB; report {out / 'report.md'}")
+    return result
+
+
+def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, manifest, config, seed,
+                      final_fruits, continuing: bool) -> Path:
+    """``OUT/report.md`` (+ the report's PNGs): scan evaluation, picking record, sizes, time."""
+    from .evaluate import report_markdown, write_plots
+
+    plots = write_plots(ev, out, prefix="report-", truth=truth0,
+                        fruits=[f for f in scan_fruits if f.status in ("confirmed", "tentative", "picked")])
+    s = result.summary
+    lines = [f"# citrusmap demo report (seed {seed})", "",
+             f"Scenario `{config.scenario}`; wall time **{result.seconds:.0f} s**"
+             + (" (this invocation; the run was continued)" if continuing else "")
+             + f"; recording `demo.rrd` **{result.rrd_bytes / 1e6:.2f} MB**.", "",
+             "## Picking loop", "",
+             "| quantity | value |", "|---|---|",
+             f"| true fruit on the tree | {result.n_true} |",
+             f"| steps | {len(manifest['steps'])} |",
+             f"| picked (a real fruit was there) | {len(result.picked)} |",
+             f"| map fruit with no fruit there (marked lost) | {len(result.lost)} |",
+             f"| reported unreachable | {len(result.unreachable)} |",
+             f"| true fruit left on the tree | {len(result.left_on_tree)} |",
+             f"| picked fruit that reappeared in the map | {len(result.reappeared)} |",
+             f"| map fruit still live at the end | {sum(f.status in ('confirmed', 'tentative') for f in final_fruits)} |",
+             ""]
+    if result.unreachable:
+        lines += ["Unreachable: " + ", ".join(f"{k} ({v})" for k, v in sorted(result.unreachable.items())), ""]
+    if result.left_on_tree:
+        lines += ["Left on the tree (true ids): " + ", ".join(result.left_on_tree), ""]
+    lines += ["| step | map fruit | true fruit | neighbours moved |", "|---|---|---|---|"]
+    for st in manifest["steps"]:
+        lines.append(f"| {st['step']} | {st['map_id']} | {st['truth_id'] or '— (nothing there)'} | "
+                     f"{len(st.get('moved') or {})} |")
+    body = report_markdown(ev, title="Map after the scan (before picking)", plots=plots)
+    lines += ["", body.replace("# Map after the scan", "## Map after the scan", 1)]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,504 @@
+"""Fruit blobs to fruit detections: clean-up, splitting of touching fruit, ellipse fits.
+
+Steps (see ``docs/detection.md``): Fisher-LDA segmentation (:mod:`pipeline.segment`) →
+morphological opening and closing → connected components kept when their area suits the
+expected fruit size → touching fruits split at the peaks of the distance transform →
+boundary extraction, with occluder edges marked (boundary in concavities of the blob, on cuts
+between split fruits, and on the image border) → ellipse fit: the thesis's least-squares conic
+(``fit='thesis'``) or a robust fit (``fit='robust'``, default: Fitzgibbon's direct fit inside
+RANSAC over the free boundary, penalising ellipses that leave blob boundary outside) → quality
+from the visible-boundary fraction and the fit residual.
+
+Geometry is fitted in *ideal* pixels (boundary points undistorted by the camera first).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .observation import Detection
+from .segment import LDAModel, load_model, segment
+
+# Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
+# measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
+BOUNDARY_OFFSET_PX = 0.5
+_ANGLE_BINS = 36  # 10° bins of the ellipse parameter for the visible-boundary fraction
+
+
+@dataclass
+class DetectorConfig:
+    """Detector parameters.
+
+    Attributes
+    ----------
+    fit : 'robust' (Fitzgibbon + RANSAC, default) or 'thesis' (least-squares conic, all points).
+    split : 'distance' (distance-transform peaks, default) or 'none'.
+    radius_px : (min, max) expected fruit radius in pixels of the input image; None derives it
+        from the camera's focal length, ``fruit_radius_m`` and ``distance_m``.
+    fruit_radius_m : (min, max) fruit semi-axis, metres (thesis fruit: 37.5 / 44.5 mm).
+    distance_m : (min, max) camera-to-fruit distance, metres.
+    scale : process the image resized by this factor (e.g. 0.5 for 4000-px photos); geometry
+        is reported in input-image pixels.
+    open_frac, close_frac : radius of the opening / closing disc as a fraction of the minimum
+        fruit radius (at processing scale).
+    min_area_frac : smallest blob kept, as a fraction of the area of the smallest fruit.
+    max_fruits_per_blob : largest blob kept, in areas of the largest fruit.
+    peak_min_frac : a distance-transform peak seeds a fruit when its depth is at least this
+        fraction of the minimum fruit radius.
+    peak_merge : two peaks belong to one fruit when closer than ``peak_merge`` × the larger
+        peak depth.
+    concavity_frac : boundary inside a convexity defect deeper than this fraction of the blob's
+        inscribed radius (plus 1 px) is an occluder edge.
+    ransac_iters : RANSAC hypotheses per blob (robust fit).
+    inlier_px : boundary points within this distance of an ellipse support it (processing
+        pixels).
+    min_major_frac : smallest semi-major axis accepted, as a fraction of the minimum radius
+        (the semi-minor axis may go down to half the minimum radius: fruit seen edge-on or
+        clipped).
+    max_aspect : largest semi-major / semi-minor ratio accepted.
+    min_visible : smallest visible-boundary fraction accepted.
+    min_fill : smallest blob-area / ellipse-area ratio accepted.
+    seed : RANSAC random seed (results are deterministic).
+    """
+
+    fit: str = "robust"
+    split: str = "distance"
+    radius_px: tuple[float, float] | None = None
+    fruit_radius_m: tuple[float, float] = (0.0375, 0.0445)
+    distance_m: tuple[float, float] = (0.25, 1.6)
+    scale: float = 1.0
+    open_frac: float = 0.12
+    close_frac: float = 0.12
+    min_area_frac: float = 0.2
+    max_fruits_per_blob: float = 12.0
+    peak_min_frac: float = 0.45
+    peak_merge: float = 1.0
+    concavity_frac: float = 0.12
+    ransac_iters: int = 40
+    inlier_px: float = 1.2
+    min_major_frac: float = 0.8
+    max_aspect: float = 2.2
+    min_visible: float = 0.3
+    min_fill: float = 0.35
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------------------------
+# ellipse helpers
+# --------------------------------------------------------------------------------------------
+
+def ramanujan_perimeter(a: float, b: float) -> float:
+    """Perimeter of an ellipse with semi-axes a, b (Ramanujan's second approximation)."""
+    h = ((a - b) / (a + b)) ** 2 if a + b > 0 else 0.0
+    return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
+
+
+def conic_to_ellipse(conic: np.ndarray):
+    """(a, b, c, d, f, g) of ax²+bxy+cy²+2dx+2fy+g=0 → (centre (2,), semi-axes (2,) major first,
+    angle of the major axis, radians) or None when the conic is not a real ellipse."""
+    a, b, c, d, f, g = [float(v) for v in conic]
+    M = np.array([[a, b / 2], [b / 2, c]])
+    det = np.linalg.det(M)
+    if not np.isfinite(det) or det <= 0:
+        return None
+    centre = np.linalg.solve(M, [-d, -f])
+    k = -(g + d * centre[0] + f * centre[1])  # value of the form at the centre, negated
+    evals, evecs = np.linalg.eigh(M / k) if k != 0 else (None, None)
+    if evals is None or np.any(evals <= 0):
+        return None
+    axes = 1.0 / np.sqrt(evals)  # ascending eigenvalues → descending axes
+    major = evecs[:, 0]
+    angle = float(np.arctan2(major[1], major[0]))
+    return centre, axes, _wrap_angle(angle)
+
+
+def fit_conic_thesis(points: np.ndarray):
+    """The thesis's least-squares conic fit through the pseudo-inverse.
+
+    Solves ``[x², xy, y², 2x, 2y] · (a, b, c, d, f)ᵀ = 1`` (i.e. g = −1) in coordinates centred
+    on the points' mean (so that the origin lies inside the ellipse), then shifts back.
+
+    Parameters
+    ----------
+    points : (N, 2) boundary points, N ≥ 5.
+
+    Returns
+    -------
+    (centre, semi_axes, angle) or None if the points do not give an ellipse.
+    """
+    p = np.asarray(points, float).reshape(-1, 2)
+    if len(p) < 5:
+        return None
+    mean = p.mean(0)
+    x, y = (p - mean).T
+    A = np.column_stack([x * x, x * y, y * y, 2 * x, 2 * y])
+    a, b, c, d, f = np.linalg.pinv(A) @ np.ones(len(p))
+    res = conic_to_ellipse([a, b, c, d, f, -1.0])
+    if res is None:
+        return None
+    centre, axes, angle = res
+    return centre + mean, axes, angle
+
+
+def fit_ellipse_direct(points: np.ndarray):
+    """Fitzgibbon's direct least-squares ellipse fit (``cv2.fitEllipseDirect``).
+
+    Returns (centre (2,), semi-axes (2,) major first, angle of major axis, radians) or None.
+    """
+    p = np.asarray(points, np.float32).reshape(-1, 1, 2)
+    if len(p) < 5:
+        return None
+    try:
+        (cx, cy), (w, h), ang = cv2.fitEllipseDirect(p)
+    except cv2.error:
+        return None
+    if not (np.isfinite([cx, cy, w, h, ang]).all() and w > 0 and h > 0):
+        return None
+    ang = np.deg2rad(ang)
+    if w >= h:
+        axes, angle = np.array([w, h]) / 2, ang
+    else:
+        axes, angle = np.array([h, w]) / 2, ang + np.pi / 2
+    return np.array([cx, cy], float), axes.astype(float), _wrap_angle(angle)
+
+
+def _wrap_angle(a: float) -> float:
+    """Angle of an axis (period π) into (−π/2, π/2]."""
+    a = (a + np.pi / 2) % np.pi - np.pi / 2
+    return float(np.pi / 2 if np.isclose(a, -np.pi / 2) else a)
+
+
+def ellipse_distance(points: np.ndarray, centre, axes, angle) -> np.ndarray:
+    """Approximate signed distance of points to an ellipse, pixels (> 0 outside).
+
+    Uses the radial approximation ``(ρ − 1) · r(θ)`` where ρ is the normalised radius; exact
+    for circles, within a few per cent for the near-circular shapes of fruit.
+    """
+    p = np.asarray(points, float).reshape(-1, 2) - centre
+    c, s = np.cos(angle), np.sin(angle)
+    u = p[:, 0] * c + p[:, 1] * s
+    v = -p[:, 0] * s + p[:, 1] * c
+    rho = np.sqrt((u / axes[0]) ** 2 + (v / axes[1]) ** 2)
+    dist = np.hypot(u, v)
+    r_on = np.divide(dist, rho, out=np.full_like(dist, axes[1]), where=rho > 1e-9)
+    return (rho - 1.0) * r_on
+
+
+def _angular_coverage(points, centre, axes, angle) -> float:
+    """Share of 10° bins of the ellipse parameter that contain at least one point."""
+    if len(points) == 0:
+        return 0.0
+    p = np.asarray(points, float) - centre
+    c, s = np.cos(angle), np.sin(angle)
+    u = (p[:, 0] * c + p[:, 1] * s) / axes[0]
+    v = (-p[:, 0] * s + p[:, 1] * c) / axes[1]
+    t = np.arctan2(v, u)
+    bins = np.floor((t + np.pi) / (2 * np.pi) * _ANGLE_BINS).astype(int) % _ANGLE_BINS
+    return float(len(np.unique(bins)) / _ANGLE_BINS)
+
+
+def _robust_fit(free: np.ndarray, all_pts: np.ndarray, tol: float, radius_range, iters: int, rng):
+    """RANSAC over Fitzgibbon fits of the free boundary points.
+
+    Score = inliers among free points − 2 × boundary points (any kind) lying more than
+    2·tol outside the ellipse: the visible part of a fruit lies inside its outline.
+    Returns (centre, axes, angle, inlier mask over ``free``) or None.
+    """
+    r_lo, r_hi = radius_range
+
+    def score(model):
+        centre, axes, angle = model
+        if not (r_lo <= axes[1] and axes[0] <= r_hi):
+            return -np.inf, None
+        d_free = ellipse_distance(free, centre, axes, angle)
+        inl = np.abs(d_free) <= tol
+        outside = np.count_nonzero(ellipse_distance(all_pts, centre, axes, angle) > 2 * tol)
+        return np.count_nonzero(inl) - 2.0 * outside, inl
+
+    best, best_score, best_inl = None, -np.inf, None
+    first = fit_ellipse_direct(free)
+    if first is not None:
+        best_score, best_inl = score(first)
+        best = first
+        if best_inl is not None and best_inl.mean() > 0.9:
+            iters = 0  # the whole free boundary is one ellipse: no need to sample
+    n = len(free)
+    k = 6
+    if n >= k:
+        for _ in range(iters):
+            # samples of nearby-but-spread points: a random start and points along the contour
+            sample = free[rng.choice(n, k, replace=False)]
+            model = fit_ellipse_direct(sample)
+            if model is None:
+                continue
+            sc, inl = score(model)
+            if sc > best_score:
+                best, best_score, best_inl = model, sc, inl
+    if best is None or best_inl is None or np.count_nonzero(best_inl) < 5:
+        return None
+    refit = fit_ellipse_direct(free[best_inl])
+    if refit is not None:
+        sc, inl = score(refit)
+        if sc >= best_score:
+            best, best_inl = refit, inl
+    return best[0], best[1], best[2], best_inl
+
+
+# --------------------------------------------------------------------------------------------
+# blobs
+# --------------------------------------------------------------------------------------------
+
+def _disc(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def clean_mask(mask: np.ndarray, r_min: float, config: DetectorConfig) -> np.ndarray:
+    """Opening (removes specks and thin bridges) then closing (fills small holes)."""
+    out = mask
+    ro = int(round(config.open_frac * r_min))
+    rc = int(round(config.close_frac * r_min))
+    if ro >= 1:
+        out = cv2.morphologyEx(out, cv2.MORPH_OPEN, _disc(ro))
+    if rc >= 1:
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, _disc(rc))
+    return out
+
+
+def split_blob(blob: np.ndarray, r_min: float, config: DetectorConfig) -> np.ndarray:
+    """Label the fruits of one blob.
+
+    Seeds are the peaks of the distance transform deeper than ``peak_min_frac · r_min``,
+    merged greedily when closer than ``peak_merge`` × the larger depth; each pixel then goes to
+    the seed minimising ``|p − c_i| − depth_i`` (the additively weighted Voronoi split, which
+    for touching discs cuts along their common tangent points).
+
+    Parameters
+    ----------
+    blob : (h, w) uint8, non-zero = blob.
+
+    Returns
+    -------
+    (h, w) int32 labels, 0 = outside, 1..n = fruit.
+    """
+    inside = blob > 0
+    if config.split == "none":
+        return inside.astype(np.int32)
+    dt = cv2.distanceTransform(blob, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    min_depth = config.peak_min_frac * r_min
+    k = max(3, int(2 * round(0.5 * r_min) + 1))
+    is_peak = (dt >= cv2.dilate(dt, np.ones((k, k), np.uint8))) & (dt >= min_depth)
+    ys, xs = np.nonzero(is_peak)
+    if len(ys) <= 1:
+        return inside.astype(np.int32)
+    depth = dt[ys, xs]
+    order = np.argsort(-depth, kind="stable")
+    seeds = []
+    for i in order:
+        p = np.array([xs[i], ys[i]], float)
+        if all(np.hypot(*(p - q)) > config.peak_merge * max(dq, depth[i]) for q, dq in seeds):
+            seeds.append((p, depth[i]))
+    if len(seeds) <= 1:
+        return inside.astype(np.int32)
+    py, px = np.nonzero(inside)
+    centres = np.array([s[0] for s in seeds])
+    depths = np.array([s[1] for s in seeds])
+    cost = np.hypot(px[:, None] - centres[:, 0], py[:, None] - centres[:, 1]) - depths
+    labels = np.zeros(blob.shape, np.int32)
+    labels[py, px] = np.argmin(cost, axis=1) + 1
+    return labels
+
+
+def _boundary(region: np.ndarray, blob: np.ndarray, at_border: np.ndarray, config: DetectorConfig):
+    """Boundary points of one fruit region and a mask of which are free (not occluder edges).
+
+    Parameters
+    ----------
+    region : (h, w) uint8 mask of this fruit.
+    blob : (h, w) uint8 mask of the whole blob (other fruits of a split blob included).
+    at_border : (h, w) bool, True at pixels on the image border.
+
+    Returns
+    -------
+    (points (M, 2) float pixel coordinates in the crop, free (M,) bool).
+    """
+    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return np.zeros((0, 2)), np.zeros(0, bool)
+    cnt = max(contours, key=len)
+    pts = cnt.reshape(-1, 2)
+    free = ~at_border[pts[:, 1], pts[:, 0]]
+    # cut edges: touching another fruit of the same blob
+    others = cv2.dilate(((blob > 0) & (region == 0)).astype(np.uint8), np.ones((3, 3), np.uint8))
+    free &= others[pts[:, 1], pts[:, 0]] == 0
+    # concavities: an occluder (leaf, branch, another fruit) biting into the outline
+    if len(pts) >= 8:
+        hull = cv2.convexHull(cnt, returnPoints=False)
+        try:
+            defects = cv2.convexityDefects(cnt, hull) if hull is not None and len(hull) > 3 else None
+        except cv2.error:
+            defects = None
+        if defects is not None:
+            r_in = float(cv2.distanceTransform(region, cv2.DIST_L2, 3).max())
+            tol = config.concavity_frac * r_in + 1.0
+            for s, e, _, depth in defects.reshape(-1, 4):
+                if depth / 256.0 > tol:
+                    if s <= e:
+                        free[s:e + 1] = False
+                    else:
+                        free[s:] = False
+                        free[:e + 1] = False
+    return pts.astype(float), free
+
+
+def _radius_range(image_shape, camera, config: DetectorConfig) -> tuple[float, float]:
+    """Expected fruit radius range in input-image pixels."""
+    if config.radius_px is not None:
+        return float(config.radius_px[0]), float(config.radius_px[1])
+    if camera is None:
+        return 5.0, max(10.0, 0.25 * min(image_shape[:2]))
+    f = 0.5 * (camera.fx + camera.fy)
+    r_lo = f * config.fruit_radius_m[0] / config.distance_m[1]
+    r_hi = f * config.fruit_radius_m[1] / config.distance_m[0]
+    return float(r_lo), float(r_hi)
+
+
+# --------------------------------------------------------------------------------------------
+# the detector
+# --------------------------------------------------------------------------------------------
+
+def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
+                  config: DetectorConfig | None = None, camera_name: str = "left",
+                  return_mask: bool = False):
+    """Detect fruits in one image.
+
+    Parameters
+    ----------
+    image_bgr : (H, W, 3) uint8 BGR image (grey (H, W) accepted; None/empty gives no fruit).
+    camera : :class:`pipeline.rig.Camera` of the image, used to undistort boundary points and
+        to derive the expected fruit size; None = no distortion (ideal = raw pixels).
+    model : segmentation model; None = the shipped default (``configs/detector-default.json``).
+    config : :class:`DetectorConfig`; None = defaults.
+    camera_name : 'left' or 'right', copied into each detection.
+    return_mask : also return the cleaned fruit mask.
+
+    Returns
+    -------
+    list of :class:`pipeline.observation.Detection` (geometry in ideal pixels of the input
+    image), and, with ``return_mask``, the (H, W) uint8 cleaned mask (255 = fruit).
+    """
+    config = DetectorConfig() if config is None else config
+    img = None if image_bgr is None else np.asarray(image_bgr)
+    if img is None or img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
+        shape = (0, 0) if img is None or img.ndim < 2 else img.shape[:2]
+        return ([], np.zeros(shape, np.uint8)) if return_mask else []
+    if img.ndim == 2:
+        img = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2BGR)
+    H, W = img.shape[:2]
+    model = load_model() if model is None else model
+    r_lo, r_hi = _radius_range(img.shape, camera, config)
+    s = float(config.scale)
+    work = img if s == 1.0 else cv2.resize(img, (max(2, round(W * s)), max(2, round(H * s))),
+                                           interpolation=cv2.INTER_AREA)
+    sx, sy = W / work.shape[1], H / work.shape[0]  # processing px → input px
+    r_min, r_max = r_lo / sx, r_hi / sx
+    mask = clean_mask(segment(work, model), r_min, config)
+    n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    area_lo = config.min_area_frac * np.pi * r_min ** 2
+    area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
+    rng = np.random.default_rng(config.seed)
+    undistort = camera is not None and np.any(np.asarray(camera.D) != 0)
+    h_w, w_w = mask.shape
+    detections: list[Detection] = []
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        if not area_lo <= area <= area_hi:
+            continue
+        x0, y0 = max(0, x - 1), max(0, y - 1)
+        x1, y1 = min(w_w, x + w + 1), min(h_w, y + h + 1)
+        blob = np.where(cc[y0:y1, x0:x1] == i, 255, 0).astype(np.uint8)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        at_border = (xx == 0) | (yy == 0) | (xx == w_w - 1) | (yy == h_w - 1)
+        labels = split_blob(blob, r_min, config)
+        for lab in range(1, labels.max() + 1):
+            region = np.where(labels == lab, 255, 0).astype(np.uint8)
+            det = _fit_region(region, blob, at_border, (x0, y0), (sx, sy), (r_min, r_max),
+                              camera if undistort else None, config, rng, camera_name)
+            if det is not None:
+                detections.append(det)
+    if return_mask:
+        full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
+        return detections, full
+    return detections
+
+
+def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera, config, rng,
+                camera_name) -> Detection | None:
+    """Fit one fruit region (processing pixels) and build its Detection (input pixels)."""
+    area_px = float(np.count_nonzero(region))
+    if area_px < 5:
+        return None
+    pts, free = _boundary(region, blob, at_border, config)
+    if len(pts) < 6:
+        return None
+    sx, sy = px_scale
+    # pixel centres → input-image pixel coordinates (pixel centre convention: integer = centre)
+    raw = np.column_stack([(pts[:, 0] + offset[0] + 0.5) * sx - 0.5, (pts[:, 1] + offset[1] + 0.5) * sy - 0.5])
+    ideal = camera.undistort_pixels(raw) if camera is not None else raw
+    k = 0.5 * (sx + sy)
+    r_min, r_max = radius_range[0] * k, radius_range[1] * k
+    tol = config.inlier_px * k
+    if config.fit == "thesis":
+        res = fit_conic_thesis(ideal)
+        if res is None:
+            return None
+        centre, axes, angle = res
+        inl = np.abs(ellipse_distance(ideal, centre, axes, angle)) <= tol
+        support = ideal
+    else:
+        use = ideal[free] if np.count_nonzero(free) >= 8 else ideal
+        res = _robust_fit(use, ideal, tol, (0.5 * r_min, 1.6 * r_max), config.ransac_iters, rng)
+        if res is None:
+            return None
+        centre, axes, angle, inl = res
+        support = use
+    if not np.all(np.isfinite(axes)) or axes[1] <= 0:
+        return None
+    d = ellipse_distance(support, centre, axes, angle)
+    inliers = support[inl] if inl.any() else support
+    residual = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(d ** 2)))
+    axes = axes + BOUNDARY_OFFSET_PX * k
+    visible = _angular_coverage(inliers, centre, axes, angle)
+    area = area_px * sx * sy
+    fill = area / (np.pi * axes[0] * axes[1])
+    if (axes[0] / axes[1] > config.max_aspect or visible < config.min_visible or fill < config.min_fill
+            or axes[1] < 0.5 * r_min or axes[0] < config.min_major_frac * r_min or axes[0] > 1.6 * r_max):
+        return None
+    # residuals up to half a pixel are the rasterisation of a perfect outline
+    quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
+    if camera is not None:
+        raw_c = camera.project(camera.rays(centre[None]), distort=True)[0]
+    else:
+        raw_c = centre.copy()
+    return Detection(centroid=centre, semi_axes=axes, angle=float(angle),
+                     perimeter=ramanujan_perimeter(*axes), area=area, quality=quality,
+                     visible_fraction=visible, fit_residual=residual, raw_centroid=raw_c,
+                     boundary=ideal, camera=camera_name)
+
+
+def detection_boxes(detections: list[Detection], raw: bool = True) -> np.ndarray:
+    """Axis-aligned boxes (N, 4) x0, y0, x1, y1 around each detection's ellipse.
+
+    With ``raw`` the box is centred on the raw centroid (for scoring against boxes drawn on
+    recorded images); otherwise on the ideal centroid.
+    """
+    out = np.zeros((len(detections), 4))
+    for i, d in enumerate(detections):
+        a, b = d.semi_axes
+        c, s = np.cos(d.angle), np.sin(d.angle)
+        hw = np.sqrt((a * c) ** 2 + (b * s) ** 2)
+        hh = np.sqrt((a * s) ** 2 + (b * c) ** 2)
+        cx, cy = d.raw_centroid if raw else d.centroid
+        out[i] = [cx - hw, cy - hh, cx + hw, cy + hh]
+    return out

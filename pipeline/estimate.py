@@ -1,0 +1,567 @@
+"""Per-view 3D fruit estimates from detections: statistical (known fruit size) and stereo.
+
+Everything here is plain math on numpy arrays and :class:`~pipeline.observation.Detection`
+geometry, which is in **ideal** pixels (undistorted, camera matrix K).
+
+Statistical estimate
+--------------------
+* ``mode='thesis'``: the thesis's equations exactly, ``Z = (fx+fy)/2 · P_o / P_i`` with
+  ``P_o`` the known mean fruit perimeter and ``P_i`` the fitted ellipse's (Ramanujan)
+  perimeter in pixels, and ``X = Z · K⁻¹x / ‖K⁻¹x‖`` (the point at distance Z along the unit
+  ray through the ellipse centre).
+* ``mode='cone'`` (default): the fitted image ellipse is back-projected to its silhouette
+  cone (``Kᵀ C K``).  A sphere of radius r at distance d has a *circular* silhouette cone of
+  half-angle ``α = asin(r/d)`` whose axis passes through the sphere's centre, wherever it
+  sits in the image, so ``centre = r / sin(α) · axis``: no on-axis approximation and the
+  centre, not the surface.  The fruit is an oblate spheroid (a = b = 44.5 mm, c = 37.5 mm);
+  whatever its orientation its silhouette's *major* half-angle is subtended by the equatorial
+  radius a (the minor one varies between c and a with orientation), so r = a with the major
+  half-angle.
+
+Stereo estimate
+---------------
+Detections of both cameras are mapped to rectified pixels, matched (Hungarian with gating,
+or the thesis's greedy minimum distance) on row distance, positive disparity and size
+consistency, and triangulated (midpoint as Bouguet's ``stereo_triangulation``, or
+``cv2.triangulatePoints``).  By default the silhouette-cone axes are triangulated (they
+pass through a sphere's centre), not the ellipse centres (which off-axis are not the
+projection of the centre).
+
+Covariances are first-order: statistical range σ from the fruit-size spread and the
+half-angle's pixel σ, bearing σ from the centroid σ; stereo from (u_left, u_right, v) σ
+through the rectified model ``Z = f·B/d``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .observation import Detection
+from .rig import Camera, StereoRig
+
+
+# --------------------------------------------------------------------------- fruit model
+def ramanujan_perimeter(a: float, b: float) -> float:
+    """Ramanujan's second approximation of an ellipse's perimeter (same unit as a, b)."""
+    h = ((a - b) / (a + b)) ** 2
+    return math.pi * (a + b) * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))
+
+
+@dataclass
+class FruitModel:
+    """What is known about the fruit's size (metres).
+
+    Attributes
+    ----------
+    semi_axes : (a, b, c) semi-axes of the spheroid, metres; a = b equatorial.
+    size_sigma : 1-σ spread of the equatorial semi-axis between fruits, metres.
+    perimeter : ``P_o`` of the thesis's formula, metres (the side-view silhouette's
+        perimeter by default).
+    """
+
+    semi_axes: tuple[float, float, float] = (0.0445, 0.0445, 0.0375)
+    size_sigma: float = 0.0015
+    perimeter: float | None = None
+
+    @property
+    def equatorial_radius(self) -> float:
+        return float(max(self.semi_axes[0], self.semi_axes[1]))
+
+    @property
+    def mean_perimeter(self) -> float:
+        if self.perimeter is not None:
+            return float(self.perimeter)
+        return ramanujan_perimeter(self.equatorial_radius, float(self.semi_axes[2]))
+
+
+@dataclass
+class NoiseModel:
+    """Pixel uncertainty of a detection's geometry (1-σ, pixels) as a function of its quality.
+
+    ``σ = sqrt(base² + (residual_gain · fit_residual)² + (occlusion_gain · (1 − visible) · semi_major)²)``
+    for the centroid; the semi-axis σ uses ``axis_gain`` times the same.  Defaults are
+    calibrated on simulated views (see docs/perception.md) so that ≥ 90 % of true errors fall
+    within 3σ.
+    """
+
+    base_px: float = 0.35
+    residual_gain: float = 1.0
+    occlusion_gain: float = 0.25
+    axis_gain: float = 1.0
+    row_base_px: float = 0.35  # rectification / calibration error in the row direction
+
+    def centroid_sigma(self, det: Detection) -> float:
+        vis = float(np.clip(det.visible_fraction, 0.0, 1.0)) if np.isfinite(det.visible_fraction) else 0.0
+        res = float(det.fit_residual) if np.isfinite(det.fit_residual) else 1.0
+        major = float(det.semi_axes[0])
+        return math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2
+                         + (self.occlusion_gain * (1.0 - vis) * major) ** 2)
+
+    def axis_sigma(self, det: Detection) -> float:
+        return self.axis_gain * self.centroid_sigma(det)
+
+
+DEFAULT_FRUIT = FruitModel()
+DEFAULT_NOISE = NoiseModel()
+
+
+# --------------------------------------------------------------------------- conics
+def ellipse_to_conic(centroid, semi_axes, angle) -> np.ndarray:
+    """3×3 symmetric conic matrix C (xᵀCx = 0 on the ellipse) of an ellipse in pixels."""
+    cx, cy = float(centroid[0]), float(centroid[1])
+    a, b = float(semi_axes[0]), float(semi_axes[1])
+    c, s = math.cos(angle), math.sin(angle)
+    R = np.array([[c, -s], [s, c]])
+    A2 = R @ np.diag([1.0 / a ** 2, 1.0 / b ** 2]) @ R.T
+    t = np.array([cx, cy])
+    C = np.zeros((3, 3))
+    C[:2, :2] = A2
+    C[:2, 2] = C[2, :2] = -A2 @ t
+    C[2, 2] = t @ A2 @ t - 1.0
+    return C
+
+
+def conic_to_ellipse(C: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Centre (2,), semi-axes (major, minor) (2,) and major-axis angle (rad) of an ellipse conic.
+
+    Raises ValueError if C is not a real ellipse.
+    """
+    C = np.asarray(C, float)
+    C = (C + C.T) / 2
+    A2, b = C[:2, :2], C[:2, 2]
+    if np.linalg.det(A2) <= 0:
+        raise ValueError("conic is not an ellipse")
+    centre = -np.linalg.solve(A2, b)
+    f0 = C[2, 2] + b @ centre
+    w, V = np.linalg.eigh(A2 / -f0)
+    if np.any(w <= 0):
+        raise ValueError("conic is an imaginary ellipse")
+    # smallest eigenvalue ↔ largest semi-axis
+    axes = 1.0 / np.sqrt(w)
+    major_dir = V[:, 0]
+    angle = math.atan2(major_dir[1], major_dir[0])
+    angle = (angle + math.pi / 2) % math.pi - math.pi / 2
+    return centre, np.array([axes[0], axes[1]]), angle
+
+
+@dataclass
+class SilhouetteCone:
+    """The cone of viewing rays tangent to a fruit, in the camera frame.
+
+    axis : (3,) unit principal axis (z > 0).
+    half_angles : (2,) major, minor half-angles, radians.
+    """
+
+    axis: np.ndarray
+    half_angles: np.ndarray
+
+
+def silhouette_cone(centroid, semi_axes, angle, K: np.ndarray) -> SilhouetteCone:
+    """Back-project an image ellipse (ideal pixels of K) to its silhouette cone.
+
+    The cone ``xᵀ (Kᵀ C K) x = 0`` of a right circular cone with axis a and half-angle α is
+    proportional to ``cos²α I − a aᵀ``: one negative eigenvalue −sin²α along the axis, two
+    positive cos²α across it, so ``tan²α_i = −λ_axis / λ_i``.
+    """
+    C = ellipse_to_conic(centroid, semi_axes, angle)
+    Cn = K.T @ C @ K
+    Cn = (Cn + Cn.T) / 2
+    w, V = np.linalg.eigh(Cn)
+    if np.sum(w > 0) == 1:
+        w, V = -w[::-1], V[:, ::-1]
+    # now w ascending: w[0] < 0 is the axis, w[1] ≤ w[2] positive across
+    axis = V[:, 0]
+    if axis[2] < 0:
+        axis = -axis
+    tan2 = -w[0] / w[1:]
+    halves = np.arctan(np.sqrt(np.maximum(tan2, 0.0)))
+    return SilhouetteCone(axis=axis / np.linalg.norm(axis), half_angles=np.sort(halves)[::-1])
+
+
+def detection_cone(det: Detection, camera: Camera) -> SilhouetteCone:
+    return silhouette_cone(det.centroid, det.semi_axes, det.angle, camera.K)
+
+
+def ray_through(camera: Camera, uv_ideal) -> np.ndarray:
+    """Unit ray (3,) through one ideal pixel."""
+    return camera.rays(np.asarray(uv_ideal, float).reshape(1, 2))[0]
+
+
+def project_ideal(camera: Camera, p_cam) -> np.ndarray:
+    """Ideal pixel (2,) of one camera-frame point."""
+    p = camera.K @ np.asarray(p_cam, float)
+    return p[:2] / p[2]
+
+
+def ray_covariance(ray: np.ndarray, range_sigma: float, across_sigma: float) -> np.ndarray:
+    """3×3 covariance: ``range_sigma`` along the unit ``ray``, ``across_sigma`` across it (m)."""
+    u = np.asarray(ray, float) / np.linalg.norm(ray)
+    P = np.outer(u, u)
+    return range_sigma ** 2 * P + across_sigma ** 2 * (np.eye(3) - P)
+
+
+# --------------------------------------------------------------------------- statistical
+@dataclass
+class PointEstimate:
+    """A 3D estimate in one camera's frame.
+
+    p : (3,) metres.  cov : (3, 3) m².  bearing_px : (2,) ideal pixel of p.
+    bearing_sigma_px : 1-σ of ``bearing_px``.  range_m / range_sigma_m : distance from the
+    optical centre and its 1-σ (statistical only).  stereo_px / stereo_sigma_px : rectified
+    (u_left, u_right, v) and 1-σ (stereo only).
+    """
+
+    p: np.ndarray
+    cov: np.ndarray
+    bearing_px: np.ndarray
+    bearing_sigma_px: float
+    range_m: float | None = None
+    range_sigma_m: float | None = None
+    stereo_px: np.ndarray | None = None
+    stereo_sigma_px: np.ndarray | None = None
+
+
+STATISTICAL_MODES = ("cone", "thesis")
+
+
+def statistical_estimate(det: Detection, camera: Camera, fruit: FruitModel = DEFAULT_FRUIT,
+                         mode: str = "cone", noise: NoiseModel = DEFAULT_NOISE) -> PointEstimate:
+    """Fruit position in the camera frame from one detection and the known fruit size.
+
+    Parameters
+    ----------
+    det : detection in ideal pixels of ``camera``.
+    camera : the camera (only K is used).
+    fruit : the fruit's size prior.
+    mode : 'cone' (default; centre from the silhouette cone) or 'thesis' (the thesis's
+        Z = (fx+fy)/2 · P_o/P_i, X = Z · ray).
+    noise : pixel noise model for the covariance.
+
+    Returns
+    -------
+    PointEstimate with ``range_m``/``range_sigma_m`` set.
+    """
+    sigma_c = noise.centroid_sigma(det)
+    sigma_axis = noise.axis_sigma(det)
+    f = 0.5 * (camera.fx + camera.fy)
+    rel_size = fruit.size_sigma / fruit.equatorial_radius
+    if mode == "thesis":
+        ray = ray_through(camera, det.centroid)
+        P_i = float(det.perimeter)
+        Z = f * fruit.mean_perimeter / P_i
+        p = Z * ray
+        # P_i grows with both semi-axes: σ_P ≈ π·√2·σ_axis
+        rel_px = math.pi * math.sqrt(2.0) * sigma_axis / P_i
+        range_m = Z
+        bearing_px = np.asarray(det.centroid, float)
+    elif mode == "cone":
+        cone = detection_cone(det, camera)
+        alpha = float(cone.half_angles[0])
+        r = fruit.equatorial_radius
+        range_m = r / math.sin(alpha)
+        ray = cone.axis
+        p = range_m * ray
+        # d = r / sin α  ⇒  σ_d/d = cot α · σ_α, σ_α ≈ σ_axis / f
+        rel_px = (1.0 / math.tan(alpha)) * sigma_axis / f
+        bearing_px = project_ideal(camera, ray)
+    else:
+        raise ValueError(f"statistical mode must be one of {STATISTICAL_MODES}, got {mode!r}")
+    range_sigma = range_m * math.sqrt(rel_size ** 2 + rel_px ** 2)
+    across_sigma = range_m * sigma_c / f
+    cov = ray_covariance(ray, range_sigma, across_sigma)
+    return PointEstimate(p=p, cov=cov, bearing_px=bearing_px, bearing_sigma_px=sigma_c,
+                         range_m=float(range_m), range_sigma_m=float(range_sigma))
+
+
+# --------------------------------------------------------------------------- rectification
+@dataclass
+class RectifiedRig:
+    """The rectification this module needs: ``R1, R2`` (3×3), ``P1, P2`` (3×4), ``Q`` (4×4).
+
+    Built from H1's :func:`pipeline.rig.rectify` when available, else from
+    ``cv2.stereoRectify`` with the same defaults (zero disparity at infinity, alpha 0).
+    """
+
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+
+    @property
+    def f(self) -> float:
+        return float(self.P1[0, 0])
+
+    @property
+    def baseline(self) -> float:
+        return float(-self.P2[0, 3] / self.P2[0, 0])
+
+
+_RECT_CACHE: dict[int, tuple[StereoRig, RectifiedRig]] = {}
+
+
+def rectified_rig(rig: StereoRig) -> RectifiedRig:
+    """Rectification of ``rig`` (cached per rig object)."""
+    hit = _RECT_CACHE.get(id(rig))
+    if hit is not None and hit[0] is rig:
+        return hit[1]
+    if rig.right is None:
+        raise ValueError("stereo needs a rig with a right camera")
+    rect = None
+    try:
+        from .rig import rectify  # H1's rectification, when it exists
+        r = rectify(rig)
+        rect = RectifiedRig(*(np.asarray(getattr(r, k), float) for k in ("R1", "R2", "P1", "P2", "Q")))
+    except (ImportError, AttributeError):
+        rect = None
+    if rect is None:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+            rig.left.K, rig.left.D, rig.right.K, rig.right.D, rig.image_size, rig.R,
+            np.asarray(rig.T, float).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+        rect = RectifiedRig(R1, R2, P1, P2, Q)
+    _RECT_CACHE[id(rig)] = (rig, rect)
+    return rect
+
+
+def ideal_to_rectified(uv_ideal, K: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Map (N,2) ideal pixels of camera K to rectified pixels (rotation R, projection P)."""
+    uv = np.asarray(uv_ideal, float).reshape(-1, 1, 2)
+    if uv.shape[0] == 0:
+        return np.zeros((0, 2))
+    return cv2.undistortPoints(uv, K, None, R=R, P=P).reshape(-1, 2)
+
+
+def rays_to_rectified(rays: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Rectified pixels (N,2) of camera-frame ray directions (N,3)."""
+    d = np.asarray(rays, float).reshape(-1, 3) @ R.T
+    uvw = d @ P[:, :3].T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+# --------------------------------------------------------------------------- matching
+@dataclass
+class MatchGates:
+    """Gates of the stereo matcher.
+
+    row_px : max |v_left − v_right| in rectified pixels.
+    min_disparity_px / max_disparity_px : disparity window (max None: from min_range_m).
+    size_ratio : max ratio between the semi-major axes (after focal-length scaling).
+    min_range_m : nearest plausible fruit; sets the max disparity when that is None.
+    """
+
+    row_px: float = 8.0
+    min_disparity_px: float = 0.5
+    max_disparity_px: float | None = None
+    size_ratio: float = 1.35
+    min_range_m: float = 0.15
+
+
+def match_costs(left_rect: np.ndarray, right_rect: np.ndarray, left_major: np.ndarray,
+                right_major: np.ndarray, rect: RectifiedRig, gates: MatchGates = MatchGates()) -> np.ndarray:
+    """Cost matrix (N_left, N_right); ``inf`` where a pair fails a gate.
+
+    The cost is the row distance in pixels plus a size-mismatch term (log ratio scaled to
+    pixels), so the epipolar distance dominates as in the thesis.
+    """
+    L = np.asarray(left_rect, float).reshape(-1, 2)
+    R = np.asarray(right_rect, float).reshape(-1, 2)
+    if len(L) == 0 or len(R) == 0:
+        return np.full((len(L), len(R)), np.inf)
+    max_d = gates.max_disparity_px
+    if max_d is None:
+        max_d = rect.f * rect.baseline / gates.min_range_m
+    # the two rectified principal points may differ (cx1 − cx2 offset of P2)
+    offset = float(rect.P1[0, 2] - rect.P2[0, 2])
+    disparity = L[:, None, 0] - R[None, :, 0] - offset
+    row = np.abs(L[:, None, 1] - R[None, :, 1])
+    size = np.abs(np.log(np.maximum(left_major[:, None], 1e-6) / np.maximum(right_major[None, :], 1e-6)))
+    ok = (row <= gates.row_px) & (disparity >= gates.min_disparity_px) & (disparity <= max_d) \
+        & (size <= math.log(gates.size_ratio))
+    cost = row + 4.0 * size / math.log(gates.size_ratio)
+    return np.where(ok, cost, np.inf)
+
+
+def match_hungarian(cost: np.ndarray) -> list[tuple[int, int]]:
+    """Globally optimal one-to-one matching of a gated cost matrix (``inf`` = forbidden)."""
+    if cost.size == 0:
+        return []
+    finite = np.isfinite(cost)
+    if not finite.any():
+        return []
+    # forbid with a cost larger than any feasible total, then drop forbidden pairs
+    big = (np.nanmax(np.where(finite, cost, 0.0)) + 1.0) * (min(cost.shape) + 1)
+    rows, cols = linear_sum_assignment(np.where(finite, cost, big))
+    return [(int(i), int(j)) for i, j in zip(rows, cols) if finite[i, j]]
+
+
+def match_greedy(cost: np.ndarray) -> list[tuple[int, int]]:
+    """The thesis's matching: for each left detection in order, the free right detection at
+    minimum (epipolar) distance."""
+    taken: set[int] = set()
+    out = []
+    for i in range(cost.shape[0]):
+        order = np.argsort(cost[i])
+        for j in order:
+            if not np.isfinite(cost[i, j]):
+                break
+            if int(j) not in taken:
+                taken.add(int(j))
+                out.append((i, int(j)))
+                break
+    return out
+
+
+def match_detections(left: list[Detection], right: list[Detection], rig: StereoRig,
+                     method: str = "hungarian", gates: MatchGates = MatchGates()) -> list[tuple[int, int]]:
+    """Match left and right detections; returns (i_left, j_right) pairs sorted by i."""
+    if not left or not right:
+        return []
+    rect = rectified_rig(rig)
+    Lr = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)
+    Rr = ideal_to_rectified(np.array([d.centroid for d in right]), rig.right.K, rect.R2, rect.P2)
+    # compare sizes in rectified pixels (focal lengths may differ between the cameras)
+    lm = np.array([d.semi_axes[0] for d in left]) * rect.f / (0.5 * (rig.left.fx + rig.left.fy))
+    rm = np.array([d.semi_axes[0] for d in right]) * rect.f / (0.5 * (rig.right.fx + rig.right.fy))
+    cost = match_costs(Lr, Rr, lm, rm, rect, gates)
+    if method == "hungarian":
+        pairs = match_hungarian(cost)
+    elif method == "greedy":
+        pairs = match_greedy(cost)
+    else:
+        raise ValueError(f"matching method must be 'hungarian' or 'greedy', got {method!r}")
+    return sorted(pairs)
+
+
+# --------------------------------------------------------------------------- triangulation
+def triangulate_midpoint(ray_left: np.ndarray, ray_right_in_left: np.ndarray,
+                         right_centre_in_left: np.ndarray) -> np.ndarray:
+    """Midpoint of the shortest segment between two rays (Bouguet's stereo_triangulation).
+
+    Rays: left from the origin along ``ray_left``; right from ``right_centre_in_left`` along
+    ``ray_right_in_left`` (both in the left frame).  Returns (3,) metres.
+    """
+    a, b, c = np.asarray(ray_left, float), np.asarray(ray_right_in_left, float), np.asarray(right_centre_in_left, float)
+    A = np.column_stack([a, -b])
+    s, t = np.linalg.lstsq(A, c, rcond=None)[0]
+    return 0.5 * (s * a + (c + t * b))
+
+
+def triangulate_opencv(uv_left_ideal, uv_right_ideal, rig: StereoRig) -> np.ndarray:
+    """``cv2.triangulatePoints`` (linear DLT) on ideal pixels; returns (3,) in the left frame."""
+    P1 = rig.left.K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = rig.right.K @ np.hstack([rig.R, np.asarray(rig.T, float).reshape(3, 1)])
+    X = cv2.triangulatePoints(P1, P2, np.asarray(uv_left_ideal, float).reshape(2, 1),
+                              np.asarray(uv_right_ideal, float).reshape(2, 1))
+    return (X[:3] / X[3]).ravel()
+
+
+def rectified_point(stereo_px, rect: RectifiedRig) -> np.ndarray:
+    """3D point (3,) in the rectified left frame from rectified (u_left, u_right, v) via Q."""
+    uL, uR, v = (float(x) for x in stereo_px)
+    X = rect.Q @ np.array([uL, v, uL - uR, 1.0])
+    return X[:3] / X[3]
+
+
+def rectified_covariance(stereo_px, stereo_sigma_px, rect: RectifiedRig) -> np.ndarray:
+    """First-order covariance (3×3, rectified left frame) of the point from (u_left, u_right, v).
+
+    ``X_h = Q [u, v, d, 1]ᵀ``, ``p = X_h[:3] / X_h[3]``, ``d = u_left − u_right``.
+    """
+    uL, uR, v = (float(x) for x in stereo_px)
+    s = np.array([uL, v, uL - uR, 1.0])
+    Xh = rect.Q @ s
+    W = Xh[3]
+    p = Xh[:3] / W
+    Jh = rect.Q[:, :3]  # ∂X_h/∂(u, v, d)
+    Jp = (Jh[:3] - np.outer(p, Jh[3])) / W
+    A = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, -1.0, 0.0]])  # (u, v, d) from (uL, uR, v)
+    J = Jp @ A
+    S = np.diag(np.asarray(stereo_sigma_px, float) ** 2)
+    return J @ S @ J.T
+
+
+STEREO_CENTRES = ("cone", "centroid")
+TRIANGULATIONS = ("midpoint", "opencv", "rectified")
+
+
+def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
+                    triangulation: str = "midpoint", centre: str = "cone",
+                    noise: NoiseModel = DEFAULT_NOISE) -> PointEstimate:
+    """Fruit centre in the left frame from a matched pair of detections.
+
+    Parameters
+    ----------
+    triangulation : 'midpoint' (Bouguet), 'opencv' (cv2.triangulatePoints) or 'rectified'
+        (Q matrix on rectified (u_left, u_right, v)).
+    centre : 'cone' (default: triangulate the silhouette-cone axes, which pass through a
+        sphere's centre) or 'centroid' (the ellipse centres, as in the thesis).
+    """
+    rect = rectified_rig(rig)
+    if centre == "cone":
+        ray_l = detection_cone(det_left, rig.left).axis
+        ray_r = detection_cone(det_right, rig.right).axis
+    elif centre == "centroid":
+        ray_l = ray_through(rig.left, det_left.centroid)
+        ray_r = ray_through(rig.right, det_right.centroid)
+    else:
+        raise ValueError(f"stereo centre must be one of {STEREO_CENTRES}, got {centre!r}")
+    uvL = rays_to_rectified(ray_l, rect.R1, rect.P1)[0]
+    uvR = rays_to_rectified(ray_r, rect.R2, rect.P2)[0]
+    stereo_px = np.array([uvL[0], uvR[0], 0.5 * (uvL[1] + uvR[1])])
+    sl, sr = noise.centroid_sigma(det_left), noise.centroid_sigma(det_right)
+    # row: the mean of two rows plus rectification error
+    sv = math.sqrt(0.25 * (sl ** 2 + sr ** 2) + noise.row_base_px ** 2)
+    stereo_sigma = np.array([sl, sr, sv])
+    if triangulation == "midpoint":
+        R = rig.R
+        centre_r = -R.T @ np.asarray(rig.T, float)
+        p = triangulate_midpoint(ray_l, R.T @ ray_r, centre_r)
+    elif triangulation == "opencv":
+        p = triangulate_opencv(project_ideal(rig.left, ray_l), project_ideal(rig.right, ray_r), rig)
+    elif triangulation == "rectified":
+        p = rect.R1.T @ rectified_point(stereo_px, rect)
+    else:
+        raise ValueError(f"triangulation must be one of {TRIANGULATIONS}, got {triangulation!r}")
+    cov_rect = rectified_covariance(stereo_px, stereo_sigma, rect)
+    cov = rect.R1.T @ cov_rect @ rect.R1
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=sl,
+                         stereo_px=stereo_px, stereo_sigma_px=stereo_sigma)
+
+
+# --------------------------------------------------------------------------- block (thesis exp1)
+def order_corners(corners: np.ndarray) -> np.ndarray:
+    """Order (4,2) quadrilateral corners top-left, top-right, bottom-right, bottom-left."""
+    c = np.asarray(corners, float).reshape(4, 2)
+    centre = c.mean(axis=0)
+    ang = np.arctan2(c[:, 1] - centre[1], c[:, 0] - centre[0])
+    c = c[np.argsort(ang)]  # clockwise in image (y down) from the left
+    start = np.argmin(c.sum(axis=1))  # top-left has the smallest u + v
+    return np.roll(c, -start, axis=0)
+
+
+def block_statistical(corners_ideal: np.ndarray, camera: Camera, perimeter_m: float) -> np.ndarray:
+    """The thesis's statistical range for a block of known perimeter: Z = f̄·P_o/P_i along the
+    ray through the quadrilateral's centroid.  Returns (3,) in the camera frame."""
+    c = order_corners(corners_ideal)
+    P_i = float(np.sum(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    f = 0.5 * (camera.fx + camera.fy)
+    Z = f * perimeter_m / P_i
+    return Z * ray_through(camera, c.mean(axis=0))
+
+
+def triangulate_pixels(uv_left_ideal: np.ndarray, uv_right_ideal: np.ndarray, rig: StereoRig,
+                       method: str = "midpoint") -> np.ndarray:
+    """Triangulate (N,2) matched ideal pixels; returns (N,3) in the left frame."""
+    out = []
+    R = rig.R
+    centre_r = -R.T @ np.asarray(rig.T, float)
+    for ul, ur in zip(np.asarray(uv_left_ideal, float).reshape(-1, 2), np.asarray(uv_right_ideal, float).reshape(-1, 2)):
+        if method == "midpoint":
+            out.append(triangulate_midpoint(ray_through(rig.left, ul), R.T @ ray_through(rig.right, ur), centre_r))
+        else:
+            out.append(triangulate_opencv(ul, ur, rig))
+    return np.array(out).reshape(-1, 3)

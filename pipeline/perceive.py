@@ -1,0 +1,170 @@
+"""One view → fruit observations: detect in both images, match, estimate, express in the world.
+
+:func:`perceive_view` is the whole per-view pipeline (images are loaded from the view);
+:func:`perceive_images` does the same on arrays already in memory; :func:`estimate_view`
+is the detection-to-observation part alone (pure math, no images), which tests drive with
+analytic detections.
+
+Methods
+-------
+* ``statistical``: one observation per left detection from the known fruit size.
+* ``stereo``: one observation per matched left/right pair (unmatched fruit give none).
+* ``both``: both of the above (two rows per matched fruit; fusion picks).
+* ``best``: stereo where a match exists, statistical for the rest (one per left detection).
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate,
+                       match_detections, statistical_estimate, stereo_estimate)
+from .frames import rotate_covariance, transform_points
+from .observation import Detection, Observation
+from .rig import StereoRig
+
+log = logging.getLogger(__name__)
+
+METHODS = ("stereo", "statistical", "both", "best")
+
+
+@dataclass
+class PerceptionConfig:
+    """Choices of the per-view pipeline (defaults are the measured best; see docs/perception.md).
+
+    method : one of ``METHODS``.
+    statistical_mode : 'cone' (default) or 'thesis'.
+    matching : 'hungarian' (default) or 'greedy' (the thesis's).
+    triangulation : 'midpoint' (default, Bouguet), 'opencv' or 'rectified'.
+    stereo_centre : 'cone' (default: silhouette-cone axes) or 'centroid' (ellipse centres).
+    fruit, noise, gates : size prior, pixel noise model, matcher gates.
+    detect_config : passed to :func:`pipeline.detect.detect_fruits` unchanged.
+    keep_masks : also return the segmentation masks (for overlays and the logger).
+    """
+
+    method: str = "both"
+    statistical_mode: str = "cone"
+    matching: str = "hungarian"
+    triangulation: str = "midpoint"
+    stereo_centre: str = "cone"
+    fruit: FruitModel = field(default_factory=lambda: DEFAULT_FRUIT)
+    noise: NoiseModel = field(default_factory=lambda: DEFAULT_NOISE)
+    gates: MatchGates = field(default_factory=MatchGates)
+    detect_config: Any = None
+    keep_masks: bool = False
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+
+
+@dataclass
+class ViewResult:
+    """What perception made of one view.
+
+    Attributes
+    ----------
+    view_id : the view.
+    observations : fruit estimates (see :class:`~pipeline.observation.Observation`).
+    left_detections, right_detections : all detections of each image (ideal pixels).
+    left_mask, right_mask : (H, W) uint8 fruit masks (255 fruit) or None when not kept.
+    matches : (i_left, j_right) index pairs into the detection lists.
+    """
+
+    view_id: str
+    observations: list[Observation]
+    left_detections: list[Detection]
+    right_detections: list[Detection]
+    left_mask: np.ndarray | None = None
+    right_mask: np.ndarray | None = None
+    matches: list[tuple[int, int]] = field(default_factory=list)
+
+
+def _observation(view_id: str, det_id: int, method: str, left: Detection, right: Detection | None,
+                 est: PointEstimate, world_T_left: np.ndarray) -> Observation:
+    return Observation(
+        view_id=view_id, det_id=det_id, method=method, left=left, right=right,
+        p_left=np.asarray(est.p, float), cov_left=np.asarray(est.cov, float),
+        p_world=transform_points(world_T_left, est.p), cov_world=rotate_covariance(world_T_left, est.cov),
+        bearing_px=np.asarray(est.bearing_px, float), bearing_sigma_px=float(est.bearing_sigma_px),
+        quality=float(left.quality), stereo_px=est.stereo_px, stereo_sigma_px=est.stereo_sigma_px,
+        range_m=est.range_m, range_sigma_m=est.range_sigma_m)
+
+
+def _valid(est: PointEstimate) -> bool:
+    return bool(np.all(np.isfinite(est.p)) and np.all(np.isfinite(est.cov)) and est.p[2] > 0)
+
+
+def estimate_view(view_id: str, left: list[Detection], right: list[Detection] | None, rig: StereoRig,
+                  world_T_left: np.ndarray, config: PerceptionConfig = PerceptionConfig()
+                  ) -> tuple[list[Observation], list[tuple[int, int]]]:
+    """Observations and stereo matches from one view's detections.
+
+    Detections whose geometry is degenerate (no real silhouette cone, point behind the
+    camera) are skipped, never raised.
+    """
+    matches: list[tuple[int, int]] = []
+    stereo_by_left: dict[int, Observation] = {}
+    want_stereo = config.method in ("stereo", "both", "best")
+    if want_stereo and right and left and rig.right is not None:
+        matches = match_detections(left, right, rig, config.matching, config.gates)
+        for i, j in matches:
+            try:
+                est = stereo_estimate(left[i], right[j], rig, config.triangulation, config.stereo_centre, config.noise)
+            except (ValueError, np.linalg.LinAlgError) as exc:
+                log.debug("view %s: stereo estimate of detection %d failed: %s", view_id, i, exc)
+                continue
+            if _valid(est):
+                stereo_by_left[i] = _observation(view_id, i, "stereo", left[i], right[j], est, world_T_left)
+    stats: dict[int, Observation] = {}
+    want_stat = config.method in ("statistical", "both", "best")
+    for i, det in enumerate(left if want_stat else []):
+        if config.method == "best" and i in stereo_by_left:
+            continue
+        try:
+            est = statistical_estimate(det, rig.left, config.fruit, config.statistical_mode, config.noise)
+        except (ValueError, ZeroDivisionError, np.linalg.LinAlgError) as exc:
+            log.debug("view %s: statistical estimate of detection %d failed: %s", view_id, i, exc)
+            continue
+        if _valid(est):
+            stats[i] = _observation(view_id, i, "statistical", det, None, est, world_T_left)
+    out: list[Observation] = []
+    for i in range(len(left)):
+        if i in stereo_by_left:
+            out.append(stereo_by_left[i])
+        if i in stats:
+            out.append(stats[i])
+    return out, matches
+
+
+def _detect(image_bgr, camera, model, config: PerceptionConfig, camera_name: str, want_mask: bool):
+    """Detections (and the cleaned mask when asked) of one image; bad images give ([], None)."""
+    from .detect import detect_fruits
+    if image_bgr is None:
+        return [], None
+    if want_mask:
+        dets, mask = detect_fruits(image_bgr, camera, model, config.detect_config, camera_name, return_mask=True)
+        return list(dets), mask
+    return list(detect_fruits(image_bgr, camera, model, config.detect_config, camera_name)), None
+
+
+def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | None, rig: StereoRig,
+                    world_T_left: np.ndarray, model=None, config: PerceptionConfig = PerceptionConfig()
+                    ) -> ViewResult:
+    """Detect in both images (BGR uint8, raw pixels), match, estimate."""
+    left, lmask = _detect(left_bgr, rig.left, model, config, "left", config.keep_masks)
+    right, rmask = [], None
+    if right_bgr is not None and rig.right is not None and config.method != "statistical":
+        right, rmask = _detect(right_bgr, rig.right, model, config, "right", config.keep_masks)
+    obs, matches = estimate_view(view_id, left, right, rig, world_T_left, config)
+    return ViewResult(view_id, obs, left, right, lmask, rmask, matches)
+
+
+def perceive_view(view, rig: StereoRig, model=None, config: PerceptionConfig = PerceptionConfig()) -> ViewResult:
+    """The whole per-view pipeline for a :class:`~pipeline.session.View` (images loaded here)."""
+    left = view.load_left()
+    right = view.load_right() if config.method != "statistical" else None
+    return perceive_images(view.id, left, right, rig, view.world_T_left, model, config)

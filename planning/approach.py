@@ -1,0 +1,106 @@
+"""Approach poses: a pre-grasp point per fruit and the final short straight approach.
+
+MAGALI/CITRUS principle: a fruit the rig saw has a free line of sight from the observing
+camera centre, so the pre-grasp point is placed on that side — on the mean viewing direction
+at ``fruit.radius + approach_distance`` from the centre — and the end-effector moves straight
+in to the fruit centre from there.  If that point or segment collides, the individual viewing
+directions are tried, then directions in growing cones around them, then longer stand-offs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .obstacles import Exclusion, Workspace
+
+
+@dataclass
+class Approach:
+    """How to reach one fruit.
+
+    Attributes
+    ----------
+    fruit_id : fruit id.
+    pregrasp : (3,) collision-free end-effector position outside the foliage, metres.
+    grasp : (3,) fruit centre (end of the final approach), metres.
+    direction : (3,) unit vector from the fruit towards the pre-grasp point.
+    """
+
+    fruit_id: str
+    pregrasp: np.ndarray
+    grasp: np.ndarray
+    direction: np.ndarray
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.pregrasp - self.grasp))
+
+
+def target_exclusion(fruit, approach_distance: float) -> Exclusion:
+    """What a fruit's own approach may ignore: its body and the foliage within the approach distance."""
+    return Exclusion(fruit.id, np.asarray(fruit.position, float), float(fruit.radius) + approach_distance)
+
+
+def _unit(v):
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-12 else None
+
+
+def candidate_directions(fruit, fallback_from=None, rng=None, n_cone: int = 24) -> list[np.ndarray]:
+    """Unit directions to try, best first: mean line of sight, each line of sight, cones around them."""
+    p = np.asarray(fruit.position, float)
+    seen = np.asarray(getattr(fruit, "seen_from", np.zeros((0, 3))), float).reshape(-1, 3)
+    rays = [u for u in (_unit(s - p) for s in seen) if u is not None]
+    base = []
+    if rays:
+        mean = _unit(np.mean(rays, axis=0))
+        if mean is not None:
+            base.append(mean)
+        base.extend(rays[: 8])
+    elif fallback_from is not None:
+        u = _unit(p - np.asarray(fallback_from, float))  # outward from the crown centre
+        if u is not None:
+            base.append(u)
+    if not base:
+        base.append(np.array([1.0, 0.0, 0.0]))
+    rng = np.random.default_rng(0) if rng is None else rng
+    out = list(base)
+    for half_angle in (np.radians(20), np.radians(40)):
+        for b in base[:1] + base[1:3]:
+            for _ in range(n_cone // 3):
+                w = rng.normal(size=3)
+                w -= (w @ b) * b
+                w = _unit(w)
+                if w is None:
+                    continue
+                a = rng.uniform(0.3, 1.0) * half_angle
+                out.append(np.cos(a) * b + np.sin(a) * w)
+    return out
+
+
+def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, step: float = 0.005,
+                  standoff_factors=(1.0, 1.5, 2.0), crown_centre=None) -> tuple[Approach | None, str]:
+    """Pre-grasp point and final approach for ``fruit``, or (None, reason).
+
+    The pre-grasp point must be free with every obstacle (the legs between fruits end there);
+    the straight final approach pre-grasp → centre is checked densely (≤ ``step`` m) ignoring
+    the target's body and the foliage within ``radius + approach_distance`` of its centre.
+    """
+    p = np.asarray(fruit.position, float)
+    r = float(fruit.radius)
+    excl = target_exclusion(fruit, approach_distance)
+    blocked = {"pregrasp": 0, "approach": 0}
+    dirs = candidate_directions(fruit, fallback_from=crown_centre)
+    for factor in standoff_factors:
+        dist = r + approach_distance * factor
+        pre = p + np.array(dirs) * dist
+        pre_ok = ~workspace.in_collision(pre)
+        for k in np.flatnonzero(pre_ok):
+            if workspace.segment_free(pre[k], p, step=step, exclude=excl):
+                return Approach(fruit.id, pre[k], p.copy(), dirs[k]), "ok"
+            blocked["approach"] += 1
+        blocked["pregrasp"] += int((~pre_ok).sum())
+    return None, (f"no collision-free approach: {len(dirs) * len(standoff_factors)} candidate "
+                  f"pre-grasp points tried, {blocked['pregrasp']} inside obstacles, "
+                  f"{blocked['approach']} with a blocked final approach")

@@ -1,0 +1,396 @@
+"""Workspace model: canopy point cloud + mapped fruit bodies, and collision queries.
+
+The end-effector is a sphere of radius ``ee_radius`` (metres).  A position ``p`` is in
+collision when a canopy point lies within ``ee_radius`` of ``p`` or when the sphere overlaps
+a fruit body (sphere of the fruit's radius).  A query may *exclude* the target fruit: its body
+and the canopy points within ``exclude_radius`` of its centre are then ignored (the gripper
+pushes the leaves touching the fruit aside on its final approach).
+
+Collision backend (measured, see docs/planning.md): batched queries use Open3D's
+``open3d.core.nns.NearestNeighborSearch`` hybrid (radius, k=1) search; single-point queries
+from the OMPL validity callback use ``open3d.geometry.KDTreeFlann``.  Both are exact.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import CitrusmapError
+
+
+class WorkspaceError(CitrusmapError):
+    """A canopy cloud or workspace file that cannot be used."""
+
+
+@dataclass
+class Exclusion:
+    """Ignore one target fruit: its body (by id) and canopy points within ``radius`` of ``centre``."""
+
+    fruit_id: str
+    centre: np.ndarray
+    radius: float
+
+
+@dataclass
+class Workspace:
+    """Obstacles for an end-effector sphere.
+
+    Attributes
+    ----------
+    canopy : (N, 3) canopy points, world frame, metres (leaves, branches; may include fruit
+        surfaces seen by dense stereo).
+    fruit_ids : list of M fruit ids whose bodies are obstacles.
+    fruit_centres : (M, 3) fruit centres, metres.
+    fruit_radii : (M,) fruit body radii, metres.
+    ee_radius : end-effector sphere radius, metres.
+    version : incremented on every obstacle change (used by the planner's cost cache).
+    """
+
+    canopy: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    fruit_ids: list = field(default_factory=list)
+    fruit_centres: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    fruit_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ee_radius: float = 0.03
+    version: int = 0
+
+    def __post_init__(self):
+        self.canopy = np.asarray(self.canopy, dtype=float).reshape(-1, 3)
+        self.fruit_centres = np.asarray(self.fruit_centres, dtype=float).reshape(-1, 3)
+        self.fruit_radii = np.asarray(self.fruit_radii, dtype=float).reshape(-1)
+        self.fruit_ids = list(self.fruit_ids)
+        if not (len(self.fruit_ids) == len(self.fruit_centres) == len(self.fruit_radii)):
+            raise WorkspaceError("fruit_ids, fruit_centres and fruit_radii differ in length")
+        if not np.all(np.isfinite(self.canopy)):
+            raise WorkspaceError("canopy cloud holds non-finite points")
+        self._build_index()
+
+    # ----------------------------------------------------------------- construction
+    @classmethod
+    def from_fruits(cls, fruits, canopy=None, ee_radius: float = 0.03) -> "Workspace":
+        """Workspace from MapFruit-like objects (``id``, ``position``, ``radius``) and a cloud."""
+        fruits = list(fruits)
+        return cls(canopy=np.zeros((0, 3)) if canopy is None else canopy,
+                   fruit_ids=[f.id for f in fruits],
+                   fruit_centres=np.array([f.position for f in fruits], float).reshape(-1, 3),
+                   fruit_radii=np.array([f.radius for f in fruits], float),
+                   ee_radius=ee_radius)
+
+    def _build_index(self) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self._nns = None
+        self._kdflann = None
+        if len(self.canopy):
+            pts = self.canopy.astype(np.float32)
+            self._nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))
+            self._nns.hybrid_index(float(self.ee_radius))
+            self._kdflann = o3d.geometry.KDTreeFlann(
+                o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.canopy)))
+
+    def set_fruits(self, fruit_ids, centres, radii) -> None:
+        """Replace the fruit bodies (cheap: the canopy index is kept)."""
+        self.fruit_ids = list(fruit_ids)
+        self.fruit_centres = np.asarray(centres, float).reshape(-1, 3)
+        self.fruit_radii = np.asarray(radii, float).reshape(-1)
+        self.version += 1
+
+    def remove_fruit(self, fruit_id: str) -> None:
+        """Drop one fruit body (e.g. after it was picked)."""
+        keep = [i for i, fid in enumerate(self.fruit_ids) if fid != fruit_id]
+        self.set_fruits([self.fruit_ids[i] for i in keep], self.fruit_centres[keep], self.fruit_radii[keep])
+
+    def set_canopy(self, canopy: np.ndarray) -> None:
+        """Replace the canopy cloud and rebuild its index."""
+        self.canopy = np.asarray(canopy, float).reshape(-1, 3)
+        self._build_index()
+        self.version += 1
+
+    # ----------------------------------------------------------------- queries
+    def bounds(self, margin: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) axis-aligned box around canopy and fruits, grown by ``margin`` metres."""
+        pts = np.vstack([self.canopy, self.fruit_centres])
+        if len(pts) == 0:
+            return -np.ones(3), np.ones(3)
+        return pts.min(0) - margin, pts.max(0) + margin
+
+    def canopy_hits(self, points: np.ndarray, exclude: Exclusion | None = None) -> np.ndarray:
+        """(N,) bool: a canopy point lies within ``ee_radius`` of each of ``points`` (N, 3)."""
+        points = np.asarray(points, float).reshape(-1, 3)
+        if self._nns is None or len(points) == 0:
+            return np.zeros(len(points), bool)
+        import open3d.core as o3c
+
+        if exclude is None:
+            _, _, counts = self._nns.hybrid_search(o3c.Tensor(points.astype(np.float32)),
+                                                   float(self.ee_radius), 1)
+            return counts.numpy().reshape(-1) > 0
+        # With an exclusion the nearest point may be an ignored one: only the queries that
+        # can reach the exclusion ball need more than the nearest neighbour.
+        near = np.linalg.norm(points - exclude.centre, axis=1) < exclude.radius + self.ee_radius
+        hits = np.zeros(len(points), bool)
+        far = ~near
+        if far.any():
+            _, _, counts = self._nns.hybrid_search(o3c.Tensor(points[far].astype(np.float32)),
+                                                   float(self.ee_radius), 1)
+            hits[far] = counts.numpy().reshape(-1) > 0
+        for i in np.flatnonzero(near):
+            k, idx, _ = self._kdflann.search_radius_vector_3d(points[i], self.ee_radius)
+            if k:
+                cand = self.canopy[np.asarray(idx)]
+                hits[i] = bool(np.any(np.linalg.norm(cand - exclude.centre, axis=1) > exclude.radius))
+        return hits
+
+    def fruit_hits(self, points: np.ndarray, exclude: Exclusion | str | None = None) -> np.ndarray:
+        """(N,) bool: the end-effector sphere at each point overlaps a (non-excluded) fruit body."""
+        points = np.asarray(points, float).reshape(-1, 3)
+        if len(self.fruit_centres) == 0 or len(points) == 0:
+            return np.zeros(len(points), bool)
+        centres, radii = self.fruit_centres, self.fruit_radii
+        excl_id = exclude.fruit_id if isinstance(exclude, Exclusion) else exclude
+        if excl_id is not None:
+            keep = np.array([fid != excl_id for fid in self.fruit_ids])
+            centres, radii = centres[keep], radii[keep]
+            if len(centres) == 0:
+                return np.zeros(len(points), bool)
+        from scipy.spatial import cKDTree
+
+        # Fruit bodies do not overlap, so no more than a handful can be within reach of a
+        # point: the k nearest centres decide exactly.
+        k = min(len(centres), 8)
+        reach = float(radii.max() + self.ee_radius)
+        d, idx = cKDTree(centres).query(points, k=k, distance_upper_bound=reach)
+        d, idx = d.reshape(len(points), k), idx.reshape(len(points), k)
+        valid = idx < len(centres)
+        r = np.where(valid, radii[np.minimum(idx, len(centres) - 1)], 0.0)
+        return np.any(valid & (d < r + self.ee_radius), axis=1)
+
+    def in_collision(self, points: np.ndarray, exclude: Exclusion | None = None) -> np.ndarray:
+        """(N,) bool: the end-effector sphere centred at each point (N, 3) touches an obstacle."""
+        points = np.asarray(points, float).reshape(-1, 3)
+        return self.fruit_hits(points, exclude) | self.canopy_hits(points, exclude)
+
+    def is_free(self, point, inflate: float = 0.0) -> bool:
+        """Single-point query (for the OMPL validity callback), obstacles grown by ``inflate`` m."""
+        p = np.asarray(point, float)
+        reach = self.ee_radius + inflate
+        if len(self.fruit_centres):
+            d2 = np.sum((self.fruit_centres - p) ** 2, axis=1)
+            if np.any(d2 < (self.fruit_radii + reach) ** 2):
+                return False
+        if self._kdflann is not None:
+            k, _, _ = self._kdflann.search_hybrid_vector_3d(p, reach, 1)
+            if k:
+                return False
+        return True
+
+    def occupancy_grid(self, lo, hi, voxel: float, inflate: float = 0.0):
+        """Conservative occupancy grid for fast single-point checks.
+
+        A voxel is marked occupied when any point inside it could be within
+        ``ee_radius + inflate`` of a canopy point or overlap a fruit body, so a free voxel
+        guarantees a free position.
+
+        Returns
+        -------
+        grid : (nx, ny, nz) bool, True = occupied; index = floor((p - lo) / voxel).
+        """
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        shape = np.maximum(1, np.ceil((hi - lo) / voxel).astype(int))
+        # p in voxel X, obstacle point q in voxel Y: |p - q| >= |cX - cY| - 2 * half_diag
+        slack = np.sqrt(3.0) * voxel
+        reach_max = self.ee_radius + inflate + max([0.0, *self.fruit_radii])
+        pad = int(np.ceil((reach_max + slack) / voxel)) + 1
+        padded = np.zeros(shape + 2 * pad, bool)   # padding: flat offsets never wrap
+
+        def stamp(centres, reach):
+            if len(centres) == 0:
+                return
+            k = int(np.ceil((reach + slack) / voxel))
+            o = np.arange(-k, k + 1)
+            offs = np.stack(np.meshgrid(o, o, o, indexing="ij"), -1).reshape(-1, 3)
+            offs = offs[np.linalg.norm(offs, axis=1) * voxel < reach + slack]
+            cells = np.floor((centres - lo) / voxel).astype(int) + pad
+            ok = np.all((cells >= k) & (cells < padded.shape - np.int64(k)), axis=1)
+            flat = np.unique(np.ravel_multi_index(tuple(cells[ok].T), padded.shape))
+            flat_offs = np.ravel_multi_index(tuple((offs + pad).T), padded.shape) - np.ravel_multi_index(
+                (pad, pad, pad), padded.shape)
+            for chunk in np.array_split(flat, max(1, len(flat) * len(flat_offs) // 4_000_000)):
+                padded.flat[(chunk[:, None] + flat_offs[None]).ravel()] = True
+
+        stamp(self.canopy, self.ee_radius + inflate)
+        for c, r in zip(self.fruit_centres, self.fruit_radii):
+            stamp(c[None], r + self.ee_radius + inflate)
+        return padded[pad:-pad, pad:-pad, pad:-pad].copy()
+
+    def segment_free(self, a, b, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
+        """True if the straight segment a→b is free, sampled every ≤ ``step`` metres (ends included)."""
+        return not self.in_collision(densify([np.asarray(a, float), np.asarray(b, float)], step),
+                                     exclude).any()
+
+    def segments_free(self, starts: np.ndarray, ends: np.ndarray, step: float = 0.005) -> np.ndarray:
+        """(S,) bool: each straight segment starts[s] → ends[s] (S, 3) is free, sampled ≤ ``step`` m.
+
+        All samples go into one batched query (the cost matrix checks thousands of segments).
+        """
+        A = np.asarray(starts, float).reshape(-1, 3)
+        B = np.asarray(ends, float).reshape(-1, 3)
+        if len(A) == 0:
+            return np.zeros(0, bool)
+        n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step).astype(int))
+        seg = np.repeat(np.arange(len(A)), n + 1)
+        first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
+        t = (np.arange(len(seg)) - first[seg]) / n[seg]
+        samples = A[seg] + t[:, None] * (B[seg] - A[seg])
+        bad = np.zeros(len(A), bool)
+        np.logical_or.at(bad, seg, self.in_collision(samples))
+        return ~bad
+
+    def path_free(self, waypoints: np.ndarray, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
+        """True if the polyline (K, 3) is free under dense sampling at ≤ ``step`` metres."""
+        return not self.in_collision(densify(waypoints, step), exclude).any()
+
+    # ----------------------------------------------------------------- files
+    def save_ply(self, path: str | Path) -> None:
+        """Write the canopy cloud as PLY (fruit bodies live in the map, not here)."""
+        write_cloud_ply(path, self.canopy)
+
+
+def densify(waypoints, step: float) -> np.ndarray:
+    """Sample a polyline (K, 3) so that consecutive samples are ≤ ``step`` metres apart."""
+    w = np.asarray(waypoints, float).reshape(-1, 3)
+    if len(w) < 2:
+        return w.copy()
+    out = [w[:1]]
+    for a, b in zip(w[:-1], w[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / step)))
+        t = np.arange(1, n + 1)[:, None] / n
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+def polyline_length(waypoints) -> float:
+    """Length of a polyline (K, 3), metres."""
+    w = np.asarray(waypoints, float).reshape(-1, 3)
+    return float(np.linalg.norm(np.diff(w, axis=0), axis=1).sum()) if len(w) > 1 else 0.0
+
+
+def write_cloud_ply(path: str | Path, points: np.ndarray) -> None:
+    """Write (N, 3) points as a PLY point cloud."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float).reshape(-1, 3)))
+    if not o3d.io.write_point_cloud(str(path), pcd):
+        raise WorkspaceError(f"could not write point cloud {path}")
+
+
+def read_cloud_ply(path: str | Path) -> np.ndarray:
+    """Read a PLY point cloud as (N, 3) float metres."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise WorkspaceError(f"point cloud file {path} not found")
+    pcd = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pcd.points, float)
+    if len(pts) == 0 and path.stat().st_size > 200:
+        raise WorkspaceError(f"point cloud file {path} holds no readable points")
+    return pts
+
+
+def clean_cloud(points: np.ndarray, voxel: float = 0.01, nb_neighbors: int = 20,
+                std_ratio: float = 2.0) -> np.ndarray:
+    """Voxel down-sample and drop statistical outliers (Open3D); (N, 3) → (M, 3)."""
+    import open3d as o3d
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    if len(pts) == 0:
+        return pts
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel)
+    if len(pcd.points) > nb_neighbors:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    return np.asarray(pcd.points, float)
+
+
+CANOPY_CLOUD_NAME = "canopy"
+
+
+def load_workspace_from_store(store, fruits, ee_radius: float = 0.03,
+                              cloud_name: str = CANOPY_CLOUD_NAME) -> Workspace:
+    """Workspace from a map store: its canopy cloud (if stored) + the given fruits as bodies."""
+    canopy = None
+    try:
+        canopy = store.get_cloud(cloud_name)
+    except KeyError:
+        canopy = None
+    if canopy is None:
+        canopy = np.zeros((0, 3))
+    return Workspace.from_fruits(fruits, canopy=np.asarray(canopy, float).reshape(-1, 3), ee_radius=ee_radius)
+
+
+def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, max_depth: float = 2.5,
+                              num_disparities: int = 128, block_size: int = 5,
+                              progress_desc: str = "dense stereo") -> np.ndarray:
+    """Canopy point cloud from dense stereo over a session's rectified pairs, world frame.
+
+    For each view: rectify the pair (``pipeline.rig.rectify``), cv2.StereoSGBM disparity,
+    ``cv2.reprojectImageTo3D`` with Q, keep depths in (0, ``max_depth``] metres, map from the
+    rectified left frame into the world via ``world_T_left · R1ᵀ``; then fuse all views and
+    clean with Open3D voxel down-sampling (``voxel`` metres) + statistical outlier removal.
+
+    Parameters
+    ----------
+    session : pipeline.session.Session (stereo rig required).
+    views : iterable of view ids or View objects; default all views.
+
+    Returns
+    -------
+    (N, 3) float array, metres.
+    """
+    import cv2
+
+    from pipeline import rig as rigmod
+    from pipeline.progress import progress
+
+    rig = session.rig
+    if not rig.is_stereo:
+        raise WorkspaceError(f"session {session.root}: dense stereo needs a stereo rig (no right camera)")
+    if views is None:
+        chosen = list(session.views)
+    else:
+        by_id = {v.id: v for v in session.views}
+        chosen = [by_id[v] if isinstance(v, str) else v for v in views]
+    rect = rigmod.rectify(rig)
+    R1 = np.asarray(_get(rect, "R1"), float)
+    Q = np.asarray(_get(rect, "Q"), float)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
+                                 P1=8 * 3 * block_size ** 2, P2=32 * 3 * block_size ** 2,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    clouds = []
+    for view in progress(chosen, desc=progress_desc):
+        left, right = rigmod.rectify_images(rect, view.load_left(), view.load_right())
+        gl = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY) if left.ndim == 3 else left
+        gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
+        disp = sgbm.compute(gl, gr).astype(np.float32) / 16.0
+        xyz = cv2.reprojectImageTo3D(disp, Q)
+        ok = (disp > 0) & np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0) & (xyz[..., 2] <= max_depth)
+        pts_rect = xyz[ok].reshape(-1, 3).astype(float)
+        # rectified-left coords → left camera: X_left = R1ᵀ X_rect
+        pts_left = pts_rect @ R1
+        pts_world = pts_left @ view.world_T_left[:3, :3].T + view.world_T_left[:3, 3]
+        clouds.append(clean_cloud(pts_world, voxel=voxel, nb_neighbors=1_000_000_000))  # down-sample only
+    if not clouds:
+        return np.zeros((0, 3))
+    return clean_cloud(np.vstack(clouds), voxel=voxel)
+
+
+def _get(obj, key):
+    """Read R1/Q/... from whatever ``rectify`` returns (dataclass, dict or tuple)."""
+    if isinstance(obj, dict):
+        return obj[key]
+    if hasattr(obj, key):
+        return getattr(obj, key)
+    raise WorkspaceError(f"rectification result has no {key!r}")

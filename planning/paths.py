@@ -1,0 +1,331 @@
+"""Collision-free end-effector paths in ℝ³ with OMPL 2.x.
+
+* A straight segment is used whenever it is free (checked densely, ≤ ``step`` m).
+* Single queries: RRT-Connect, then OMPL's PathSimplifier.
+* Many queries (a cost matrix): one PRM* roadmap grown once and reused — the endpoints are
+  linked to their nearest roadmap vertices and all-pairs costs come from Dijkstra over the
+  roadmap graph (scipy.sparse.csgraph); single PRM* queries reuse it via ``clearQuery``.
+* Every returned path is validated densely at ≤ ``step`` metres against the exact obstacle
+  model before it is returned.
+
+OMPL checks motions at a coarse resolution ``h`` (``ompl_resolution``) against obstacles
+inflated by ``h/2``: every point of a motion lies within ``h/2`` of a checked state, so a
+motion OMPL accepts is free for the true end-effector radius.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .obstacles import Workspace, densify, polyline_length
+
+
+@dataclass
+class PathResult:
+    """A validated path: ``waypoints`` (K, 3) metres, ``length`` metres, ``method`` used."""
+
+    waypoints: np.ndarray
+    length: float
+    method: str  # 'straight' | 'roadmap' | 'rrtconnect' | 'prmstar'
+
+
+class PathPlanner:
+    """Plans end-effector paths through a :class:`Workspace`.
+
+    Parameters
+    ----------
+    workspace : obstacles.
+    bounds : (lo, hi) (3,) arrays of the state space box; default workspace bounds + 0.3 m.
+    step : dense validation step, metres (≤ 0.005).
+    ompl_resolution : OMPL motion-check spacing, metres (obstacles inflated by half of it).
+    seed : OMPL RNG seed (planning is then repeatable).
+    """
+
+    def __init__(self, workspace: Workspace, bounds=None, step: float = 0.005,
+                 ompl_resolution: float = 0.02, seed: int = 1, extra_points=None,
+                 margin: float = 0.4):
+        from ompl import base as ob
+        from ompl import util as ou
+
+        ou.setLogLevel(ou.LOG_ERROR)
+        if hasattr(ou.RNG, "setSeed"):
+            ou.RNG.setSeed(int(seed))
+        self.ws = workspace
+        self.step = float(step)
+        self.inflate = 0.5 * float(ompl_resolution)
+        if bounds is None:
+            # The robot works in front of the canopy: a box around the endpoints and fruit
+            # (not the whole crown) keeps the roadmap dense where the queries are.
+            pts = [workspace.fruit_centres]
+            if extra_points is not None:
+                pts.append(np.asarray(extra_points, float).reshape(-1, 3))
+            pts = np.vstack(pts)
+            if len(pts) == 0:
+                lo, hi = workspace.bounds(0.3)
+            else:
+                lo, hi = pts.min(0) - margin, pts.max(0) + margin
+        else:
+            lo, hi = (np.asarray(b, float) for b in bounds)
+        self.lo, self.hi = lo, hi
+        # OMPL's validity callback is a Python call per state: answer it from a conservative
+        # occupancy grid (one array lookup) rather than a tree search.
+        self.voxel = 0.5 * float(ompl_resolution)
+        self.grid = workspace.occupancy_grid(lo, hi, self.voxel, inflate=self.inflate)
+        self._shape = self.grid.shape
+        self.space = ob.RealVectorStateSpace(3)
+        b = ob.RealVectorBounds(3)
+        for i in range(3):
+            b.setLow(i, float(lo[i]))
+            b.setHigh(i, float(hi[i]))
+        self.space.setBounds(b)
+        self.si = ob.SpaceInformation(self.space)
+        self._calls = [0]
+        self.si.setStateValidityChecker(self._make_validity_checker())
+        self.si.setStateValidityCheckingResolution(float(ompl_resolution) / self.space.getMaximumExtent())
+        self.si.setup()
+        self._roadmap = None      # (vertices (V,3), csr graph, planner)
+
+    # ----------------------------------------------------------------- OMPL glue
+    def _make_validity_checker(self):
+        """Plain callable for OMPL.  It captures only numpy arrays, never ``self``: a bound
+        method would form a reference cycle through C++ (SpaceInformation) that Python cannot
+        collect, keeping the Open3D index alive past interpreter exit."""
+        grid, lo, v = self.grid, self.lo.copy(), self.voxel
+        sh = grid.shape
+        counter = self._calls
+
+        def valid(state) -> bool:
+            counter[0] += 1
+            i = int((state[0] - lo[0]) / v)
+            j = int((state[1] - lo[1]) / v)
+            k = int((state[2] - lo[2]) / v)
+            if not (0 <= i < sh[0] and 0 <= j < sh[1] and 0 <= k < sh[2]):
+                return False
+            return not grid[i, j, k]
+
+        return valid
+
+    @property
+    def validity_calls(self) -> int:
+        return int(self._calls[0])
+
+    def _state(self, p):
+        s = self.space.allocState()
+        s[0], s[1], s[2] = float(p[0]), float(p[1]), float(p[2])
+        return s
+
+    def _in_bounds(self, p) -> bool:
+        return bool(np.all(p >= self.lo) and np.all(p <= self.hi))
+
+    def _solve(self, planner, a, b, time_limit: float):
+        from ompl import base as ob
+
+        pdef = ob.ProblemDefinition(self.si)
+        pdef.setStartAndGoalStates(self._state(a), self._state(b))
+        obj = ob.PathLengthOptimizationObjective(self.si)
+        obj.setCostThreshold(ob.Cost(np.inf))  # first solution is enough; we simplify after
+        pdef.setOptimizationObjective(obj)
+        planner.setProblemDefinition(pdef)
+        status = planner.solve(float(time_limit))
+        if not pdef.hasExactSolution():
+            return None, str(status)
+        path = pdef.getSolutionPath()
+        return path, str(status)
+
+    def _to_array(self, path) -> np.ndarray:
+        return np.array([[path.getState(i)[j] for j in range(3)] for i in range(path.getStateCount())])
+
+    def simplify(self, waypoints: np.ndarray, time_limit: float = 0.05) -> np.ndarray:
+        """Shorten a free polyline with OMPL's PathSimplifier (result re-validated by the caller)."""
+        from ompl import geometric as og
+
+        w = np.asarray(waypoints, float)
+        if len(w) <= 2:
+            return w
+        path = og.PathGeometric(self.si)
+        for p in w:
+            path.append(self._state(p))
+        og.PathSimplifier(self.si).simplify(path, float(time_limit))
+        out = self._to_array(path)
+        out[0], out[-1] = w[0], w[-1]
+        return out
+
+    # ----------------------------------------------------------------- validation
+    def validate(self, waypoints, exclude=None) -> bool:
+        """Dense check (≤ ``step`` m) of a polyline against the exact obstacle model."""
+        return self.ws.path_free(waypoints, step=self.step, exclude=exclude)
+
+    def segments_free(self, starts, ends) -> np.ndarray:
+        """(S,) bool: straight segments free under dense sampling (≤ ``step`` m), exact.
+
+        Samples in grid-free voxels are free for sure (the grid is conservative); only the
+        samples near obstacles go to the exact query.
+        """
+        A = np.asarray(starts, float).reshape(-1, 3)
+        B = np.asarray(ends, float).reshape(-1, 3)
+        if len(A) == 0:
+            return np.zeros(0, bool)
+        n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / self.step).astype(int))
+        seg = np.repeat(np.arange(len(A)), n + 1)
+        first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
+        t = (np.arange(len(seg)) - first[seg]) / n[seg]
+        samples = A[seg] + t[:, None] * (B[seg] - A[seg])
+        ijk = np.floor((samples - self.lo) / self.voxel).astype(int)
+        inside = np.all((ijk >= 0) & (ijk < self._shape), axis=1)
+        maybe = ~inside
+        maybe[inside] = self.grid[tuple(ijk[inside].T)]
+        hit = np.zeros(len(samples), bool)
+        if maybe.any():
+            hit[maybe] = self.ws.in_collision(samples[maybe])
+        bad = np.zeros(len(A), bool)
+        np.logical_or.at(bad, seg, hit)
+        return ~bad
+
+    def straight(self, a, b) -> PathResult | None:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        if self.ws.segment_free(a, b, step=self.step):
+            return PathResult(np.vstack([a, b]), float(np.linalg.norm(b - a)), "straight")
+        return None
+
+    def _finish(self, w, method, simplify=True) -> PathResult | None:
+        if simplify:
+            ws = self.simplify(w)
+            if self.validate(ws):
+                w = ws
+        if not self.validate(w):
+            return None
+        return PathResult(w, polyline_length(w), method)
+
+    # ----------------------------------------------------------------- single queries
+    def rrt_connect(self, a, b, time_limit: float = 0.5) -> PathResult | None:
+        """RRT-Connect + simplification; None if no validated path within ``time_limit`` s."""
+        from ompl import geometric as og
+
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        if not (self._in_bounds(a) and self._in_bounds(b)):
+            return None
+        planner = og.RRTConnect(self.si)
+        planner.setRange(0.15)
+        planner.setup()
+        path, _ = self._solve(planner, a, b, time_limit)
+        if path is None:
+            return None
+        return self._finish(self._to_array(path), "rrtconnect")
+
+    def plan(self, a, b, time_limit: float = 0.5) -> PathResult | None:
+        """Straight segment if free, else the roadmap (if built), else RRT-Connect."""
+        res = self.straight(a, b)
+        if res is not None:
+            return res
+        if self._roadmap is not None:
+            res = self.roadmap_path(a, b)
+            if res is not None:
+                return res
+        return self.rrt_connect(a, b, time_limit)
+
+    # ----------------------------------------------------------------- roadmap
+    def build_roadmap(self, time_limit: float = 0.5) -> int:
+        """Grow a PRM* roadmap for ``time_limit`` s; returns its vertex count."""
+        from ompl import base as ob
+        from ompl import geometric as og
+        from scipy.sparse import csr_matrix
+
+        planner = og.PRMstar(self.si)
+        # PRM* defers its setup (and crashes in growRoadmap) without a problem definition
+        planner.setProblemDefinition(ob.ProblemDefinition(self.si))
+        planner.setup()
+        planner.growRoadmap(float(time_limit))
+        pd = ob.PlannerData(self.si)
+        planner.getPlannerData(pd)
+        nv = pd.numVertices()
+        verts = np.array([[pd.getVertex(i).getState()[j] for j in range(3)] for i in range(nv)]).reshape(-1, 3)
+        rows, cols = [], []
+        for i in range(nv):
+            for j in pd.getEdges(i):
+                rows.append(i)
+                cols.append(j)
+        rows, cols = np.array(rows, int), np.array(cols, int)
+        w = np.linalg.norm(verts[rows] - verts[cols], axis=1) if len(rows) else np.zeros(0)
+        graph = csr_matrix((w, (rows, cols)), shape=(nv, nv))
+        graph = graph.maximum(graph.T)
+        self._roadmap = (verts, graph, planner)
+        return nv
+
+    def _link(self, points: np.ndarray, k: int = 10, max_dist: float = 0.6):
+        """Edges from each point to up to ``k`` nearest roadmap vertices with free straight links."""
+        from scipy.spatial import cKDTree
+
+        verts = self._roadmap[0]
+        if len(verts) == 0:
+            return [[] for _ in points]
+        d, idx = cKDTree(verts).query(points, k=min(k, len(verts)), distance_upper_bound=max_dist)
+        d, idx = np.atleast_2d(d), np.atleast_2d(idx)
+        pi, kj = np.nonzero(idx < len(verts))
+        vj = idx[pi, kj]
+        ok = self.segments_free(points[pi], verts[vj])
+        links = [[] for _ in points]
+        for i, j, dj in zip(pi[ok], vj[ok], d[pi, kj][ok]):
+            links[i].append((int(j), float(dj)))
+        return links
+
+    def roadmap_costs(self, points: np.ndarray):
+        """Shortest roadmap distances between all endpoint pairs.
+
+        Returns
+        -------
+        dist : (P, P) metres (inf when not connected through the roadmap).
+        pred : predecessor matrix over the augmented graph (for :meth:`roadmap_waypoints`).
+        """
+        from scipy.sparse import bmat, csr_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        verts, graph, _ = self._roadmap
+        points = np.asarray(points, float).reshape(-1, 3)
+        P, V = len(points), len(verts)
+        links = self._link(points)
+        rows, cols, w = [], [], []
+        for i, lk in enumerate(links):
+            for j, dj in lk:
+                rows.append(i)
+                cols.append(j)
+                w.append(dj)
+        link = csr_matrix((w, (rows, cols)), shape=(P, V))
+        aug = bmat([[csr_matrix((P, P)), link], [link.T, graph]], format="csr")
+        dist, pred = dijkstra(aug, directed=False, indices=np.arange(P), return_predecessors=True)
+        self._aug_points = points
+        return dist[:, :P], pred
+
+    def roadmap_waypoints(self, pred, i: int, j: int) -> np.ndarray | None:
+        """Polyline of the roadmap route from endpoint ``i`` to endpoint ``j`` (after roadmap_costs)."""
+        verts = self._roadmap[0]
+        P = len(self._aug_points)
+        node, chain = j, []
+        while node != i:
+            if node < 0:
+                return None
+            chain.append(node)
+            node = pred[i, node]
+        chain.append(i)
+        chain.reverse()
+        return np.array([self._aug_points[n] if n < P else verts[n - P] for n in chain])
+
+    def roadmap_path(self, a, b, time_limit: float = 0.2) -> PathResult | None:
+        """Single query on the reused PRM* roadmap (``clearQuery`` keeps the graph)."""
+        if self._roadmap is None:
+            return None
+        planner = self._roadmap[2]
+        planner.clearQuery()
+        path, _ = self._solve(planner, np.asarray(a, float), np.asarray(b, float), time_limit)
+        if path is None:
+            return None
+        return self._finish(self._to_array(path), "prmstar")
+
+    def finish_roadmap_leg(self, waypoints) -> PathResult | None:
+        """Simplify + validate a route taken from :meth:`roadmap_costs`."""
+        return self._finish(np.asarray(waypoints, float), "roadmap")
+
+
+def dense_samples(waypoints, step: float = 0.005) -> np.ndarray:
+    """Samples every ≤ ``step`` m along a path (what validation checks)."""
+    return densify(waypoints, step)

@@ -1,0 +1,125 @@
+#!/usr/bin/env python
+"""Time the per-view perception of one 640×480 stereo pair on one core.
+
+What is timed per pair (images already decoded): detect in the left and the right image
+(Fisher-LDA segmentation, clean-up, splitting, ellipse fits on boundary points that are
+undistorted — the pipeline rectifies *detection points*, not whole images), map the
+detections to rectified pixels, match (Hungarian), triangulate and build the observations
+with covariances.  Whole-image rectification (cv2.remap of both images), which the pipeline
+does not need, is timed separately for reference.
+
+Usage:  .venv/bin/python scripts/bench_perception.py [--pairs N] [--scenario canopy] [--write-docs]
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import re
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.perceive import PerceptionConfig, perceive_images  # noqa: E402
+from pipeline.rig import rectify, rectify_images, thesis_rig  # noqa: E402
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def load_pairs(scenario: str, n: int, seed: int):
+    """(rig, [(view_id, left, right, world_T_left)]) from the simulator, decoded up front."""
+    from pipeline.session import load_session
+    from pipeline.sim import simulate_session
+    out = Path(tempfile.mkdtemp(prefix="bench-perception-"))
+    root = simulate_session(scenario, seed, out / scenario)
+    session = load_session(root if root is not None else out / scenario)
+    pairs = []
+    for view in session.views[:n]:
+        pairs.append((view.id, view.load_left(), view.load_right(), view.world_T_left))
+    return session.rig, pairs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="canopy", help="simulator scenario providing the images")
+    ap.add_argument("--pairs", type=int, default=20, help="distinct stereo pairs")
+    ap.add_argument("--repeat", type=int, default=5, help="timed passes over the pairs")
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--write-docs", action="store_true", help="write the figures into docs/benchmarks.md")
+    args = ap.parse_args(argv)
+
+    cv2.setNumThreads(1)
+    from pipeline.segment import load_model
+    model = load_model()
+    rig, pairs = load_pairs(args.scenario, args.pairs, args.seed)
+    config = PerceptionConfig(method="both")
+    rect = rectify(rig)
+    # warm-up (model LUT, rectification cache, remap maps)
+    for vid, left, right, pose in pairs[:2]:
+        perceive_images(vid, left, right, rig, pose, model, config)
+        rectify_images(rect, left, right)
+
+    times, remap_times, n_dets, n_obs = [], [], [], []
+    for _ in range(args.repeat):
+        for vid, left, right, pose in pairs:
+            t0 = time.perf_counter()
+            res = perceive_images(vid, left, right, rig, pose, model, config)
+            t1 = time.perf_counter()
+            rectify_images(rect, left, right)
+            t2 = time.perf_counter()
+            times.append(1e3 * (t1 - t0))
+            remap_times.append(1e3 * (t2 - t1))
+            n_dets.append(len(res.left_detections) + len(res.right_detections))
+            n_obs.append(len(res.observations))
+    times.sort()
+    med = statistics.median(times)
+    p90 = times[int(0.9 * (len(times) - 1))]
+    remap_med = statistics.median(remap_times)
+    machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, 1 thread"
+    lines = [
+        f"scenario {args.scenario} (seed {args.seed}), {len(pairs)} pairs × {args.repeat} passes, "
+        f"{np.mean(n_dets):.1f} detections (both images) and {np.mean(n_obs):.1f} observations per pair",
+        f"per stereo pair (detect both + rectify points + match + triangulate + covariances): "
+        f"median {med:.2f} ms, p90 {p90:.2f} ms, max {times[-1]:.2f} ms  (goal ≤ 10 ms)",
+        f"for reference, whole-image rectification of both images (cv2.remap, not on the pipeline's path): "
+        f"median {remap_med:.2f} ms",
+        f"machine: {machine}",
+    ]
+    print("\n".join(lines))
+    if args.write_docs:
+        write_docs(lines)
+    return 0
+
+
+def write_docs(lines: list[str]) -> None:
+    path = REPO / "docs" / "benchmarks.md"
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    body = ("## Perception\n\n"
+            "`scripts/bench_perception.py` (one core, `cv2.setNumThreads(1)`, 640×480 simulated pairs, "
+            "images decoded beforehand). The pipeline undistorts and rectifies the detections' points, "
+            "not whole images.\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n")
+    if "## Perception" in text:
+        text = re.sub(r"## Perception\n.*?(?=\n## |\Z)", body.rstrip("\n") + "\n", text, flags=re.S)
+    else:
+        text = text.rstrip("\n") + "\n\n" + body
+    path.write_text(text)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

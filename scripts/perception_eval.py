@@ -1,0 +1,154 @@
+"""Shared helpers of scripts/reproduce_thesis.py and scripts/bench_perception.py: simulated
+sessions, a detector model for them, and per-view estimates scored against the simulator's truth.
+
+Not part of the product (it reads the simulator's ground-truth files)."""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from pipeline.frames import invert_transform, make_transform, quaternion_to_matrix, transform_points
+
+REPO = Path(__file__).resolve().parents[1]
+CACHE = Path("/tmp/citrusmap-perception-eval")
+
+
+def session_dir(name: str, seed: int, **overrides) -> Path:
+    """A simulated session (cached in /tmp by name, seed and options)."""
+    from pipeline.sim import simulate_session
+    tag = "-".join(f"{k}{v}" for k, v in sorted(overrides.items()))
+    out = CACHE / f"{name}-s{seed}{'-' + tag if tag else ''}"
+    if not (out / "session.yaml").is_file():
+        simulate_session(name, seed, out, overwrite=True, **overrides)
+    return out
+
+
+def detector_model():
+    """The shipped simulator model if present, else the default one, else an LDA trained here on
+    a rendered canopy view's id buffer (and say so)."""
+    from pipeline.segment import DetectorModelError, load_model
+    for name in ("sim", None):
+        try:
+            return load_model(name), f"configs/detector-{name or 'default'}.json"
+        except DetectorModelError:
+            continue
+    from pipeline.segment import pixels_from_mask, train_lda
+    from pipeline.sim import build_scenario, render_view
+    spec = build_scenario("canopy", 101, n_views=2)
+    fg, bg = [], []
+    for k, pose in enumerate(spec.true_poses):
+        rv = render_view(spec.scene, spec.rig, pose, k)
+        f, b = pixels_from_mask(rv.left, rv.fruit_ids_left >= 0, max_per_class=50_000)
+        fg.append(f)
+        bg.append(b)
+    return train_lda(np.vstack(fg), np.vstack(bg), "rgb"), "LDA trained on simulated canopy seed 101 (fallback)"
+
+
+def read_true_poses(root: Path) -> dict[str, np.ndarray]:
+    out = {}
+    with open(root / "ground_truth_poses.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            R = quaternion_to_matrix([float(r[k]) for k in ("qw", "qx", "qy", "qz")])
+            out[r["view"]] = make_transform(R, [float(r[k]) for k in ("tx", "ty", "tz")])
+    return out
+
+
+def read_visibility(root: Path) -> dict[tuple[str, str, str], float]:
+    out = {}
+    p = root / "ground_truth_views.csv"
+    if p.is_file():
+        with open(p, newline="") as f:
+            for r in csv.DictReader(f):
+                out[(r["view"], r["camera"], r["fruit"])] = float(r["visible_fraction"])
+    return out
+
+
+@dataclass
+class Scored:
+    """One estimate against the truth.
+
+    err_cam : (3,) estimate − truth in the *reported* left camera frame (what the thesis tables
+        measure: the estimate through the reported pose vs the true position), metres.
+    err_true_cam : (3,) estimate − truth in the *true* left camera frame (perception alone).
+    cov : (3, 3) the estimate's covariance, left camera frame.
+    truth_cam : (3,) truth in the true left camera frame.
+    """
+
+    view: str
+    target: str
+    method: str
+    err_cam: np.ndarray
+    err_true_cam: np.ndarray
+    cov: np.ndarray | None
+    truth_cam: np.ndarray
+    visible: float = 1.0
+
+
+def assign_to_truth(observations, truth_cam: dict[str, np.ndarray], rig, gate_frac: float = 0.8):
+    """Pair each left detection with a true fruit whose centre projects inside its ellipse."""
+    ids = list(truth_cam)
+    dets = {}
+    for o in observations:
+        dets.setdefault(o.det_id, o.left)
+    det_ids = list(dets)
+    if not det_ids or not ids:
+        return {}
+    proj = rig.left.project(np.array([truth_cam[i] for i in ids]), distort=False)
+    cost = np.full((len(det_ids), len(ids)), 1e6)
+    for a, d in enumerate(det_ids):
+        det = dets[d]
+        dist = np.linalg.norm(proj - det.centroid, axis=1)
+        ok = (dist < gate_frac * det.semi_axes[0]) & (np.array([truth_cam[i][2] for i in ids]) > 0)
+        cost[a, ok] = dist[ok]
+    r, c = linear_sum_assignment(cost)
+    return {det_ids[i]: ids[j] for i, j in zip(r, c) if cost[i, j] < 1e6}
+
+
+def score_session(root: Path, config, model, method_label: str | None = None, views=None):
+    """Perceive every view of a simulated session and score the observations against the truth."""
+    from pipeline.perceive import perceive_view
+    from pipeline.session import load_session
+    session = load_session(root)
+    truth = {g.id: g.center for g in session.ground_truth()}
+    true_poses = read_true_poses(root)
+    vis = read_visibility(root)
+    out, results = [], []
+    for view in session.views if views is None else [v for v in session.views if v.id in views]:
+        res = perceive_view(view, session.rig, model, config)
+        results.append(res)
+        left_T_world_true = invert_transform(true_poses[view.id])
+        left_T_world_rep = invert_transform(view.world_T_left)
+        truth_cam = {k: transform_points(left_T_world_true, c) for k, c in truth.items()}
+        pairing = assign_to_truth(res.observations, truth_cam, session.rig)
+        for o in res.observations:
+            t = pairing.get(o.det_id)
+            if t is None:
+                continue
+            label = method_label or o.method
+            if o.method == "statistical" and method_label is None:
+                label = f"statistical-{config.statistical_mode}"
+            out.append(Scored(view.id, t, label,
+                              err_cam=transform_points(left_T_world_rep, o.p_world) - transform_points(left_T_world_rep, truth[t]),
+                              err_true_cam=o.p_left - truth_cam[t], cov=o.cov_left, truth_cam=truth_cam[t],
+                              visible=vis.get((view.id, "left", t), 1.0)))
+    return out, results, session
+
+
+def within_3sigma(scored: list[Scored]) -> tuple[float, float]:
+    """Shares of errors (true camera frame) inside 3σ: (every axis |e_i| ≤ 3σ_i, Mahalanobis
+    d² ≤ 14.16 — the 3-D equivalent of 3σ, 99.73 %)."""
+    axis, maha = [], []
+    for s in scored:
+        if s.cov is None:
+            continue
+        e = s.err_true_cam
+        sd = np.sqrt(np.diag(s.cov))
+        axis.append(bool(np.all(np.abs(e) <= 3 * sd)))
+        maha.append(float(e @ np.linalg.solve(s.cov, e)) <= 14.16)
+    if not axis:
+        return float("nan"), float("nan")
+    return float(np.mean(axis)), float(np.mean(maha))

@@ -1,0 +1,174 @@
+"""Statistical and stereo estimators on analytic silhouettes (exact ellipsoid outlines)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, conic_to_ellipse, detection_cone,
+                               ellipse_to_conic, match_costs, match_detections, match_greedy, match_hungarian,
+                               order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
+                               rectified_rig, statistical_estimate, stereo_estimate, triangulate_pixels)
+from pipeline.rig import thesis_rig
+from pipeline.silhouette import ellipsoid_detection
+
+SPHERE = FruitModel(semi_axes=(0.0445, 0.0445, 0.0445))
+FRUIT = FruitModel()
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return thesis_rig()
+
+
+def right_frame(rig, p_left):
+    return rig.R @ p_left + rig.T
+
+
+def test_conic_round_trip():
+    c, axes, ang = np.array([320.5, 200.25]), np.array([40.0, 25.0]), 0.7
+    c2, axes2, ang2 = conic_to_ellipse(ellipse_to_conic(c, axes, ang) * -3.0)
+    assert np.allclose(c, c2) and np.allclose(axes, axes2) and math.isclose(ang, ang2, abs_tol=1e-9)
+
+
+def test_thesis_mode_is_the_formula(rig):
+    cam = rig.left
+    det = ellipsoid_detection(cam, np.array([0.12, -0.05, 0.9]), [0.0445, 0.0445, 0.0375])
+    est = statistical_estimate(det, cam, FRUIT, mode="thesis")
+    Z = (cam.fx + cam.fy) / 2 * FRUIT.mean_perimeter / det.perimeter
+    x = np.linalg.solve(cam.K, [det.centroid[0], det.centroid[1], 1.0])
+    assert np.allclose(est.p, Z * x / np.linalg.norm(x), rtol=0, atol=1e-15)
+    assert est.range_m == pytest.approx(Z)
+
+
+@pytest.mark.parametrize("centre", [(0.0, 0.0, 0.8), (0.3, 0.2, 0.7), (-0.25, 0.15, 0.4), (0.4, -0.3, 1.5)])
+def test_cone_mode_recovers_sphere_centre_off_axis(rig, centre):
+    c = np.array(centre)
+    det = ellipsoid_detection(rig.left, c, [0.0445] * 3)
+    est = statistical_estimate(det, rig.left, SPHERE)
+    assert np.linalg.norm(est.p - c) < 1e-9
+    # the thesis's formula is biased off-axis and puts the point on the centre's ray only on-axis
+    thesis = statistical_estimate(det, rig.left, SPHERE, mode="thesis")
+    if c[0] != 0:
+        assert np.linalg.norm(thesis.p - c) > 1e-3
+
+
+def test_cone_mode_spheroid_any_orientation(rig):
+    rng = np.random.default_rng(1)
+    errors, minor_errors = [], []
+    for k in range(100):
+        c = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(0.3, 1.5)])
+        R = Rotation.random(random_state=k).as_matrix()
+        det = ellipsoid_detection(rig.left, c, FRUIT.semi_axes, R)
+        est = statistical_estimate(det, rig.left, FRUIT)
+        errors.append(np.linalg.norm(est.p - c) / np.linalg.norm(c))
+        # the minor half-angle with a mean radius is orientation-biased
+        alpha_minor = detection_cone(det, rig.left).half_angles[1]
+        minor_errors.append(abs(0.041 / math.sin(alpha_minor) - np.linalg.norm(c)) / np.linalg.norm(c))
+    assert max(errors) < 0.005
+    assert np.mean(errors) < np.mean(minor_errors) / 5
+
+
+def test_statistical_covariance_along_ray(rig):
+    c = np.array([0.2, 0.1, 0.8])
+    det = ellipsoid_detection(rig.left, c, [0.0445] * 3)
+    est = statistical_estimate(det, rig.left, SPHERE)
+    u = c / np.linalg.norm(c)
+    w, V = np.linalg.eigh(est.cov)
+    assert abs(abs(V[:, 2] @ u) - 1) < 1e-9  # the largest axis is along the ray
+    rel = math.sqrt(w[2]) / np.linalg.norm(c)
+    assert rel == pytest.approx(est.range_sigma_m / est.range_m)
+    assert 0.0337 <= rel < 0.05  # size spread 1.5/44.5 dominates
+
+
+@pytest.mark.parametrize("triangulation", ["midpoint", "opencv", "rectified"])
+def test_stereo_cone_axes_give_centre(rig, triangulation):
+    for c in [np.array([0.0, 0.0, 0.6]), np.array([0.25, -0.15, 0.9]), np.array([-0.3, 0.2, 1.4])]:
+        dl = ellipsoid_detection(rig.left, c, [0.0445] * 3)
+        dr = ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
+        est = stereo_estimate(dl, dr, rig, triangulation=triangulation)
+        assert np.linalg.norm(est.p - c) < 1e-6
+        centroid = stereo_estimate(dl, dr, rig, triangulation=triangulation, centre="centroid")
+        assert np.linalg.norm(centroid.p - c) < 0.02  # close, but biased off-axis
+
+
+def test_stereo_px_reproduces_point(rig):
+    c = np.array([0.1, 0.05, 0.7])
+    dl = ellipsoid_detection(rig.left, c, [0.0445] * 3)
+    dr = ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
+    est = stereo_estimate(dl, dr, rig)
+    rect = rectified_rig(rig)
+    assert np.allclose(rect.R1.T @ rectified_point(est.stereo_px, rect), c, atol=1e-6)
+
+
+def test_rectified_covariance_monte_carlo(rig):
+    rect = rectified_rig(rig)
+    rng = np.random.default_rng(7)
+    for c in [np.array([0.0, 0.0, 0.5]), np.array([0.2, -0.1, 1.2])]:
+        p_rect = rect.R1 @ c
+        uL = rect.P1[0, 0] * p_rect[0] / p_rect[2] + rect.P1[0, 2]
+        uR = rect.P2[0, 0] * (p_rect[0] - rect.baseline) / p_rect[2] + rect.P2[0, 2]
+        v = rect.P1[1, 1] * p_rect[1] / p_rect[2] + rect.P1[1, 2]
+        s = np.array([uL, uR, v])
+        sigma = np.array([0.4, 0.5, 0.3])
+        cov = rectified_covariance(s, sigma, rect)
+        samples = np.array([rectified_point(s + rng.normal(0, sigma), rect) for _ in range(4000)])
+        mc = np.cov(samples.T)
+        assert np.allclose(np.sqrt(np.diag(mc)), np.sqrt(np.diag(cov)), rtol=0.08)
+
+
+def test_hungarian_beats_greedy_where_greedy_fails():
+    cost = np.array([[1.0, 2.0], [1.5, np.inf]])
+    assert match_greedy(cost) == [(0, 0)]  # greedy takes (0,0) and strands left 1
+    assert sorted(match_hungarian(cost)) == [(0, 1), (1, 0)]
+    assert match_hungarian(np.full((2, 3), np.inf)) == []
+
+
+def test_matching_two_fruits_on_nearly_the_same_row(rig):
+    """Greedy (thesis) lets left 0 take the right detection of fruit 1 (nearer row, after a
+    4 px row error) and strands fruit 1, whose only feasible partner that was; Hungarian
+    matches both correctly."""
+    fruits = [np.array([0.20, 0.0, 0.8]), np.array([-0.05, 0.0006, 0.7])]
+    left = [ellipsoid_detection(rig.left, c, [0.0445] * 3) for c in fruits]
+    right = [ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
+             for c in fruits]
+    left[0].centroid = left[0].centroid + [0, 4.0]
+    assert match_detections(left, right, rig, "hungarian") == [(0, 0), (1, 1)]
+    assert match_detections(left, right, rig, "greedy") == [(0, 1)]
+
+
+def test_matching_gates_reject_negative_disparity_and_size(rig):
+    rect = rectified_rig(rig)
+    L = np.array([[300.0, 200.0]])
+    R = np.array([[310.0, 200.0], [250.0, 200.0], [260.0, 200.0]])
+    cost = match_costs(L, R, np.array([30.0]), np.array([30.0, 60.0, 31.0]), rect)
+    assert not np.isfinite(cost[0, 0])  # negative disparity
+    assert not np.isfinite(cost[0, 1])  # size mismatch
+    assert np.isfinite(cost[0, 2])
+
+
+def test_block_statistical_and_corners(rig):
+    cam = rig.left
+    corners3 = np.array([[-0.044, -0.037, 0.6], [0.044, -0.037, 0.6], [0.044, 0.037, 0.6], [-0.044, 0.037, 0.6]])
+    corners3 = corners3 + [0.05, 0.02, 0]
+    uv = cam.project(corners3, distort=False)
+    p = block_statistical(uv[[2, 0, 3, 1]], cam, 0.324)
+    assert np.linalg.norm(p - corners3.mean(axis=0)) / 0.6 < 0.01
+    assert np.allclose(order_corners(uv[[2, 0, 3, 1]]), uv)
+    uvr = rig.right.project(corners3 @ rig.R.T + rig.T, distort=False)
+    assert np.allclose(triangulate_pixels(uv, uvr, rig), corners3, atol=1e-9)
+    assert np.allclose(triangulate_pixels(uv, uvr, rig, method="opencv"), corners3, atol=1e-6)
+
+
+def test_ramanujan_circle():
+    assert ramanujan_perimeter(1.0, 1.0) == pytest.approx(2 * math.pi)
+
+
+def test_noise_model_grows_with_occlusion(rig):
+    det = ellipsoid_detection(rig.left, np.array([0, 0, 0.8]), [0.0445] * 3)
+    nm = NoiseModel()
+    s_full = nm.centroid_sigma(det)
+    det.visible_fraction = 0.5
+    assert nm.centroid_sigma(det) > 3 * s_full

@@ -1,0 +1,92 @@
+"""Evaluation metrics on synthetic maps with known errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion.model import MapFruit
+from pipeline.evaluate import (CHI2_3DOF_3SIGMA, detection_scores, evaluate_map, match_points,
+                               read_truth_views, reference_view, report_markdown, write_plots)
+from pipeline.frames import look_at
+from pipeline.session import GroundTruthFruit, View
+
+
+def _view(vid, eye, target):
+    return View(vid, None, None, look_at(eye, target))
+
+
+def test_match_points_gate_and_one_to_one():
+    truth = np.array([[0, 0, 0], [0.1, 0, 0], [1, 1, 1]], float)
+    est = np.array([[0.09, 0, 0], [0.001, 0, 0], [0.5, 0.5, 0.5], [0.095, 0, 0]])
+    m = {tuple(p) for p in match_points(est, truth, gate=0.045)}
+    # each truth at most once; the far estimate stays unmatched; est 0 or 3 takes truth 1
+    assert (1, 0) in m and (2, 2) not in m
+    assert len(m) == 2 and len({j for _, j in m}) == 2
+    assert match_points(np.zeros((0, 3)), truth, 0.05).shape == (0, 2)
+
+
+def test_depth_is_z_of_reference_camera_and_metrics():
+    # camera at origin looking along world +y; fruit 1 m in front: depth axis = world y
+    views = [_view("near", [0, 0, 0.5], [0, 1, 0.5]), _view("far", [0, -1, 0.5], [0, 1, 0.5])]
+    truth = [GroundTruthFruit("t0", np.array([0.0, 1.0, 0.5])), GroundTruthFruit("t1", np.array([0.2, 1.0, 0.5])),
+             GroundTruthFruit("t2", np.array([2.0, 2.0, 2.0]))]  # t2 is never mapped
+    cov = np.diag([1e-6, 1e-4, 1e-6])  # σ_y = 10 mm
+    fruits = [
+        MapFruit("F0", truth[0].center + [0, 0.010, 0], cov, "confirmed", 2, "near", "near",
+                 seen_from=np.array([[0, 0, 0.5]])),
+        MapFruit("F1", truth[1].center + [0.0025, -0.020, 0], cov, "tentative", 1, "near", "near",
+                 seen_from=np.array([[0, 0, 0.5], [0, -1, 0.5]])),
+        MapFruit("F2", np.array([5.0, 5, 5]), cov, "confirmed", 1, "far", "far"),  # a false fruit
+        MapFruit("F3", truth[0].center, cov, "picked", 3, "near", "near"),  # not evaluated
+    ]
+    ev = evaluate_map(fruits, truth, views)
+    s = ev.summary()
+    assert s["n_map"] == 3 and s["n_matched"] == 2 and s["count_error"] == 0
+    assert s["map_recall"] == pytest.approx(2 / 3) and s["map_precision"] == pytest.approx(2 / 3)
+    errs = {e.truth_id: e for e in ev.errors}
+    assert errs["t0"].view == "near"
+    assert errs["t0"].depth == pytest.approx(1.0)
+    assert errs["t0"].error_cam[2] == pytest.approx(0.010)  # depth error along camera z
+    assert errs["t1"].depth_error_pct == pytest.approx(2.0)
+    assert s["depth_error_pct"] == pytest.approx(1.5)
+    assert s["mae_cam_mm"][0] == pytest.approx(1.25)  # |eX| 0 and 2.5 mm
+    # Mahalanobis: t0 (1σ) inside, t1 (x 2.5σ, y 2σ) → 6.25 + 4 = 10.25 < 14.16 inside
+    assert errs["t1"].mahalanobis2 == pytest.approx(10.25)
+    assert s["within_3sigma_mahalanobis"] == 1.0 and s["within_3sigma_axes"] == 1.0
+    md = report_markdown(ev)
+    assert "mean depth error" in md and "1.500 %" in md and "Definitions" in md
+
+
+def test_reference_view_falls_back_to_views_that_see_the_fruit():
+    from pipeline.rig import thesis_rig
+    views = [_view("behind", [0, 2, 0.5], [0, 3, 0.5]), _view("front", [0, 0, 0.5], [0, 1, 0.5])]
+    # the 'behind' camera is nearer but looks away from the fruit
+    assert reference_view(np.array([0, 1.2, 0.5]), np.zeros((0, 3)), views, thesis_rig()).id == "front"
+
+
+def test_truth_views_and_detection_scores(tmp_path):
+    p = tmp_path / "ground_truth_views.csv"
+    p.write_text("view,id,visible_fraction,u,v,radius_px\n"
+                 "v0,f0,1.0,100,100,30\nv0,f1,0.3,300,100,30\nv0,f2,0.8,500,100,30\nv1,f0,0.0,,,\n")
+    rows = read_truth_views(p)
+    assert len(rows) == 4 and rows[3]["u"] is None
+    dets = {"v0": np.array([[102, 99], [301, 101], [600, 400]]), "v1": np.zeros((0, 2))}
+    d = detection_scores(dets, rows)
+    # f0 found, f2 missed; f1 (30 % visible) found but not required; one detection is false
+    assert (d["tp"], d["fn"], d["fp"]) == (1, 1, 1)
+    assert d["recall"] == 0.5 and d["precision"] == 0.5
+
+
+def test_plots_written(tmp_path):
+    views = [_view("v", [0, 0, 0.5], [0, 1, 0.5])]
+    rng = np.random.default_rng(1)
+    truth = [GroundTruthFruit(f"t{i}", np.array([rng.uniform(-0.3, 0.3), rng.uniform(0.6, 1.4), 0.5]))
+             for i in range(10)]
+    fruits = [MapFruit(f"F{i}", t.center + rng.normal(0, 0.003, 3), np.eye(3) * 9e-6, "confirmed", 2, "v", "v")
+              for i, t in enumerate(truth)]
+    ev = evaluate_map(fruits, truth, views)
+    files = write_plots(ev, tmp_path, truth=truth, fruits=fruits)
+    assert len(files) == 3
+    for name in files.values():
+        assert (tmp_path / name).stat().st_size > 5000
+    assert ev.summary()["within_3sigma_mahalanobis"] > 0.8

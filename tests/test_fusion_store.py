@@ -1,0 +1,117 @@
+"""The map store: schema, clouds, exports, CLI, and a real SIGKILL during ingests."""
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fusion.export import CSV_HEADER, read_fruits_csv, write_json, write_ply
+from fusion.mapper import Mapper
+from fusion.store import MapStore, MapStoreError
+from fusion.synthetic import synthetic_scenario
+from pipeline.cli import main
+
+
+def _small_map(path, n_views=3):
+    rig, centres, views = synthetic_scenario(seed=7, n_fruits=10, n_views=n_views)
+    with MapStore(path) as store:
+        mapper = Mapper(store, rig)
+        for v, _, obs, _ in views:
+            mapper.ingest(v, obs)
+    return centres
+
+
+def test_clouds_roundtrip_and_schema_checks(tmp_path):
+    path = tmp_path / "m.sqlite"
+    with MapStore(path) as store:
+        assert store.get_cloud("leaves") is None
+        pts = np.random.default_rng(0).normal(size=(100, 3))
+        store.put_cloud("leaves", pts)
+        got = store.get_cloud("leaves")
+        assert got.dtype == np.float32 and got.shape == (100, 3)
+        assert np.allclose(got, pts, atol=1e-6)
+        store.put_cloud("leaves", pts[:5])
+        assert store.get_cloud("leaves").shape == (5, 3)
+    con = sqlite3.connect(path)
+    con.execute("PRAGMA user_version=99")
+    con.close()
+    with pytest.raises(MapStoreError, match="newer"):
+        MapStore(path)
+    bad = tmp_path / "bad.sqlite"
+    bad.write_text("not a database at all" * 100)
+    with pytest.raises(MapStoreError, match="bad.sqlite"):
+        MapStore(bad)
+
+
+def test_export_and_cli(tmp_path, capsys):
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    csv_path, ply, js = tmp_path / "fruits.csv", tmp_path / "map.ply", tmp_path / "map.json"
+    assert main(["export", "--db", str(db), "--csv", str(csv_path), "--ply", str(ply), "--json", str(js)]) == 0
+    assert csv_path.read_text().splitlines()[0] == ",".join(CSV_HEADER)
+    rows = read_fruits_csv(csv_path)
+    assert len(rows) == 10 and all(r["status"] == "confirmed" and 0 < r["sx"] < 0.01 for r in rows)
+    assert ply.read_text().startswith("ply\n") and "element vertex 10" in ply.read_text()
+    assert main(["pick", rows[0]["id"], "--db", str(db)]) == 0
+    assert main(["pick", "F9999", "--db", str(db)]) == 2
+    assert "F9999" in capsys.readouterr().err
+    with MapStore(db) as store:
+        status = store.fruit_status()
+        assert status[rows[0]["id"]] == "picked"
+        assert len(store.fruits(include_picked=False)) == 9
+    assert main(["export", "--db", str(tmp_path / "nope.sqlite"), "--csv", str(csv_path)]) == 2
+
+
+KILL_CHILD = r"""
+import sys, time
+from fusion.mapper import Mapper
+from fusion.store import MapStore
+from fusion.synthetic import synthetic_scenario
+rig, _, views = synthetic_scenario(seed=9, n_fruits=20, n_views=12)
+with MapStore(sys.argv[1]) as store:
+    mapper = Mapper(store, rig)
+    print("ready", flush=True)
+    for v, _, obs, _ in views:
+        r = mapper.ingest(v, obs, on_before_commit=lambda: time.sleep(float(sys.argv[2])))
+        if not r.skipped:
+            print("committed", v.id, flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_sigkill_during_ingest_keeps_committed_views(tmp_path):
+    db = tmp_path / "killed.sqlite"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    rng = np.random.default_rng(0)
+    committed: list[str] = []
+    for attempt in range(3):
+        child = subprocess.Popen([sys.executable, "-c", KILL_CHILD, str(db), "0.15"], stdout=subprocess.PIPE,
+                                 text=True, env=env)
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(rng.uniform(0.2, 0.6))  # lands inside a transaction most of the time (0.15 s sleep in it)
+        child.send_signal(signal.SIGKILL)
+        out, _ = child.communicate()
+        committed += [line.split()[1] for line in out.splitlines() if line.startswith("committed")]
+        with MapStore(db) as store:
+            stored = [v.view_id for v in store.views()]
+            # Every view reported committed is there, at most one more (killed between COMMIT and print).
+            assert stored[:len(committed)] == committed and len(stored) - len(committed) <= 1
+            committed = stored
+            n_obs = dict(store.db.execute("SELECT view_idx, COUNT(*) FROM observations GROUP BY view_idx"))
+            assert all(n_obs.get(v.index, 0) == v.n_observations for v in store.views())
+            Mapper(store)  # the graph rebuilds from what is stored
+    # Finish the run and compare with an uninterrupted one.
+    subprocess.run([sys.executable, "-c", KILL_CHILD, str(db), "0"], check=True, capture_output=True, env=env)
+    clean = tmp_path / "clean.sqlite"
+    subprocess.run([sys.executable, "-c", KILL_CHILD, str(clean), "0"], check=True, capture_output=True, env=env)
+    with MapStore(db) as a, MapStore(clean) as b:
+        fa = {f.id: f.position for f in a.fruits(include_lost=True)}
+        fb = {f.id: f.position for f in b.fruits(include_lost=True)}
+        assert fa.keys() == fb.keys() and len(a.views()) == len(b.views()) == 12
+        assert max(np.linalg.norm(fa[k] - fb[k]) for k in fa) < 1e-3

@@ -1,0 +1,131 @@
+"""Per-view perception: detections → observations, CSV round trip, bad images, a simulated session."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.frames import look_at, transform_points
+from pipeline.observations_io import (COLUMNS, ObservationsFileError, read_observations,
+                                      write_observations)
+from pipeline.perceive import PerceptionConfig, estimate_view, perceive_images
+from pipeline.rig import thesis_rig
+from pipeline.silhouette import ellipsoid_detection
+
+FRUITS = [np.array([0.05, 0.02, 0.7]), np.array([-0.15, -0.05, 0.9]), np.array([0.1, 0.07, 0.5])]
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return thesis_rig()
+
+
+def detections(rig, fruits):
+    left = [ellipsoid_detection(rig.left, c, [0.0445] * 3) for c in fruits]
+    right = [ellipsoid_detection(rig.right, rig.R @ c + rig.T, [0.0445] * 3, rotation=rig.R, name="right")
+             for c in fruits]
+    return left, right
+
+
+def test_estimate_view_methods(rig):
+    world_T_left = look_at([0.0, -1.0, 1.0], [0.0, 0.0, 1.0])
+    left, right = detections(rig, FRUITS)
+    right = right[::-1]  # the matcher must sort this out
+    obs, matches = estimate_view("v0", left, right, rig, world_T_left, PerceptionConfig(method="both"))
+    assert sorted(matches) == [(0, 2), (1, 1), (2, 0)]
+    assert len(obs) == 6 and {o.method for o in obs} == {"stereo", "statistical"}
+    for o in obs:
+        truth = FRUITS[o.det_id]
+        assert np.linalg.norm(o.p_left - truth) < 0.035  # size prior 1.5 mm ⇒ statistical within ~3 %
+        assert np.allclose(o.p_world, transform_points(world_T_left, o.p_left))
+        R = world_T_left[:3, :3]
+        assert np.allclose(o.cov_world, R @ o.cov_left @ R.T)
+        assert np.all(np.linalg.eigvalsh(o.cov_left) > 0)
+        assert o.bearing_px.shape == (2,) and o.bearing_sigma_px > 0
+        if o.method == "stereo":
+            assert np.linalg.norm(o.p_left - truth) < 1e-6
+            assert o.right is not None and o.stereo_px.shape == (3,) and np.all(o.stereo_sigma_px > 0)
+            assert o.range_m is None
+        else:
+            assert o.right is None and o.stereo_px is None and o.range_sigma_m > 0
+    best, _ = estimate_view("v0", left[:2], right[2:], rig, world_T_left, PerceptionConfig(method="best"))
+    assert [o.method for o in best] == ["stereo", "statistical"]  # only fruit 0 is in the right list
+    stat, m = estimate_view("v0", left, None, rig, world_T_left, PerceptionConfig(method="stereo"))
+    assert stat == [] and m == []
+
+
+def test_csv_round_trip(tmp_path, rig):
+    world_T_left = look_at([0.1, -1.0, 1.2], [0.0, 0.0, 1.0])
+    left, right = detections(rig, FRUITS)
+    obs, _ = estimate_view("view 1", left, right, rig, world_T_left, PerceptionConfig(method="both"))
+    path = write_observations(tmp_path / "out" / "observations.csv", obs)
+    assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
+    recs = read_observations(path)
+    assert len(recs) == len(obs)
+    for r, o in zip(recs, obs):
+        assert (r.view, r.det, r.method) == (o.view_id, o.det_id, o.method)
+        assert np.allclose(r.xyz, o.p_world, atol=1e-6)
+        assert np.allclose(r.sigma, np.sqrt(np.diag(o.cov_world)), atol=1e-6)
+        assert np.allclose([r.u, r.v], o.left.raw_centroid, atol=1e-3)
+        assert r.major_px == pytest.approx(o.left.semi_axes[0], abs=1e-3)
+    bad = tmp_path / "bad.csv"
+    bad.write_text(",".join(COLUMNS) + "\nv0,0,stereo,1,2,3,4,5,x,7,8,9,10,11,0.5\n")
+    with pytest.raises(ObservationsFileError, match="line 2: column 'x'"):
+        read_observations(bad)
+    with pytest.raises(ObservationsFileError, match="not found"):
+        read_observations(tmp_path / "missing.csv")
+
+
+@pytest.fixture(scope="module")
+def orange_model():
+    from pipeline.segment import train_lda
+    rng = np.random.default_rng(0)
+    fruit = np.clip(rng.normal([20, 120, 230], 12, (500, 3)), 0, 255)  # BGR orange
+    background = np.clip(np.vstack([rng.normal([40, 110, 40], 20, (400, 3)),
+                                    rng.normal([60, 60, 60], 30, (400, 3))]), 0, 255)
+    return train_lda(fruit, background)
+
+
+def draw_pair(rig, fruits, background=(40, 100, 40)):
+    """Flat-shaded orange discs drawn from the exact silhouettes (raw pixels) of both cameras."""
+    from pipeline.overlay import ellipse_raw_outline
+    images = []
+    for cam, name in ((rig.left, "left"), (rig.right, "right")):
+        img = np.zeros((480, 640, 3), np.uint8)
+        img[:] = background
+        for c in fruits:
+            p = c if name == "left" else rig.R @ c + rig.T
+            det = ellipsoid_detection(cam, p, [0.0445] * 3, rotation=None if name == "left" else rig.R)
+            import cv2
+            poly = np.round(ellipse_raw_outline(det, cam, 180) * 16).astype(np.int32)
+            cv2.fillPoly(img, [poly], (20, 120, 230), cv2.LINE_8, 4)
+        images.append(img)
+    return images
+
+
+def test_perceive_images_on_drawn_fruit(rig, orange_model):
+    left, right = draw_pair(rig, FRUITS)
+    res = perceive_images("v0", left, right, rig, np.eye(4), orange_model,
+                          PerceptionConfig(method="both", keep_masks=True))
+    assert len(res.left_detections) == 3 and len(res.matches) == 3
+    assert res.left_mask is not None and res.left_mask.dtype == np.uint8 and res.left_mask.shape == (480, 640)
+    for o in res.observations:
+        truth = min(FRUITS, key=lambda c: np.linalg.norm(c - o.p_left))
+        err = np.linalg.norm(o.p_left - truth)
+        assert err < (0.01 if o.method == "stereo" else 0.04), (o.method, err)
+        assert err < 3 * np.sqrt(np.linalg.eigvalsh(o.cov_left).max()) + 1e-3
+
+
+@pytest.mark.parametrize("kind", ["black", "saturated", "no fruit", "one pixel"])
+def test_bad_images_give_empty_results(rig, orange_model, kind):
+    img = np.zeros((480, 640, 3), np.uint8)
+    if kind == "saturated":
+        img[:] = 255
+    elif kind == "no fruit":
+        img[:] = (40, 100, 40)
+    elif kind == "one pixel":
+        img[:] = (40, 100, 40)
+        img[240, 320] = (20, 120, 230)
+    res = perceive_images("v", img, img.copy(), rig, np.eye(4), orange_model, PerceptionConfig(keep_masks=True))
+    assert res.observations == [] and res.matches == []
+    res = perceive_images("v", None, None, rig, np.eye(4), orange_model)
+    assert res.observations == []
