@@ -216,6 +216,17 @@ class FruitGraph:
             return np.asarray(self._batch_marginals.marginalCovariance(L(j)))
         return np.asarray(self.isam.marginalCovariance(L(j)))
 
+    def point_covariances(self, js: list[int]) -> dict[int, np.ndarray]:
+        """Marginal covariances of several landmarks at once (one joint marginal: much cheaper
+        than one ``marginalCovariance`` call each on an ISAM2 Bayes tree)."""
+        js = sorted(set(int(j) for j in js))
+        if not js:
+            return {}
+        if self._batch_marginals is not None or len(js) == 1:
+            return {j: self.point_covariance(j) for j in js}
+        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector([L(j) for j in js]))
+        return {j: np.asarray(joint.at(L(j), L(j))) for j in js}
+
     def batch_optimize(self, max_iterations: int = 100) -> None:
         """Levenberg–Marquardt over every factor, from the current estimate; marginals by ``Marginals``."""
         params = gtsam.LevenbergMarquardtParams()

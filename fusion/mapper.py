@@ -86,6 +86,7 @@ class _Fruit:
     position: np.ndarray
     covariance: np.ndarray
     picked_at: float | None = None
+    cov_text: str | None = None  # JSON of ``covariance`` as last written, reset when it changes
 
     @property
     def radius(self) -> float:
@@ -346,9 +347,11 @@ class Mapper:
         for f in self.fruits.values():
             if self.graph.has_point(f.landmark):
                 f.position = self.graph.point(f.landmark)
+        touched = [f for f in touched if f.id in self.fruits and self.graph.has_point(f.landmark)]
+        covariances = self.graph.point_covariances([f.landmark for f in touched])
         for f in touched:
-            if f.id in self.fruits and self.graph.has_point(f.landmark):
-                f.covariance = self.graph.point_covariance(f.landmark)
+            f.covariance = covariances[f.landmark]
+            f.cov_text = None
 
     def _merge_duplicates(self, touched) -> tuple[list[tuple[str, str]], list[tuple[int, int, float]]]:
         """Merge pairs of active fruits closer than ``merge_distance_m`` never seen in one view.
@@ -360,13 +363,15 @@ class Mapper:
         merged: list[tuple[str, str]] = []
         links: list[tuple[int, int, float]] = []
         gone: set[str] = set()
+        if not active:
+            return merged, links
+        active_pos = np.array([g.position for g in active])
         for f in sorted(touched, key=lambda f: f.id):
             if f.id in gone or f.status not in ("tentative", "confirmed"):
                 continue
-            for g in active:
-                if g.id == f.id or g.id in gone or f.id in gone:
-                    continue
-                if np.linalg.norm(f.position - g.position) >= cfg.merge_distance_m or (f.views & g.views):
+            near = np.flatnonzero(np.linalg.norm(active_pos - f.position, axis=1) < cfg.merge_distance_m)
+            for g in (active[n] for n in near):
+                if g.id == f.id or g.id in gone or f.id in gone or (f.views & g.views):
                     continue
                 keep, drop = (f, g) if _fruit_number(f.id) < _fruit_number(g.id) else (g, f)
                 links.append((keep.landmark, drop.landmark, cfg.merge_sigma_m))
@@ -426,19 +431,22 @@ class Mapper:
                      None if o.range_sigma_m is None else float(o.range_sigma_m),
                      *(float(x) for x in o.p_world), cov_to_json(o.cov_world), float(o.quality),
                      self._radius(o) if j is not None else None))
+            rows = []
             for f in self.fruits.values():
                 radius = f.radius if f.radius_n else self.config.default_radius_m
-                db.execute(
+                if f.cov_text is None:
+                    f.cov_text = cov_to_json(f.covariance)
+                rows.append((f.id, *(float(x) for x in f.position), f.cov_text, f.status, f.first_seen,
+                             f.last_seen, len(f.views), f.epoch, f.landmark, radius, f.n_missed, f.picked_at))
+            db.executemany(
                     "INSERT INTO fruits(id, x, y, z, cov, status, first_seen, last_seen, n_views, epoch, landmark, "
                     "radius, n_missed, picked_at) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?) ON CONFLICT(id) DO UPDATE SET "
                     "x=excluded.x, y=excluded.y, z=excluded.z, cov=excluded.cov, "
                     "status=CASE WHEN fruits.status='picked' THEN 'picked' ELSE excluded.status END, "
                     "last_seen=excluded.last_seen, n_views=excluded.n_views, epoch=excluded.epoch, "
-                    "landmark=excluded.landmark, radius=excluded.radius, n_missed=excluded.n_missed",
-                    (f.id, *(float(x) for x in f.position), cov_to_json(f.covariance), f.status, f.first_seen,
-                     f.last_seen, len(f.views), f.epoch, f.landmark, radius, f.n_missed, f.picked_at))
-            for i in list(self._view_index) + [idx]:
-                db.execute("UPDATE views SET fused_pose=? WHERE idx=?", (pose_to_json(self.graph.pose(i)), i))
+                    "landmark=excluded.landmark, radius=excluded.radius, n_missed=excluded.n_missed", rows)
+            db.executemany("UPDATE views SET fused_pose=? WHERE idx=?",
+                           [(pose_to_json(self.graph.pose(i)), i) for i in list(self._view_index) + [idx]])
             self.store.set_meta("next_fruit", self._next_fruit)
             self.store.set_meta("next_landmark", self._next_landmark)
             self.store.set_meta("next_view", idx + 1)
@@ -462,6 +470,7 @@ class Mapper:
                 if self.graph.has_point(f.landmark):
                     f.position = self.graph.point(f.landmark)
                     f.covariance = self.graph.point_covariance(f.landmark)
+                    f.cov_text = None
                     db.execute("UPDATE fruits SET x=?, y=?, z=?, cov=? WHERE id=?",
                                (*(float(x) for x in f.position), cov_to_json(f.covariance), f.id))
             for i in self._view_index:

@@ -130,12 +130,12 @@ def random_canopy(n: int, rng: np.random.Generator, center=(0.0, 0.0, 1.0), exte
                   min_separation: float = 0.085) -> np.ndarray:
     """(n, 3) fruit centres in a box, at least ``min_separation`` apart (touching allowed)."""
     center = np.asarray(center, float)
-    pts: list[np.ndarray] = []
+    pts = np.zeros((0, 3))
     while len(pts) < n:
         p = center + rng.uniform(-0.5, 0.5, 3) * extent
-        if all(np.linalg.norm(p - q) >= min_separation for q in pts):
-            pts.append(p)
-    return np.array(pts)
+        if not len(pts) or np.min(np.linalg.norm(pts - p, axis=1)) >= min_separation:
+            pts = np.vstack([pts, p])
+    return pts
 
 
 def synthetic_scenario(seed: int = 0, n_fruits: int = 30, n_views: int = 8, method: str = "stereo",

@@ -206,17 +206,12 @@ def verification_pose(fruit_position: np.ndarray, scan_poses: list[np.ndarray], 
     return make_transform(R, fruit_position - R[:, 2] * z)
 
 
-def _plan(fruits, workspace, start, drop=None):
-    """Plan with ``planning.planner`` and return (plan, dict for plan.json and the log)."""
-    from planning.planner import plan_picking
-    plan = plan_picking(fruits, workspace, start, drop)
-    return plan, plan_as_dict(plan)
-
-
 def plan_as_dict(plan) -> dict:
     """A plan object or dict as plain JSON-able data (keys: order, legs, skipped, total_length …)."""
     if isinstance(plan, dict):
         d = plan
+    elif hasattr(plan, "to_json"):
+        return json.loads(plan.to_json())
     elif hasattr(plan, "to_dict"):
         d = plan.to_dict()
     else:
@@ -268,6 +263,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from fusion.mapper import Mapper
     from fusion.store import MapStore
     from planning.obstacles import Workspace, canopy_cloud_from_session
+    from planning.planner import PickingPlanner
 
     from .evaluate import evaluate_map, read_truth_views
     from .perceive import PerceptionConfig, perceive_view
@@ -367,14 +363,22 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             scan_poses = [v.world_T_left for v in scan_views]
             start = np.mean([T[:3, 3] for T in scan_poses], axis=0)
 
-            def plan_now():
+            planner = PickingPlanner(Workspace.from_fruits([], canopy=canopy, ee_radius=config.ee_radius_m))
+            current = {"plan": None}
+
+            def plan_now(picked_id: str | None = None):
+                """Plan (first time) or replan after a pick, reusing the planner's leg costs."""
                 live = store.fruits(include_picked=False)
-                ws = Workspace.from_fruits(live, canopy=canopy, ee_radius=config.ee_radius_m)
-                plan, pd = _plan(live, ws, start)
+                plan = current["plan"]
+                if plan is None or picked_id is None:
+                    plan = planner.plan(live, start)
+                else:
+                    plan = planner.replan_after_pick(plan, picked_id, live)
+                current["plan"] = plan
+                pd = plan_as_dict(plan)
                 (out / "plan.json").write_text(json.dumps(pd, indent=1))
-                by_id = {f.id: f for f in live}
-                order, legs, targets, skipped = _plan_parts(pd, by_id)
-                log.log_plan(legs, order, targets, start=start)
+                order, legs, targets, skipped = _plan_parts(pd, {f.id: f for f in live})
+                log.log_plan(legs, order, targets, start=np.asarray(pd.get("start", start), float))
                 return order, skipped
 
             order, skipped = plan_now()
@@ -436,7 +440,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 log.log_map(store.fruits(include_lost=True))
                 log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
                               [f.semi_axes for f in scene.fruits])
-                order, skipped = plan_now()
+                order, skipped = plan_now(fid)
                 bar.update(1)
                 bar.total = max(bar.total or 0, step_no + len(order))
             bar.close()

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import cv2
 import numpy as np
 
@@ -70,16 +72,16 @@ class DetectorConfig:
     distance_m: tuple[float, float] = (0.25, 1.6)
     scale: float = 1.0
     open_frac: float = 0.12
-    close_frac: float = 0.12
+    close_frac: float = 0.3
     min_area_frac: float = 0.2
     max_fruits_per_blob: float = 12.0
-    peak_min_frac: float = 0.45
-    peak_merge: float = 1.0
+    peak_min_frac: float = 0.7
+    peak_merge: float = 1.5
     concavity_frac: float = 0.12
     ransac_iters: int = 40
     inlier_px: float = 1.2
-    min_major_frac: float = 0.8
-    max_aspect: float = 2.2
+    min_major_frac: float = 1.0
+    max_aspect: float = 1.6
     min_visible: float = 0.3
     min_fill: float = 0.35
     seed: int = 0
@@ -154,20 +156,19 @@ def fit_ellipse_direct(points: np.ndarray):
         (cx, cy), (w, h), ang = cv2.fitEllipseDirect(p)
     except cv2.error:
         return None
-    if not (np.isfinite([cx, cy, w, h, ang]).all() and w > 0 and h > 0):
+    if not (math.isfinite(cx + cy + w + h + ang) and w > 0 and h > 0):
         return None
-    ang = np.deg2rad(ang)
+    ang = math.radians(ang)
     if w >= h:
-        axes, angle = np.array([w, h]) / 2, ang
+        axes, angle = np.array([w / 2, h / 2]), ang
     else:
-        axes, angle = np.array([h, w]) / 2, ang + np.pi / 2
-    return np.array([cx, cy], float), axes.astype(float), _wrap_angle(angle)
+        axes, angle = np.array([h / 2, w / 2]), ang + math.pi / 2
+    return np.array([cx, cy]), axes, _wrap_angle(angle)
 
 
 def _wrap_angle(a: float) -> float:
-    """Angle of an axis (period π) into (−π/2, π/2]."""
-    a = (a + np.pi / 2) % np.pi - np.pi / 2
-    return float(np.pi / 2 if np.isclose(a, -np.pi / 2) else a)
+    """Angle of an axis (period π) into [−π/2, π/2)."""
+    return float((a + math.pi / 2) % math.pi - math.pi / 2)
 
 
 def ellipse_distance(points: np.ndarray, centre, axes, angle) -> np.ndarray:
@@ -199,38 +200,45 @@ def _angular_coverage(points, centre, axes, angle) -> float:
     return float(len(np.unique(bins)) / _ANGLE_BINS)
 
 
-def _robust_fit(free: np.ndarray, all_pts: np.ndarray, tol: float, radius_range, iters: int, rng):
+def _robust_fit(points: np.ndarray, free: np.ndarray, tol: float, radius_range, iters: int, rng):
     """RANSAC over Fitzgibbon fits of the free boundary points.
 
     Score = inliers among free points − 2 × boundary points (any kind) lying more than
     2·tol outside the ellipse: the visible part of a fruit lies inside its outline.
-    Returns (centre, axes, angle, inlier mask over ``free``) or None.
+    Stops early once a hypothesis explains 85 % of the free points.
+
+    Parameters
+    ----------
+    points : (M, 2) all boundary points.
+    free : (M,) bool, the points that are not occluder edges (hypotheses are drawn from these).
+
+    Returns
+    -------
+    (centre, axes, angle, inlier mask over ``points``) or None.
     """
     r_lo, r_hi = radius_range
+    free_pts = points[free]
+    n_free = len(free_pts)
 
     def score(model):
         centre, axes, angle = model
         if not (r_lo <= axes[1] and axes[0] <= r_hi):
             return -np.inf, None
-        d_free = ellipse_distance(free, centre, axes, angle)
-        inl = np.abs(d_free) <= tol
-        outside = np.count_nonzero(ellipse_distance(all_pts, centre, axes, angle) > 2 * tol)
-        return np.count_nonzero(inl) - 2.0 * outside, inl
+        d = ellipse_distance(points, centre, axes, angle)
+        inl = (np.abs(d) <= tol) & free
+        return np.count_nonzero(inl) - 2.0 * np.count_nonzero(d > 2 * tol), inl
 
     best, best_score, best_inl = None, -np.inf, None
-    first = fit_ellipse_direct(free)
+    first = fit_ellipse_direct(free_pts)
     if first is not None:
         best_score, best_inl = score(first)
         best = first
-        if best_inl is not None and best_inl.mean() > 0.9:
-            iters = 0  # the whole free boundary is one ellipse: no need to sample
-    n = len(free)
     k = 6
-    if n >= k:
+    if n_free >= k:
         for _ in range(iters):
-            # samples of nearby-but-spread points: a random start and points along the contour
-            sample = free[rng.choice(n, k, replace=False)]
-            model = fit_ellipse_direct(sample)
+            if best_inl is not None and np.count_nonzero(best_inl) >= 0.85 * n_free:
+                break
+            model = fit_ellipse_direct(free_pts[rng.choice(n_free, k, replace=False)])
             if model is None:
                 continue
             sc, inl = score(model)
@@ -238,7 +246,7 @@ def _robust_fit(free: np.ndarray, all_pts: np.ndarray, tol: float, radius_range,
                 best, best_score, best_inl = model, sc, inl
     if best is None or best_inl is None or np.count_nonzero(best_inl) < 5:
         return None
-    refit = fit_ellipse_direct(free[best_inl])
+    refit = fit_ellipse_direct(points[best_inl])
     if refit is not None:
         sc, inl = score(refit)
         if sc >= best_score:
@@ -255,7 +263,7 @@ def _disc(radius: int) -> np.ndarray:
 
 
 def clean_mask(mask: np.ndarray, r_min: float, config: DetectorConfig) -> np.ndarray:
-    """Opening (removes specks and thin bridges) then closing (fills small holes)."""
+    """Opening (removes specks and thin bridges), closing (bridges small gaps), hole filling."""
     out = mask
     ro = int(round(config.open_frac * r_min))
     rc = int(round(config.close_frac * r_min))
@@ -263,6 +271,11 @@ def clean_mask(mask: np.ndarray, r_min: float, config: DetectorConfig) -> np.nda
         out = cv2.morphologyEx(out, cv2.MORPH_OPEN, _disc(ro))
     if rc >= 1:
         out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, _disc(rc))
+    # fill holes (specular highlights, a twig across the fruit): fruit are solid
+    contours, _ = cv2.findContours(out, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if contours:
+        out = out.copy()
+        cv2.drawContours(out, contours, -1, 255, -1)
     return out
 
 
@@ -457,12 +470,12 @@ def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera,
         inl = np.abs(ellipse_distance(ideal, centre, axes, angle)) <= tol
         support = ideal
     else:
-        use = ideal[free] if np.count_nonzero(free) >= 8 else ideal
-        res = _robust_fit(use, ideal, tol, (0.5 * r_min, 1.6 * r_max), config.ransac_iters, rng)
+        use = free if np.count_nonzero(free) >= 8 else np.ones_like(free)
+        res = _robust_fit(ideal, use, tol, (0.5 * r_min, 1.6 * r_max), config.ransac_iters, rng)
         if res is None:
             return None
         centre, axes, angle, inl = res
-        support = use
+        support = ideal
     if not np.all(np.isfinite(axes)) or axes[1] <= 0:
         return None
     d = ellipse_distance(support, centre, axes, angle)

@@ -80,26 +80,30 @@ class FruitModel:
 
 @dataclass
 class NoiseModel:
-    """Pixel uncertainty of a detection's geometry (1-σ, pixels) as a function of its quality.
+    """Pixel uncertainty (1-σ, pixels) of a detection's centre and semi-axes from its quality.
 
-    ``σ = sqrt(base² + (residual_gain · fit_residual)² + (occlusion_gain · (1 − visible) · semi_major)²)``
-    for the centroid; the semi-axis σ uses ``axis_gain`` times the same.  Defaults are
-    calibrated on simulated views (see docs/perception.md) so that ≥ 90 % of true errors fall
-    within 3σ.
+    ``σ = √(base² + (residual_gain · fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power``
+
+    The occlusion term is steep because fits of fruit with less than about half of the
+    outline visible fail now and then (merged or split fruit), while fits of fruit with
+    70 % or more of the outline are within a pixel.  Defaults are calibrated on simulated
+    views (exp2, exp4, canopy; detector-visible fraction vs the exact silhouette; see
+    docs/perception.md) so that ≥ 90 % of true errors fall within 3σ.
     """
 
-    base_px: float = 0.35
-    residual_gain: float = 1.0
-    occlusion_gain: float = 0.25
+    base_px: float = 0.12
+    residual_gain: float = 0.25
+    occlusion_gain: float = 1.6
+    occlusion_power: float = 3.5
     axis_gain: float = 1.0
-    row_base_px: float = 0.35  # rectification / calibration error in the row direction
+    row_base_px: float = 0.2  # rectification / calibration error in the row direction
 
     def centroid_sigma(self, det: Detection) -> float:
         vis = float(np.clip(det.visible_fraction, 0.0, 1.0)) if np.isfinite(det.visible_fraction) else 0.0
         res = float(det.fit_residual) if np.isfinite(det.fit_residual) else 1.0
         major = float(det.semi_axes[0])
-        return math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2
-                         + (self.occlusion_gain * (1.0 - vis) * major) ** 2)
+        return (math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2)
+                + self.occlusion_gain * major * (1.0 - vis) ** self.occlusion_power)
 
     def axis_sigma(self, det: Detection) -> float:
         return self.axis_gain * self.centroid_sigma(det)
@@ -225,11 +229,49 @@ class PointEstimate:
     stereo_sigma_px: np.ndarray | None = None
 
 
-STATISTICAL_MODES = ("cone", "thesis")
+STATISTICAL_MODES = ("spheroid", "cone", "thesis")
+
+_BETA = np.radians(np.linspace(3.0, 90.0, 30))  # polar axis to viewing ray
+_BETA_PRIOR = np.sin(_BETA)  # uniform orientation on the sphere
+_D_STEPS = np.linspace(-0.16, 0.16, 129)
+
+
+def spheroid_range(sin_major: float, sin_minor: float, fruit: FruitModel) -> tuple[float, float]:
+    """Posterior mean and σ of the distance to a spheroid from its two silhouette half-angles.
+
+    Unknowns: distance d, equatorial radius a ~ N(a₀, σ), polar radius c ~ N(c₀, σ) and the
+    angle β between the polar axis and the ray (orientation uniform on the sphere).  The
+    silhouette's major half-angle is subtended by a (``a = d·sin α_maj``), the minor one by
+    ``r(β) = √(a² cos²β + c² sin²β) = d·sin α_min``; so each (d, β) fixes a and c, and the
+    posterior of d is ``∑_β N(a) N(c) |∂(a, c)/∂(s_maj, s_min)| sin β`` on a grid.  Using both
+    axes averages the two fruit-size errors where the view shows the polar axis side-on.
+    """
+    a0, c0 = fruit.equatorial_radius, float(fruit.semi_axes[2])
+    sa = sc = fruit.size_sigma
+    s1, s2 = float(sin_major), float(min(sin_minor, sin_major))
+    d = (a0 / s1) * (1.0 + _D_STEPS)[:, None]  # (nd, 1)
+    a = d * s1
+    r = d * s2
+    cb2, sb2 = np.cos(_BETA)[None, :] ** 2, np.sin(_BETA)[None, :] ** 2
+    c2 = (r ** 2 - a ** 2 * cb2) / sb2
+    c = np.sqrt(np.maximum(c2, 1e-12))
+    # density of (s_maj, s_min) given (d, β): p(a) p(c) / |∂(s1, s2)/∂(a, c)| = p(a) p(c) d² r / (c sin²β)
+    logw = -0.5 * ((a - a0) / sa) ** 2 - 0.5 * ((c - c0) / sc) ** 2 + np.log(d ** 2 * r / (c * sb2)) \
+        + np.log(_BETA_PRIOR)[None, :]
+    logw = np.where(c2 > 0, logw, -np.inf)
+    w = np.exp(logw - np.max(logw))
+    pd = w.sum(axis=1)
+    if not np.isfinite(pd).all() or pd.sum() <= 0:
+        return a0 / s1, (a0 / s1) * sa / a0
+    pd /= pd.sum()
+    dd = d[:, 0]
+    mean = float(pd @ dd)
+    sd = float(np.sqrt(pd @ (dd - mean) ** 2))
+    return mean, sd
 
 
 def statistical_estimate(det: Detection, camera: Camera, fruit: FruitModel = DEFAULT_FRUIT,
-                         mode: str = "cone", noise: NoiseModel = DEFAULT_NOISE) -> PointEstimate:
+                         mode: str = "spheroid", noise: NoiseModel = DEFAULT_NOISE) -> PointEstimate:
     """Fruit position in the camera frame from one detection and the known fruit size.
 
     Parameters
@@ -258,11 +300,14 @@ def statistical_estimate(det: Detection, camera: Camera, fruit: FruitModel = DEF
         rel_px = math.pi * math.sqrt(2.0) * sigma_axis / P_i
         range_m = Z
         bearing_px = np.asarray(det.centroid, float)
-    elif mode == "cone":
+    elif mode in ("cone", "spheroid"):
         cone = detection_cone(det, camera)
         alpha = float(cone.half_angles[0])
-        r = fruit.equatorial_radius
-        range_m = r / math.sin(alpha)
+        if mode == "cone":
+            range_m = fruit.equatorial_radius / math.sin(alpha)
+        else:
+            range_m, range_sd = spheroid_range(math.sin(alpha), math.sin(float(cone.half_angles[1])), fruit)
+            rel_size = range_sd / range_m
         ray = cone.axis
         p = range_m * ray
         # d = r / sin α  ⇒  σ_d/d = cot α · σ_α, σ_α ≈ σ_axis / f
@@ -345,32 +390,45 @@ def rays_to_rectified(rays: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndar
 # --------------------------------------------------------------------------- matching
 @dataclass
 class MatchGates:
-    """Gates of the stereo matcher.
+    """Gates of the stereo matcher (a pair failing any gate cannot match).
 
-    row_px : max |v_left − v_right| in rectified pixels.
+    row_px : hard cap on |v_left − v_right|, rectified pixels.
+    sigmas : gate on each normalised residual (row, disparity vs the size prior, size ratio).
     min_disparity_px / max_disparity_px : disparity window (max None: from min_range_m).
-    size_ratio : max ratio between the semi-major axes (after focal-length scaling).
+    size_ratio : hard cap on the ratio of the semi-major axes (after focal-length scaling).
     min_range_m : nearest plausible fruit; sets the max disparity when that is None.
+    use_size_prior : gate and score the disparity against the one each left detection's
+        statistical range (known fruit size) predicts; this is what keeps fruit on the same
+        rows of a canopy apart.
     """
 
     row_px: float = 8.0
+    sigmas: float = 3.5
     min_disparity_px: float = 0.5
     max_disparity_px: float | None = None
     size_ratio: float = 1.35
     min_range_m: float = 0.15
+    use_size_prior: bool = True
 
 
 def match_costs(left_rect: np.ndarray, right_rect: np.ndarray, left_major: np.ndarray,
-                right_major: np.ndarray, rect: RectifiedRig, gates: MatchGates = MatchGates()) -> np.ndarray:
-    """Cost matrix (N_left, N_right); ``inf`` where a pair fails a gate.
+                right_major: np.ndarray, rect: RectifiedRig, gates: MatchGates = MatchGates(),
+                left_sigma=None, right_sigma=None, row_base_px: float = 0.2,
+                expected_disparity=None, expected_disparity_sigma=None) -> np.ndarray:
+    """Cost matrix (N_left, N_right): the sum of squared normalised residuals; ``inf`` where a
+    pair fails a gate.
 
-    The cost is the row distance in pixels plus a size-mismatch term (log ratio scaled to
-    pixels), so the epipolar distance dominates as in the thesis.
+    Residuals: row difference over its σ (centroid σ of both plus ``row_base_px``); the
+    semi-major axes' log ratio over its σ; and, when ``expected_disparity`` (N_left,) is given,
+    the disparity minus the expected one over ``expected_disparity_sigma``.  Without σ's
+    (``left_sigma`` None) the row residual is in pixels, as in the thesis.
     """
     L = np.asarray(left_rect, float).reshape(-1, 2)
     R = np.asarray(right_rect, float).reshape(-1, 2)
     if len(L) == 0 or len(R) == 0:
         return np.full((len(L), len(R)), np.inf)
+    lm = np.maximum(np.asarray(left_major, float), 1e-6)
+    rm = np.maximum(np.asarray(right_major, float), 1e-6)
     max_d = gates.max_disparity_px
     if max_d is None:
         max_d = rect.f * rect.baseline / gates.min_range_m
@@ -378,15 +436,29 @@ def match_costs(left_rect: np.ndarray, right_rect: np.ndarray, left_major: np.nd
     offset = float(rect.P1[0, 2] - rect.P2[0, 2])
     disparity = L[:, None, 0] - R[None, :, 0] - offset
     row = np.abs(L[:, None, 1] - R[None, :, 1])
-    size = np.abs(np.log(np.maximum(left_major[:, None], 1e-6) / np.maximum(right_major[None, :], 1e-6)))
+    log_ratio = np.abs(np.log(lm[:, None] / rm[None, :]))
     ok = (row <= gates.row_px) & (disparity >= gates.min_disparity_px) & (disparity <= max_d) \
-        & (size <= math.log(gates.size_ratio))
-    cost = row + 4.0 * size / math.log(gates.size_ratio)
+        & (log_ratio <= math.log(gates.size_ratio))
+    if left_sigma is None:
+        return np.where(ok, row + 4.0 * log_ratio / math.log(gates.size_ratio), np.inf)
+    sl = np.asarray(left_sigma, float)[:, None]
+    sr = np.asarray(right_sigma, float)[None, :]
+    r_row = row / np.sqrt(sl ** 2 + sr ** 2 + row_base_px ** 2)
+    r_size = log_ratio / (np.sqrt((sl / lm[:, None]) ** 2 + (sr / rm[None, :]) ** 2) + 0.03)
+    cost = r_row ** 2 + r_size ** 2
+    ok &= (r_row <= gates.sigmas) & (r_size <= gates.sigmas)
+    if expected_disparity is not None:
+        ed = np.asarray(expected_disparity, float)[:, None]
+        es = np.asarray(expected_disparity_sigma, float)[:, None]
+        r_disp = (disparity - ed) / es
+        cost = cost + r_disp ** 2
+        ok &= np.abs(r_disp) <= gates.sigmas
     return np.where(ok, cost, np.inf)
 
 
 def match_hungarian(cost: np.ndarray) -> list[tuple[int, int]]:
-    """Globally optimal one-to-one matching of a gated cost matrix (``inf`` = forbidden)."""
+    """Globally optimal one-to-one matching of a gated cost matrix (``inf`` = forbidden):
+    the most pairs, and among those the least total cost."""
     if cost.size == 0:
         return []
     finite = np.isfinite(cost)
@@ -415,18 +487,51 @@ def match_greedy(cost: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
+def expected_disparity(det: Detection, camera: Camera, rect: RectifiedRig, fruit: FruitModel,
+                       noise: NoiseModel) -> tuple[float, float]:
+    """Disparity (rectified px) and its σ predicted by a left detection's statistical range."""
+    est = statistical_estimate(det, camera, fruit, "cone", noise)
+    z = float((rect.R1 @ est.p)[2])
+    d = rect.f * rect.baseline / z
+    rel = est.range_sigma_m / est.range_m
+    return d, d * rel + 0.5
+
+
 def match_detections(left: list[Detection], right: list[Detection], rig: StereoRig,
-                     method: str = "hungarian", gates: MatchGates = MatchGates()) -> list[tuple[int, int]]:
-    """Match left and right detections; returns (i_left, j_right) pairs sorted by i."""
+                     method: str = "hungarian", gates: MatchGates = MatchGates(),
+                     noise: NoiseModel | None = DEFAULT_NOISE, fruit: FruitModel = DEFAULT_FRUIT
+                     ) -> list[tuple[int, int]]:
+    """Match left and right detections; returns (i_left, j_right) pairs sorted by i.
+
+    With ``noise`` None the cost is the thesis's (row distance in pixels plus a size term)
+    and the size prior is not used.
+    """
     if not left or not right:
         return []
     rect = rectified_rig(rig)
     Lr = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)
     Rr = ideal_to_rectified(np.array([d.centroid for d in right]), rig.right.K, rect.R2, rect.P2)
     # compare sizes in rectified pixels (focal lengths may differ between the cameras)
-    lm = np.array([d.semi_axes[0] for d in left]) * rect.f / (0.5 * (rig.left.fx + rig.left.fy))
-    rm = np.array([d.semi_axes[0] for d in right]) * rect.f / (0.5 * (rig.right.fx + rig.right.fy))
-    cost = match_costs(Lr, Rr, lm, rm, rect, gates)
+    kl = rect.f / (0.5 * (rig.left.fx + rig.left.fy))
+    kr = rect.f / (0.5 * (rig.right.fx + rig.right.fy))
+    lm = np.array([d.semi_axes[0] for d in left]) * kl
+    rm = np.array([d.semi_axes[0] for d in right]) * kr
+    if noise is None:
+        cost = match_costs(Lr, Rr, lm, rm, rect, gates)
+    else:
+        ls = np.array([noise.centroid_sigma(d) for d in left]) * kl
+        rs = np.array([noise.centroid_sigma(d) for d in right]) * kr
+        ed = es = None
+        if gates.use_size_prior:
+            pred = []
+            for d in left:
+                try:
+                    pred.append(expected_disparity(d, rig.left, rect, fruit, noise))
+                except (ValueError, ZeroDivisionError, np.linalg.LinAlgError):
+                    pred.append((np.nan, np.inf))
+            ed, es = np.array(pred).T
+            ed = np.where(np.isfinite(ed), ed, 0.0)
+        cost = match_costs(Lr, Rr, lm, rm, rect, gates, ls, rs, noise.row_base_px, ed, es)
     if method == "hungarian":
         pairs = match_hungarian(cost)
     elif method == "greedy":

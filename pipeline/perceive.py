@@ -36,8 +36,9 @@ class PerceptionConfig:
     """Choices of the per-view pipeline (defaults are the measured best; see docs/perception.md).
 
     method : one of ``METHODS``.
-    statistical_mode : 'cone' (default) or 'thesis'.
-    matching : 'hungarian' (default) or 'greedy' (the thesis's).
+    statistical_mode : 'spheroid' (default), 'cone' or 'thesis' (see :mod:`pipeline.estimate`).
+    matching : 'hungarian' (default: normalised row, size and size-prior disparity residuals)
+        or 'greedy' (the thesis's: row distance in pixels, each left detection in turn).
     triangulation : 'midpoint' (default, Bouguet), 'opencv' or 'rectified'.
     stereo_centre : 'cone' (default: silhouette-cone axes) or 'centroid' (ellipse centres).
     fruit, noise, gates : size prior, pixel noise model, matcher gates.
@@ -46,7 +47,7 @@ class PerceptionConfig:
     """
 
     method: str = "both"
-    statistical_mode: str = "cone"
+    statistical_mode: str = "spheroid"
     matching: str = "hungarian"
     triangulation: str = "midpoint"
     stereo_centre: str = "cone"
@@ -110,7 +111,9 @@ def estimate_view(view_id: str, left: list[Detection], right: list[Detection] | 
     stereo_by_left: dict[int, Observation] = {}
     want_stereo = config.method in ("stereo", "both", "best")
     if want_stereo and right and left and rig.right is not None:
-        matches = match_detections(left, right, rig, config.matching, config.gates)
+        # the thesis's greedy matcher uses its own cost (row distance in pixels, no size prior)
+        noise = None if config.matching == "greedy" else config.noise
+        matches = match_detections(left, right, rig, config.matching, config.gates, noise, config.fruit)
         for i, j in matches:
             try:
                 est = stereo_estimate(left[i], right[j], rig, config.triangulation, config.stereo_centre, config.noise)

@@ -17,6 +17,7 @@ Feature spaces (all keep LDA's linear form in the feature vector):
                chromaticity, which helps fruit in deep shadow.
 ``quad``       (R, G, B) and their squares and pairwise products (9 features) / 255.
 ``quadlog``    ``logchroma`` plus its squares and products (9 features).
+``quadmix``    (R, G, B)/255 and the two log-chromaticities, with squares and products (20).
 
 Whatever the space, :func:`segment` costs one table look-up per pixel: the model is baked
 into a 64³ look-up table over the 6 high bits of B, G and R.
@@ -81,6 +82,7 @@ FEATURE_SPACES = {
     "logchroma": _logchroma,
     "quad": lambda bgr: _quadratic(_rgb(bgr)),
     "quadlog": lambda bgr: _quadratic(_logchroma(bgr)),
+    "quadmix": lambda bgr: _quadratic(np.column_stack([_rgb(bgr), _logchroma(bgr)[:, :2]])),
 }
 
 

@@ -47,8 +47,11 @@ def _unit(v):
     return v / n if n > 1e-12 else None
 
 
-def candidate_directions(fruit, fallback_from=None, rng=None, n_cone: int = 24) -> list[np.ndarray]:
-    """Unit directions to try, best first: mean line of sight, each line of sight, cones around them."""
+def candidate_directions(fruit, fallback_towards=None, rng=None, n_cone: int = 24) -> list[np.ndarray]:
+    """Unit directions to try, best first: mean line of sight, each line of sight, cones around them.
+
+    Without recorded sightings the direction towards ``fallback_towards`` (e.g. the robot) is used.
+    """
     p = np.asarray(fruit.position, float)
     seen = np.asarray(getattr(fruit, "seen_from", np.zeros((0, 3))), float).reshape(-1, 3)
     rays = [u for u in (_unit(s - p) for s in seen) if u is not None]
@@ -58,8 +61,8 @@ def candidate_directions(fruit, fallback_from=None, rng=None, n_cone: int = 24) 
         if mean is not None:
             base.append(mean)
         base.extend(rays[: 8])
-    elif fallback_from is not None:
-        u = _unit(p - np.asarray(fallback_from, float))  # outward from the crown centre
+    elif fallback_towards is not None:
+        u = _unit(np.asarray(fallback_towards, float) - p)
         if u is not None:
             base.append(u)
     if not base:
@@ -80,7 +83,7 @@ def candidate_directions(fruit, fallback_from=None, rng=None, n_cone: int = 24) 
 
 
 def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, step: float = 0.005,
-                  standoff_factors=(1.0, 1.5, 2.0), crown_centre=None) -> tuple[Approach | None, str]:
+                  standoff_factors=(1.0, 1.5, 2.0), fallback_towards=None) -> tuple[Approach | None, str]:
     """Pre-grasp point and final approach for ``fruit``, or (None, reason).
 
     The pre-grasp point must be free with every obstacle (the legs between fruits end there);
@@ -91,7 +94,7 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     r = float(fruit.radius)
     excl = target_exclusion(fruit, approach_distance)
     blocked = {"pregrasp": 0, "approach": 0}
-    dirs = candidate_directions(fruit, fallback_from=crown_centre)
+    dirs = candidate_directions(fruit, fallback_towards=fallback_towards)
     for factor in standoff_factors:
         dist = r + approach_distance * factor
         pre = p + np.array(dirs) * dist

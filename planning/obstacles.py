@@ -83,10 +83,12 @@ class Workspace:
 
         self._nns = None
         self._kdflann = None
+        # float32 search: a 1 µm margin keeps round-off on the conservative (collision) side
+        self._search_radius = float(self.ee_radius) + 1e-6
         if len(self.canopy):
             pts = self.canopy.astype(np.float32)
             self._nns = o3c.nns.NearestNeighborSearch(o3c.Tensor(pts))
-            self._nns.hybrid_index(float(self.ee_radius))
+            self._nns.hybrid_index(self._search_radius)
             self._kdflann = o3d.geometry.KDTreeFlann(
                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.canopy)))
 
@@ -125,7 +127,7 @@ class Workspace:
 
         if exclude is None:
             _, _, counts = self._nns.hybrid_search(o3c.Tensor(points.astype(np.float32)),
-                                                   float(self.ee_radius), 1)
+                                                   self._search_radius, 1)
             return counts.numpy().reshape(-1) > 0
         # With an exclusion the nearest point may be an ignored one: only the queries that
         # can reach the exclusion ball need more than the nearest neighbour.
@@ -134,7 +136,7 @@ class Workspace:
         far = ~near
         if far.any():
             _, _, counts = self._nns.hybrid_search(o3c.Tensor(points[far].astype(np.float32)),
-                                                   float(self.ee_radius), 1)
+                                                   self._search_radius, 1)
             hits[far] = counts.numpy().reshape(-1) > 0
         for i in np.flatnonzero(near):
             k, idx, _ = self._kdflann.search_radius_vector_3d(points[i], self.ee_radius)

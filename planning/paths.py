@@ -21,6 +21,9 @@ import numpy as np
 from .obstacles import Workspace, densify, polyline_length
 
 
+_SEEDED = False
+
+
 @dataclass
 class PathResult:
     """A validated path: ``waypoints`` (K, 3) metres, ``length`` metres, ``method`` used."""
@@ -49,8 +52,10 @@ class PathPlanner:
         from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_ERROR)
-        if hasattr(ou.RNG, "setSeed"):
+        global _SEEDED
+        if not _SEEDED:   # OMPL accepts one global seed per process, before any sampling
             ou.RNG.setSeed(int(seed))
+            _SEEDED = True
         self.ws = workspace
         self.step = float(step)
         self.inflate = 0.5 * float(ompl_resolution)
@@ -269,13 +274,15 @@ class PathPlanner:
             links[i].append((int(j), float(dj)))
         return links
 
-    def roadmap_costs(self, points: np.ndarray):
+    def roadmap_costs(self, points: np.ndarray, direct=None):
         """Shortest roadmap distances between all endpoint pairs.
 
         Returns
         -------
         dist : (P, P) metres (inf when not connected through the roadmap).
         pred : predecessor matrix over the augmented graph (for :meth:`roadmap_waypoints`).
+
+        ``direct`` : optional (i, j, length) triples of free straight endpoint links to add.
         """
         from scipy.sparse import bmat, csr_matrix
         from scipy.sparse.csgraph import dijkstra
@@ -291,7 +298,13 @@ class PathPlanner:
                 cols.append(j)
                 w.append(dj)
         link = csr_matrix((w, (rows, cols)), shape=(P, V))
-        aug = bmat([[csr_matrix((P, P)), link], [link.T, graph]], format="csr")
+        if direct is not None and len(direct):
+            dd = np.asarray(direct, float).reshape(-1, 3)
+            pp = csr_matrix((dd[:, 2], (dd[:, 0].astype(int), dd[:, 1].astype(int))), shape=(P, P))
+            pp = pp.maximum(pp.T)
+        else:
+            pp = csr_matrix((P, P))
+        aug = bmat([[pp, link], [link.T, graph]], format="csr")
         dist, pred = dijkstra(aug, directed=False, indices=np.arange(P), return_predecessors=True)
         self._aug_points = points
         return dist[:, :P], pred

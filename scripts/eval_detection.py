@@ -140,3 +140,76 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --------------------------------------------------------------------------------------------
+# simulated sessions (ground truth from the simulator's ground_truth_views.csv)
+# --------------------------------------------------------------------------------------------
+
+def evaluate_session(session_dir, model, config: DetectorConfig | None = None, min_visible: float = 0.5,
+                     cameras=("left", "right"), verbose: bool = True):
+    """Detection recall/precision on a simulated session and the share of touching fruit split.
+
+    A detection matches a fruit (Hungarian on centre distance) when its raw centre lies
+    within half the fruit's image radius (r = √(full_px/π)) of the fruit's projected centre.
+    Recall counts fruit at least ``min_visible`` visible; precision counts detections matched
+    to any fruit with ≥ 5 % visible as right, detections matched only to fruit between 5 % and
+    ``min_visible`` visible are left out, the rest are false. Two fruits (both ≥ ``min_visible``)
+    touch when their image discs overlap or nearly (centre distance < 1.1 (r₁ + r₂)); a pair is
+    split when both are matched to different detections.
+
+    Returns a dict of counts and rates.
+    """
+    import csv
+
+    from pipeline.session import load_session
+
+    session_dir = Path(session_dir)
+    session = load_session(session_dir)
+    rows = list(csv.DictReader(open(session_dir / "ground_truth_views.csv", newline="")))
+    truth: dict = {}
+    for r in rows:
+        truth.setdefault((r["view"], r["camera"]), []).append(
+            (float(r["u"]), float(r["v"]), float(r["visible_fraction"]), np.sqrt(int(r["full_px"]) / np.pi)))
+    c = dict(fruit=0, found=0, dets=0, right=0, wrong=0, pairs=0, split=0, seconds=0.0, images=0)
+    for view in session.views:
+        for cam_name in cameras:
+            cam = session.rig.left if cam_name == "left" else session.rig.right
+            if cam is None:
+                continue
+            img = view.load_left() if cam_name == "left" else view.load_right()
+            t0 = time.perf_counter()
+            dets = detect_fruits(img, cam, model, config, camera_name=cam_name)
+            c["seconds"] += time.perf_counter() - t0
+            c["images"] += 1
+            gt = np.array([t for t in truth.get((view.id, cam_name), []) if t[2] >= 0.05]).reshape(-1, 4)
+            det_uv = np.array([d.raw_centroid for d in dets]).reshape(-1, 2)
+            matched_gt = {}
+            if len(gt) and len(dets):
+                dist = np.hypot(det_uv[:, None, 0] - gt[None, :, 0], det_uv[:, None, 1] - gt[None, :, 1])
+                cost = np.where(dist < 0.5 * gt[None, :, 3], dist, 1e6)
+                ri, ci = linear_sum_assignment(cost)
+                matched_gt = {int(j): int(i) for i, j in zip(ri, ci) if cost[i, j] < 1e6}
+            mostly = gt[:, 2] >= min_visible if len(gt) else np.zeros(0, bool)
+            c["fruit"] += int(np.count_nonzero(mostly))
+            c["found"] += sum(1 for j in matched_gt if mostly[j])
+            c["dets"] += len(dets)
+            c["right"] += sum(1 for j in matched_gt if mostly[j])
+            c["wrong"] += len(dets) - len(matched_gt)
+            idx = np.flatnonzero(mostly)
+            for a in range(len(idx)):
+                for b in range(a + 1, len(idx)):
+                    i, j = idx[a], idx[b]
+                    if np.hypot(*(gt[i, :2] - gt[j, :2])) < 1.1 * (gt[i, 3] + gt[j, 3]):
+                        c["pairs"] += 1
+                        c["split"] += int(i in matched_gt and j in matched_gt)
+    c["recall"] = c["found"] / c["fruit"] if c["fruit"] else float("nan")
+    c["precision"] = c["right"] / (c["right"] + c["wrong"]) if c["right"] + c["wrong"] else float("nan")
+    c["split_rate"] = c["split"] / c["pairs"] if c["pairs"] else float("nan")
+    c["ms_per_image"] = 1e3 * c["seconds"] / max(1, c["images"])
+    if verbose:
+        print(f"{session_dir}: {c['images']} images, fruit ≥ {min_visible:.0%} visible: {c['fruit']}, "
+              f"found {c['found']} (recall {c['recall']:.3f}); detections {c['dets']}, "
+              f"precision {c['precision']:.3f}; touching pairs {c['pairs']}, split {c['split']} "
+              f"({c['split_rate']:.3f}); {c['ms_per_image']:.1f} ms/image")
+    return c

@@ -152,3 +152,37 @@ def within_3sigma(scored: list[Scored]) -> tuple[float, float]:
     if not axis:
         return float("nan"), float("nan")
     return float(np.mean(axis)), float(np.mean(maha))
+
+
+def assign_dets(dets, truth_cam: dict[str, np.ndarray], camera, gate_frac: float = 0.8) -> dict[int, str]:
+    """Pair detections (ideal pixels of ``camera``) with true fruit (camera frame) whose centre
+    projects inside 0.8 of the semi-major axis (Hungarian on pixel distance)."""
+    ids = [k for k, c in truth_cam.items() if c[2] > 0]
+    if not dets or not ids:
+        return {}
+    proj = camera.project(np.array([truth_cam[i] for i in ids]), distort=False)
+    cost = np.full((len(dets), len(ids)), 1e6)
+    for a, det in enumerate(dets):
+        dist = np.linalg.norm(proj - det.centroid, axis=1)
+        ok = dist < gate_frac * det.semi_axes[0]
+        cost[a, ok] = dist[ok]
+    r, c = linear_sum_assignment(cost)
+    return {int(i): ids[j] for i, j in zip(r, c) if cost[i, j] < 1e6}
+
+
+def match_quality(results, session, root: Path) -> dict:
+    """Stereo matching against the truth: pairs possible (same fruit detected in both images),
+    found, and correct."""
+    truth = {g.id: g.center for g in session.ground_truth()}
+    true_poses = read_true_poses(root)
+    possible = found = correct = 0
+    for res in results:
+        left_T_world = invert_transform(true_poses[res.view_id])
+        tl = {k: transform_points(left_T_world, c) for k, c in truth.items()}
+        tr = {k: session.rig.R @ c + session.rig.T for k, c in tl.items()}
+        al = assign_dets(res.left_detections, tl, session.rig.left)
+        ar = assign_dets(res.right_detections, tr, session.rig.right)
+        possible += len(set(al.values()) & set(ar.values()))
+        found += len(res.matches)
+        correct += sum(1 for i, j in res.matches if i in al and al[i] == ar.get(j))
+    return {"possible": possible, "found": found, "correct": correct}

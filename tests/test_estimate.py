@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, conic_to_ellipse, detection_cone,
                                ellipse_to_conic, match_costs, match_detections, match_greedy, match_hungarian,
-                               order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
+                               ideal_to_rectified, order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
                                rectified_rig, statistical_estimate, stereo_estimate, triangulate_pixels)
 from pipeline.rig import thesis_rig
 from pipeline.silhouette import ellipsoid_detection
@@ -47,8 +47,10 @@ def test_thesis_mode_is_the_formula(rig):
 def test_cone_mode_recovers_sphere_centre_off_axis(rig, centre):
     c = np.array(centre)
     det = ellipsoid_detection(rig.left, c, [0.0445] * 3)
-    est = statistical_estimate(det, rig.left, SPHERE)
+    est = statistical_estimate(det, rig.left, SPHERE, mode="cone")
     assert np.linalg.norm(est.p - c) < 1e-9
+    spheroid = statistical_estimate(det, rig.left, SPHERE)  # the default, both axes
+    assert np.linalg.norm(spheroid.p - c) / np.linalg.norm(c) < 0.005
     # the thesis's formula is biased off-axis and puts the point on the centre's ray only on-axis
     thesis = statistical_estimate(det, rig.left, SPHERE, mode="thesis")
     if c[0] != 0:
@@ -62,7 +64,7 @@ def test_cone_mode_spheroid_any_orientation(rig):
         c = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(0.3, 1.5)])
         R = Rotation.random(random_state=k).as_matrix()
         det = ellipsoid_detection(rig.left, c, FRUIT.semi_axes, R)
-        est = statistical_estimate(det, rig.left, FRUIT)
+        est = statistical_estimate(det, rig.left, FRUIT, mode="cone")
         errors.append(np.linalg.norm(est.p - c) / np.linalg.norm(c))
         # the minor half-angle with a mean radius is orientation-biased
         alpha_minor = detection_cone(det, rig.left).half_angles[1]
@@ -71,10 +73,28 @@ def test_cone_mode_spheroid_any_orientation(rig):
     assert np.mean(errors) < np.mean(minor_errors) / 5
 
 
+def test_spheroid_mode_averages_both_size_errors(rig):
+    """Fruit of random size (σ 1.5 mm on a and c), polar axis within 25° of the image's y axis:
+    using both axes beats the major axis alone, and both beat the thesis's formula."""
+    rng = np.random.default_rng(3)
+    err = {"spheroid": [], "cone": [], "thesis": []}
+    for k in range(120):
+        c = np.array([rng.uniform(-0.25, 0.25), rng.uniform(-0.15, 0.15), rng.uniform(0.4, 1.4)])
+        a, cc = rng.normal(0.0445, 0.0015), rng.normal(0.0375, 0.0015)
+        tilt = Rotation.from_rotvec(rng.normal(0, 0.2, 3)).as_matrix()
+        R = tilt @ np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # polar axis (local z) along -y
+        det = ellipsoid_detection(rig.left, c, [a, a, cc], R)
+        for mode in err:
+            err[mode].append(abs(statistical_estimate(det, rig.left, FRUIT, mode=mode).p[2] - c[2]) / c[2])
+    m = {k: np.mean(v) for k, v in err.items()}
+    assert m["spheroid"] < m["cone"] < m["thesis"]
+    assert m["spheroid"] < 0.026
+
+
 def test_statistical_covariance_along_ray(rig):
     c = np.array([0.2, 0.1, 0.8])
     det = ellipsoid_detection(rig.left, c, [0.0445] * 3)
-    est = statistical_estimate(det, rig.left, SPHERE)
+    est = statistical_estimate(det, rig.left, SPHERE, mode="cone")
     u = c / np.linalg.norm(c)
     w, V = np.linalg.eigh(est.cov)
     assert abs(abs(V[:, 2] @ u) - 1) < 1e-9  # the largest axis is along the ray
@@ -135,8 +155,28 @@ def test_matching_two_fruits_on_nearly_the_same_row(rig):
     right = [ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
              for c in fruits]
     left[0].centroid = left[0].centroid + [0, 4.0]
+    # the thesis's cost (row distance in pixels) for both algorithms
+    assert match_detections(left, right, rig, "hungarian", noise=None) == [(0, 0), (1, 1)]
+    assert match_detections(left, right, rig, "greedy", noise=None) == [(0, 1)]
+
+
+def test_size_prior_keeps_same_row_fruit_apart(rig):
+    """Two fruit side by side at one depth: row errors of ~1.6 px make the crossed pairing the
+    cheapest by rows alone; the disparity predicted from the known fruit size rejects it."""
+    fruits = [np.array([0.0, 0.0, 0.8]), np.array([0.1, 0.0, 0.8])]
+    left = [ellipsoid_detection(rig.left, c, [0.0445] * 3) for c in fruits]
+    right = [ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
+             for c in fruits]
+    for d in left + right:
+        d.visible_fraction = 0.8
+    # the two fruit's rows differ by ~1.6 px after rectification: swap the left rows
+    rect = rectified_rig(rig)
+    rows = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)[:, 1]
+    dv = rows[1] - rows[0]
+    left[0].centroid = left[0].centroid + [0, dv]
+    left[1].centroid = left[1].centroid - [0, dv]
+    assert match_detections(left, right, rig, "hungarian", noise=None) == [(0, 1), (1, 0)]  # crossed by rows
     assert match_detections(left, right, rig, "hungarian") == [(0, 0), (1, 1)]
-    assert match_detections(left, right, rig, "greedy") == [(0, 1)]
 
 
 def test_matching_gates_reject_negative_disparity_and_size(rig):

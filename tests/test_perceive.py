@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.estimate import FruitModel
 from pipeline.frames import look_at, transform_points
 from pipeline.observations_io import (COLUMNS, ObservationsFileError, read_observations,
                                       write_observations)
@@ -11,7 +12,8 @@ from pipeline.perceive import PerceptionConfig, estimate_view, perceive_images
 from pipeline.rig import thesis_rig
 from pipeline.silhouette import ellipsoid_detection
 
-FRUITS = [np.array([0.05, 0.02, 0.7]), np.array([-0.15, -0.05, 0.9]), np.array([0.1, 0.07, 0.5])]
+SPHERE = FruitModel(semi_axes=(0.0445, 0.0445, 0.0445))  # the test fruit are spheres
+FRUITS = [np.array([0.05, -0.06, 0.7]), np.array([-0.15, -0.05, 0.9]), np.array([0.08, 0.08, 0.55])]
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +32,7 @@ def test_estimate_view_methods(rig):
     world_T_left = look_at([0.0, -1.0, 1.0], [0.0, 0.0, 1.0])
     left, right = detections(rig, FRUITS)
     right = right[::-1]  # the matcher must sort this out
-    obs, matches = estimate_view("v0", left, right, rig, world_T_left, PerceptionConfig(method="both"))
+    obs, matches = estimate_view("v0", left, right, rig, world_T_left, PerceptionConfig(method="both", fruit=SPHERE))
     assert sorted(matches) == [(0, 2), (1, 1), (2, 0)]
     assert len(obs) == 6 and {o.method for o in obs} == {"stereo", "statistical"}
     for o in obs:
@@ -47,7 +49,7 @@ def test_estimate_view_methods(rig):
             assert o.range_m is None
         else:
             assert o.right is None and o.stereo_px is None and o.range_sigma_m > 0
-    best, _ = estimate_view("v0", left[:2], right[2:], rig, world_T_left, PerceptionConfig(method="best"))
+    best, _ = estimate_view("v0", left[:2], right[2:], rig, world_T_left, PerceptionConfig(method="best", fruit=SPHERE))
     assert [o.method for o in best] == ["stereo", "statistical"]  # only fruit 0 is in the right list
     stat, m = estimate_view("v0", left, None, rig, world_T_left, PerceptionConfig(method="stereo"))
     assert stat == [] and m == []
@@ -56,7 +58,7 @@ def test_estimate_view_methods(rig):
 def test_csv_round_trip(tmp_path, rig):
     world_T_left = look_at([0.1, -1.0, 1.2], [0.0, 0.0, 1.0])
     left, right = detections(rig, FRUITS)
-    obs, _ = estimate_view("view 1", left, right, rig, world_T_left, PerceptionConfig(method="both"))
+    obs, _ = estimate_view("view 1", left, right, rig, world_T_left, PerceptionConfig(method="both", fruit=SPHERE))
     path = write_observations(tmp_path / "out" / "observations.csv", obs)
     assert path.read_text().splitlines()[0] == ",".join(COLUMNS)
     recs = read_observations(path)
@@ -105,7 +107,7 @@ def draw_pair(rig, fruits, background=(40, 100, 40)):
 def test_perceive_images_on_drawn_fruit(rig, orange_model):
     left, right = draw_pair(rig, FRUITS)
     res = perceive_images("v0", left, right, rig, np.eye(4), orange_model,
-                          PerceptionConfig(method="both", keep_masks=True))
+                          PerceptionConfig(method="both", keep_masks=True, fruit=SPHERE))
     assert len(res.left_detections) == 3 and len(res.matches) == 3
     assert res.left_mask is not None and res.left_mask.dtype == np.uint8 and res.left_mask.shape == (480, 640)
     for o in res.observations:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.frames import transform_points
-from pipeline.rig import (Camera, CalibrationError, StereoRig, eight_point_fundamental, epipolar_distance,
+from pipeline.rig import (CalibrationError, StereoRig, eight_point_fundamental, epipolar_distance,
                           fundamental_from_calibration, ideal_to_rectified, load_calibration,
                           normalize_fundamental, project_rectified, rectify, rectify_images, rectify_points,
                           save_calibration, thesis_rig, triangulate_rectified, undistort_image)
@@ -172,7 +172,7 @@ def test_eight_point_matches_opencv_and_calibration(seed):
     F_cal = fundamental_from_calibration(rig)
     p = _scene_points(np.random.default_rng(100 + seed), 100)
     c1, c2 = rig.project(p, "left", distort=False), rig.project(p, "right", distort=False)
-    assert np.sqrt(np.mean(epipolar_distance(F, c1, c2) ** 2)) < 0.5
+    assert np.sqrt(np.mean(epipolar_distance(F, c1, c2) ** 2)) < 0.3  # measured 0.08–0.13 px
     assert np.sqrt(np.mean(epipolar_distance(F_cal, c1, c2) ** 2)) < 1e-6
 
 

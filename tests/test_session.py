@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.frames import look_at, make_transform
+from pipeline.frames import look_at
 from pipeline.rig import StereoRig, thesis_rig
 from pipeline.session import (FORMAT, GroundTruthFruit, PoseSigma, SessionError, image_header, load_session,
                               read_ground_truth, validate_images, write_session)

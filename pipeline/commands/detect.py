@@ -15,8 +15,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--method", default="both", choices=["stereo", "statistical", "both", "best"],
                         help="3D estimate: stereo, statistical (known fruit size), both (a row each), "
                              "best (stereo where matched, else statistical)")
-    parser.add_argument("--statistical-mode", default="cone", choices=["cone", "thesis"],
-                        help="statistical model: silhouette cone (default) or the thesis's Z = f·P_o/P_i")
+    parser.add_argument("--statistical-mode", default="spheroid", choices=["spheroid", "cone", "thesis"],
+                        help="statistical model: spheroid (both ellipse axes, default), cone (major axis) or the thesis's Z = f·P_o/P_i")
     parser.add_argument("--matching", default="hungarian", choices=["hungarian", "greedy"],
                         help="stereo matching: global Hungarian or the thesis's greedy minimum distance")
     parser.add_argument("--triangulation", default="midpoint", choices=["midpoint", "opencv", "rectified"],

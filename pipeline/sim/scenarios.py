@@ -269,11 +269,12 @@ def _exp4(rng, o, rig):
         branches.append(tw)
         leaves += [make_leaf(tw.end + rng.normal(0, 0.025, 3), rng) for _ in range(3)]
         # one or two leaves just in front of the fruit, covering part of it
-        for _ in range(rng.integers(1, 3)):
-            ang = rng.uniform(0, 2 * math.pi)
-            lateral = np.array([math.cos(ang), 0.0, math.sin(ang)]) * f.semi_axes[0] * rng.uniform(0.55, 0.9)
-            c = f.center + lateral + [0, -f.semi_axes[0] - rng.uniform(0.012, 0.03), 0]
-            leaves.append(make_leaf(c, rng, length=rng.uniform(0.075, 0.095),
+        ang0 = rng.uniform(0, 2 * math.pi)
+        for k in range(2):
+            ang = ang0 + k * math.pi + rng.normal(0, 0.4)  # on opposite sides: the fruit stays half visible
+            lateral = np.array([math.cos(ang), 0.0, math.sin(ang)]) * f.semi_axes[0] * rng.uniform(0.45, 0.75)
+            c = f.center + lateral + [0, -f.semi_axes[0] - rng.uniform(0.010, 0.025), 0]
+            leaves.append(make_leaf(c, rng, length=rng.uniform(0.08, 0.10),
                                     normal=np.array([0, -1.0, 0]) + rng.normal(0, 0.25, 3)))
     branches.append(Branch(target + [-0.3, 0.12, -0.3], target + [0.35, 0.15, 0.4], 0.012, _bark(rng)))
     scene = Scene(tuple(fruits), tuple(leaves), tuple(branches), backdrop=_far_trees(3.5), ground_z=0.0,

@@ -1,0 +1,83 @@
+"""``citrusmap plan``: picking order and collision-free paths from a map file."""
+from __future__ import annotations
+
+HELP = "plan the picking order and collision-free end-effector paths for the mapped fruit"
+DESCRIPTION = (
+    "Reads the fruit (not picked, not lost) and the canopy cloud ('canopy', if stored) from the map, "
+    "puts a pre-grasp point in front of each fruit on the side the rig saw it from, plans paths "
+    "(straight when free, else an OMPL PRM* roadmap / RRT-Connect) and the shortest order (exact DP "
+    "for ≤ 12 fruit, fast-tsp beyond), and writes plan.json. Units: metres."
+)
+
+
+def _xyz(text: str):
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise ValueError
+    return [float(p) for p in parts]
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--db", required=True, metavar="FILE", help="map file (SQLite)")
+    parser.add_argument("--start", metavar="X,Y,Z", help="robot end-effector start, world metres "
+                        "(default: mean camera centre of the views that saw the fruit)")
+    parser.add_argument("--drop", metavar="X,Y,Z", help="drop-off point visited after every fruit")
+    parser.add_argument("--return-to-start", action="store_true", help="end the plan back at the start")
+    parser.add_argument("-o", "--output", required=True, metavar="FILE", help="plan JSON to write")
+    parser.add_argument("--compare", action="store_true",
+                        help="also print the scan-order (detection order) and greedy nearest-neighbour lengths")
+    parser.add_argument("--ee-radius", type=float, default=0.03, help="end-effector sphere radius, m")
+    parser.add_argument("--approach-distance", type=float, default=0.08,
+                        help="final straight approach length outside the fruit surface, m")
+    parser.add_argument("--cloud", default="canopy", help="name of the canopy cloud in the map")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from fusion.store import MapStore, MapStoreError
+    from planning.obstacles import load_workspace_from_store
+    from planning.planner import ACTIVE_STATUSES, PickingPlanner, PlannerConfig, PlanningInputError
+
+    def point(opt, text):
+        if text is None:
+            return None
+        try:
+            return np.array(_xyz(text))
+        except ValueError:
+            raise PlanningInputError(f"--{opt} {text!r}: expected three comma-separated numbers x,y,z (metres)") \
+                from None
+
+    start, drop = point("start", args.start), point("drop", args.drop)
+    if not Path(args.db).is_file():
+        raise MapStoreError(f"{args.db}: map file not found")
+    for name, v in (("ee-radius", args.ee_radius), ("approach-distance", args.approach_distance)):
+        if not v > 0:
+            raise PlanningInputError(f"--{name} {v}: must be > 0")
+    with MapStore(args.db) as store:
+        fruits = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
+        ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
+        n_picked = sum(1 for f in store.fruits(include_picked=True) if f.status == "picked")
+    if len(ws.canopy) == 0:
+        print(f"{args.db}: no '{args.cloud}' cloud stored; planning with fruit bodies as the only obstacles")
+    if start is None:
+        seen = [f.seen_from for f in fruits if len(f.seen_from)]
+        start = np.vstack(seen).mean(0) if seen else np.zeros(3)
+    cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start)
+    plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
+    Path(args.output).write_text(plan.to_json())
+    print(f"{args.output}: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
+          f"{n_picked} already picked; total length {plan.total_length:.3f} m "
+          f"(travel {plan.travel_length:.3f} m + approaches {plan.approach_length:.3f} m), "
+          f"planned in {plan.timings.get('total_s', 0.0):.2f} s")
+    for fid, reason in plan.skipped:
+        print(f"  skipped {fid}: {reason}")
+    if args.compare and plan.comparison:
+        c = plan.comparison
+        print("order         length_m   vs_planned")
+        for name in ("planned", "greedy", "scan_order"):
+            print(f"{name:<12}  {c[name]:8.3f}   {100.0 * (c[name] / c['planned'] - 1.0):+6.1f} %")
+        print("(lengths over the path-cost matrix incl. approaches; plan.json holds the simplified legs)")
+    return 0

@@ -1,0 +1,112 @@
+"""``citrusmap train-detector``: fit a Fisher-LDA fruit-colour model from annotated images."""
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+from ..errors import CitrusmapError
+
+HELP = "train the fruit-colour (Fisher LDA) detector model from images with boxes or masks"
+DESCRIPTION = (
+    "Fit a Fisher linear discriminant separating fruit from background pixels and write it as a "
+    "small JSON model. Annotations are either box files next to each image "
+    "(IMAGE minus extension + --boxes-suffix, a JSON list of {label,x0,y0,x1,y1}; the ellipse "
+    "inscribed in each box is fruit, everything outside all boxes is background) or masks "
+    "(--masks GLOB, matched to --images by sorted order; non-zero = fruit). The threshold is "
+    "the minimum Bayes error of the two projected histograms with the given fruit prior."
+)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--images", required=True, help="glob of training images (quote it)")
+    ann = parser.add_mutually_exclusive_group(required=True)
+    ann.add_argument("--boxes-suffix", help="box file suffix replacing the image extension, e.g. .boxes.json")
+    ann.add_argument("--masks", help="glob of fruit masks, one per image, same sorted order")
+    parser.add_argument("--features", default="quad", help="feature space: rgb, nrgb, ohta, logchroma, quad, quadlog, quadmix")
+    parser.add_argument("--prior", default="0.2", help="fruit prior for the threshold, or 'empirical'")
+    parser.add_argument("--scale", type=float, default=1.0, help="resize images by this factor first (as the detector will)")
+    parser.add_argument("--shrink", type=float, default=0.8, help="inscribed-ellipse semi-axis factor for boxes")
+    parser.add_argument("--margin", type=float, default=0.15, help="ignored ring around boxes, fraction of box size")
+    parser.add_argument("--max-per-class", type=int, default=200_000, help="pixel samples per class per image")
+    parser.add_argument("-o", "--output", required=True, help="model JSON to write")
+
+
+def _expand(pattern: str, what: str) -> list[Path]:
+    paths = sorted(Path(p) for p in glob.glob(pattern, recursive=True))
+    if not paths:
+        raise CitrusmapError(f"{what} '{pattern}' matches no files")
+    return paths
+
+
+def train_from_files(images, boxes_suffix=None, masks=None, feature_space="quad", prior_fruit=0.2,
+                     scale=1.0, shrink=0.8, margin=0.15, max_per_class=200_000):
+    """Train an :class:`~pipeline.segment.LDAModel` from image files and their annotations.
+
+    Parameters
+    ----------
+    images : list of image paths.
+    boxes_suffix : box-file suffix (replaces the image extension), or
+    masks : list of mask paths in the same order as ``images``.
+    """
+    import cv2
+
+    from ..segment import read_boxes, train_lda, training_pixels
+
+    images = [Path(p) for p in images]
+    imgs, anns = [], []
+    for i, path in enumerate(images):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise CitrusmapError(f"{path}: not a readable image")
+        imgs.append(img)
+        if boxes_suffix is not None:
+            anns.append(read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix)))
+        else:
+            m = cv2.imread(str(masks[i]), cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                raise CitrusmapError(f"{masks[i]}: not a readable mask image")
+            if m.shape != img.shape[:2]:
+                raise CitrusmapError(f"{masks[i]}: mask size {m.shape[::-1]} differs from image {path} {img.shape[1::-1]}")
+            anns.append(m)
+    if boxes_suffix is not None:
+        fruit, background = training_pixels(imgs, boxes=anns, scale=scale, shrink=shrink, margin=margin,
+                                            max_per_class=max_per_class)
+    else:
+        fruit, background = training_pixels(imgs, masks=anns, scale=scale, max_per_class=max_per_class)
+    training = {
+        "images": [p.stem for p in images],
+        "annotation": f"boxes ({boxes_suffix}), inscribed ellipse × {shrink}, margin {margin}"
+        if boxes_suffix is not None else "masks",
+        "scale": scale, "max_per_class": max_per_class, "seed": 0,
+    }
+    return train_lda(fruit, background, feature_space, prior_fruit, training)
+
+
+def run(args) -> int:
+    from ..segment import FEATURE_SPACES, save_model
+
+    if args.features not in FEATURE_SPACES:
+        raise CitrusmapError(f"--features '{args.features}' is not one of {sorted(FEATURE_SPACES)}")
+    if args.prior == "empirical":
+        prior = None
+    else:
+        try:
+            prior = float(args.prior)
+        except ValueError:
+            raise CitrusmapError(f"--prior '{args.prior}' is not a number in (0, 1) or 'empirical'") from None
+        if not 0 < prior < 1:
+            raise CitrusmapError(f"--prior {prior} is not in (0, 1)")
+    images = _expand(args.images, "--images")
+    masks = None
+    if args.masks:
+        masks = _expand(args.masks, "--masks")
+        if len(masks) != len(images):
+            raise CitrusmapError(f"--masks matches {len(masks)} files but --images matches {len(images)}")
+    model = train_from_files(images, args.boxes_suffix, masks, args.features, prior, args.scale,
+                             args.shrink, args.margin, args.max_per_class)
+    save_model(model, args.output)
+    p = model.projected
+    print(f"wrote {args.output}: {model.n_fruit} fruit / {model.n_background} background pixels, "
+          f"features {model.feature_space}, threshold {model.threshold:.4f}, "
+          f"training miss rate {p['training_miss_rate']:.3f}, false-alarm rate {p['training_false_alarm_rate']:.4f}")
+    return 0

@@ -1,0 +1,147 @@
+"""Measure fusion's acceptance figures on simulated sessions (real chain: images → perception → map).
+
+Usage::
+
+    .venv/bin/python scripts/eval_fusion.py SESSION_DIR [SESSION_DIR ...] [--methods stereo,statistical,best]
+
+For each session and method: perceives every view once (method 'both', cached in the session
+folder as ``.fusion_obs.pkl``), builds a map from the stereo / statistical / best observations,
+and prints single-view vs fused errors, depth error %, recall/precision, 3-σ consistency, and
+the reported vs fused pose errors against ``ground_truth_poses.csv``.
+"""
+from __future__ import annotations
+
+import argparse
+import pickle
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fusion.mapper import Mapper  # noqa: E402
+from fusion.store import MapStore  # noqa: E402
+from fusion.synthetic import score_map  # noqa: E402
+from pipeline.frames import invert_transform, transform_points  # noqa: E402
+from pipeline.session import load_session  # noqa: E402
+
+
+def perceive_all(session, root: Path):
+    cache = root / ".fusion_obs.pkl"
+    if cache.exists():
+        return pickle.loads(cache.read_bytes())
+    from pipeline.perceive import PerceptionConfig, perceive_view
+
+    config = PerceptionConfig(method="both")
+    model = detector_model()
+    out = {v.id: perceive_view(v, session.rig, model, config).observations for v in session.views}
+    cache.write_bytes(pickle.dumps(out))
+    return out
+
+
+def detector_model():
+    """Perception's shipped model, else the fallback of scripts/perception_eval.py (trained on a
+    rendered canopy view), said on stderr."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from perception_eval import detector_model as pick_model
+
+    model, what = pick_model()
+    print(f"detector model: {what}", file=sys.stderr)
+    return model
+
+
+def select(observations, method):
+    if method == "best":
+        return observations
+    return [o for o in observations if o.method == method]
+
+
+def rotation_deg(A, B):
+    R = A[:3, :3].T @ B[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def evaluate(root: Path, method: str) -> dict:
+    from pipeline.sim import read_true_poses, read_view_visibility
+
+    session = load_session(root)
+    truth = session.ground_truth()
+    centres = np.array([g.center for g in truth])
+    ids = [g.id for g in truth]
+    true_poses = read_true_poses(root)
+    vis = read_view_visibility(root)
+    half_visible = {r["fruit"] for r in vis if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
+    obs_by_view = perceive_all(session, root)
+
+    single_err, single_depth, per_view_rms = [], [], []
+    for v in session.views:
+        errs = []
+        for o in select(obs_by_view[v.id], method):
+            d = np.linalg.norm(centres - o.p_world, axis=1)
+            k = int(np.argmin(d))
+            if d[k] < 0.05:
+                errs.append(d[k])
+                p_true = transform_points(invert_transform(true_poses[v.id]), centres[k])
+                p_est = transform_points(invert_transform(true_poses[v.id]), o.p_world)
+                single_depth.append(abs(p_est[2] - p_true[2]) / p_true[2])
+        single_err += errs
+        if errs:
+            per_view_rms.append(float(np.sqrt(np.mean(np.square(errs)))))
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
+        mapper = Mapper(store, session.rig, session=root.name)
+        update = []
+        for v in session.views:
+            r = mapper.ingest(v, select(obs_by_view[v.id], method))
+            update.append(r.update_seconds)
+        fruits = store.fruits(include_picked=True, include_lost=False)
+        lost = [f for f in store.fruits(include_lost=True) if f.status == "lost"]
+        views = store.views()
+    elapsed = time.perf_counter() - t0
+    score = score_map(fruits, centres)
+    matched_true = {ids[c] for _, c in score["matched"]}
+    depth = []
+    for r, c in score["matched"]:
+        for v in session.views:  # depth error of the fused centre in every view that saw the fruit
+            p_true = transform_points(invert_transform(true_poses[v.id]), centres[c])
+            p_est = transform_points(invert_transform(true_poses[v.id]), fruits[r].position)
+            if p_true[2] > 0 and ids[c] in {x["fruit"] for x in vis if x["view"] == v.id}:
+                depth.append(abs(p_est[2] - p_true[2]) / p_true[2])
+    rep_t = [np.linalg.norm(v.world_T_left[:3, 3] - true_poses[v.id][:3, 3]) for v in session.views]
+    fus_t = [np.linalg.norm(mv.fused_pose[:3, 3] - true_poses[mv.view_id][:3, 3]) for mv in views]
+    rep_r = [rotation_deg(v.world_T_left, true_poses[v.id]) for v in session.views]
+    fus_r = [rotation_deg(mv.fused_pose, true_poses[mv.view_id]) for mv in views]
+    return {
+        "session": root.name, "method": method, "views": len(session.views), "true_fruits": len(truth),
+        "half_visible": len(half_visible), "map_fruits": len(fruits), "lost": len(lost),
+        "recall_half_visible": len(half_visible & matched_true) / max(1, len(half_visible)),
+        "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
+        "single_rms_mm": 1000 * float(np.sqrt(np.mean(np.square(single_err)))) if single_err else float("nan"),
+        "best_view_rms_mm": 1000 * min(per_view_rms) if per_view_rms else float("nan"),
+        "single_depth_pct": 100 * float(np.mean(single_depth)) if single_depth else float("nan"),
+        "fused_depth_pct": 100 * float(np.mean(depth)) if depth else float("nan"),
+        "within_3sigma": score["within_3sigma"],
+        "pose_t_reported_mm": 1000 * float(np.mean(rep_t)), "pose_t_fused_mm": 1000 * float(np.mean(fus_t)),
+        "pose_r_reported_deg": float(np.mean(rep_r)), "pose_r_fused_deg": float(np.mean(fus_r)),
+        "mean_update_ms": 1000 * float(np.mean(update)), "map_seconds": elapsed,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sessions", nargs="+", type=Path)
+    ap.add_argument("--methods", default="stereo,statistical,best")
+    args = ap.parse_args(argv)
+    for root in args.sessions:
+        for method in args.methods.split(","):
+            m = evaluate(root, method)
+            print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+#!/usr/bin/env python
+"""Reproduce the shipped ``configs/detector-default.json`` from the Seville photos.
+
+Recipe (measured choices, see docs/detection.md):
+
+* photos DJI_0047 and DJI_0050 only (one of each tree; the other four are held out for
+  ``scripts/eval_detection.py``), resized to half scale (INTER_AREA) as the detector runs;
+* fruit pixels: the ellipse inscribed in each box, semi-axes × 0.8 (boxes are loose);
+  background: everything outside every box grown by 15 % (the ring between is ignored);
+  up to 200 000 random pixels per class per photo (seed 0);
+* feature space ``quad`` (R, G, B, their squares and products), Fisher LDA, threshold at the
+  minimum Bayes error of the two projected histograms with a fruit prior of 0.2.
+
+Equivalent CLI::
+
+    citrusmap train-detector --images '…/orchard-seville/DJI_00{47,50}.jpg' \\
+        --boxes-suffix .boxes.json --scale 0.5 --features quad --prior 0.2 -o configs/detector-default.json
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.commands.train_detector import train_from_files  # noqa: E402
+from pipeline.segment import save_model  # noqa: E402
+
+SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
+TRAIN = ["DJI_0047", "DJI_0050"]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Train the default detector model from the Seville photos.")
+    ap.add_argument("--root", type=Path, default=SEVILLE)
+    ap.add_argument("-o", "--output", type=Path, default=REPO / "configs" / "detector-default.json")
+    args = ap.parse_args(argv)
+    model = train_from_files([args.root / f"{n}.jpg" for n in TRAIN], boxes_suffix=".boxes.json",
+                             feature_space="quad", prior_fruit=0.2, scale=0.5, shrink=0.8, margin=0.15)
+    model.training["recipe"] = "scripts/train_default_detector.py"
+    save_model(model, args.output)
+    p = model.projected
+    print(f"wrote {args.output}: feature space {model.feature_space}, threshold {model.threshold:.4f}, "
+          f"fisher ratio {p['fisher_ratio']:.2f}, training miss {p['training_miss_rate']:.3f}, "
+          f"false alarm {p['training_false_alarm_rate']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

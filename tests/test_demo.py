@@ -1,0 +1,115 @@
+"""A small demo end to end: simulate, map, plan, pick until done; the outputs and the .rrd."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.demo import DemoConfig, DemoError, neighbour_displacements, prepare_output, run_demo, \
+    verification_pose
+from pipeline.frames import look_at
+
+SMALL = dict(n_fruits=5, n_views=3)
+
+
+def test_verification_pose_centres_the_fruit():
+    scan = [look_at([x, 0, 1.2], [x, 1, 1.2]) for x in (-0.1, 0.0, 0.1)]
+    fruit = np.array([0.23, 1.0, 1.3])
+    T = verification_pose(fruit, scan)
+    assert np.allclose(T[:3, :3], scan[2][:3, :3])  # the scan view that had it nearest its axis
+    p = np.linalg.inv(T) @ np.r_[fruit, 1]
+    assert np.allclose(p[:2], 0, atol=1e-9) and p[2] == pytest.approx(1.0)
+
+
+def test_neighbour_displacements_lengths_and_radius():
+    from pipeline.sim.scenarios import build_scenario
+    scene = build_scenario("canopy", 3, n_fruits=12, n_views=2).scene
+    c = scene.fruits[0].center
+    moves = neighbour_displacements(scene, c, 0.15, (0.01, 0.03), np.random.default_rng(0))
+    assert moves
+    for fid, d in moves.items():
+        assert np.linalg.norm(scene.fruit(fid).center - c) <= 0.15
+        assert 0.01 <= np.linalg.norm(d) <= 0.03
+
+
+def test_manifest_refuses_another_run(tmp_path):
+    out = tmp_path / "out"
+    prepare_output(out, 1, DemoConfig(**SMALL))
+    assert prepare_output(out, 1, DemoConfig(**SMALL))["seed"] == 1  # same run: continue
+    with pytest.raises(DemoError, match="another demo run.*seed"):
+        prepare_output(out, 2, DemoConfig(**SMALL))
+    with pytest.raises(DemoError, match="configuration differs in n_fruits"):
+        prepare_output(out, 1, DemoConfig(n_fruits=6, n_views=3))
+    assert prepare_output(out, 2, DemoConfig(**SMALL), mode="fresh")["seed"] == 2
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "map.sqlite").write_text("not ours")
+    with pytest.raises(DemoError, match="no run.json"):
+        prepare_output(other, 1, DemoConfig(**SMALL))
+    with pytest.raises(DemoError, match="no run to continue"):
+        prepare_output(tmp_path / "empty", 1, DemoConfig(**SMALL), mode="continue")
+
+
+@pytest.fixture(scope="module")
+def detector(tmp_path_factory):
+    """The shipped default model when present, else one trained on a simulated view's id buffer."""
+    from pipeline.segment import DEFAULT_MODEL_PATH, save_model, train_lda
+    if DEFAULT_MODEL_PATH.is_file():
+        return None
+    from pipeline.sim.render import render_view
+    from pipeline.sim.scenarios import build_scenario
+    spec = build_scenario("canopy", 99, n_fruits=12, n_views=2)
+    r = render_view(spec.scene, spec.rig, spec.true_poses[0], 0)
+    m = (r.fruit_ids_left >= 0).ravel()
+    px = r.left.reshape(-1, 3)
+    return str(save_model(train_lda(px[m], px[~m][::4], "rgb"), tmp_path_factory.mktemp("model") / "sim.json"))
+
+
+@pytest.mark.slow
+def test_small_demo_end_to_end(tmp_path, detector):
+    from fusion.store import MapStore
+    from pipeline.rerun_log import read_recording_summary
+    from pipeline.session import load_session
+
+    out = tmp_path / "out"
+    config = DemoConfig(**SMALL, detector=detector)
+    lines = []
+    result = run_demo(out, 5, config, echo=lines.append)
+    assert result.status == "done"
+    for name in ("demo.rrd", "map.sqlite", "plan.json", "report.md", "run.json", "session/session.yaml"):
+        assert (out / name).exists(), name
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["status"] == "done" and len(manifest["steps"]) >= 1
+
+    with MapStore(out / "map.sqlite") as store:
+        final = store.fruits(include_picked=True, include_lost=True)
+    live = {f.id for f in final if f.status in ("confirmed", "tentative")}
+    # every fruit left in the map is one the planner reported unreachable
+    assert live <= set(result.unreachable)
+    assert result.picked, "nothing was picked"
+    assert {f.id for f in final if f.status == "picked"} == set(result.picked)
+    assert result.reappeared == []
+    s = result.summary
+    assert s["n_matched"] >= 1 and np.isfinite(s["depth_error_pct"])
+    report = (out / "report.md").read_text()
+    assert "mean depth error" in report and "demo.rrd" in report
+
+    # the recording, read back with Rerun's own reader
+    session = load_session(out / "session")
+    rec = read_recording_summary(out / "demo.rrd")
+    for view in session.views:
+        for cam in ("left", "right"):
+            assert rec["rows"][f"/world/rig/{view.id}/{cam}/image"]["EncodedImage:blob"] == 1
+        assert f"/world/rig/{view.id}" in rec["entities"]
+    for e in ("/world/map/fruits", "/world/truth/fruits", "/world/canopy", "/world/plan/path", "/log"):
+        assert e in rec["entities"], e
+    last_map = rec["last"]["/world/map/fruits"].get("Ellipsoids3D:centers", [])
+    assert len(last_map) == len(live) + sum(f.status == "lost" for f in final)
+    assert len(rec["last"]["/world/map/picked"]["Points3D:positions"]) == len(result.picked)
+
+    # running again: already complete; another seed: refused; deleting the folder: runs again
+    again = run_demo(out, 5, config, echo=lines.append)
+    assert again.status == "already complete"
+    with pytest.raises(DemoError):
+        run_demo(out, 6, config, echo=lines.append)

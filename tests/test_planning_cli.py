@@ -1,0 +1,46 @@
+"""``citrusmap plan`` on a small map file."""
+import json
+
+import numpy as np
+
+from fusion.store import MapStore
+from pipeline.cli import main
+from planning.synthetic import make_canopy
+
+
+def _write_map(path, sc, picked=()):
+    with MapStore(path) as store:
+        with store.transaction():
+            for k, f in enumerate(sc.fruits):
+                store.db.execute(
+                    "INSERT INTO fruits(id, x, y, z, cov, status, first_seen, last_seen, n_views, epoch, landmark,"
+                    " radius, n_missed) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    (f.id, *map(float, f.position), json.dumps(np.eye(3).ravel().tolist()),
+                     "picked" if f.id in picked else "confirmed", f.first_seen, f.last_seen, 1, 0, k, f.radius, 0))
+        store.put_cloud("canopy", sc.canopy)
+
+
+def test_cli_plan_writes_json_and_compares(tmp_path, capsys):
+    sc = make_canopy(10, seed=2)
+    db = tmp_path / "map.sqlite"
+    _write_map(db, sc, picked={sc.fruits[0].id})
+    out = tmp_path / "plan.json"
+    start = ",".join(f"{v:.3f}" for v in sc.start)
+    rc = main(["plan", "--db", str(db), "--start", start, "-o", str(out), "--compare", "--return-to-start"])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert sc.fruits[0].id not in doc["order"]
+    assert len(doc["order"]) + len(doc["skipped"]) == 9
+    assert doc["legs"][-1]["to"] == "start"
+    assert doc["total_length"] > 0 and len(doc["leg_lengths"]) == len(doc["legs"])
+    text = capsys.readouterr().out
+    assert "scan_order" in text and "greedy" in text
+
+
+def test_cli_plan_bad_start_is_clean_error(tmp_path, capsys):
+    db = tmp_path / "map.sqlite"
+    _write_map(db, make_canopy(3, seed=1))
+    rc = main(["plan", "--db", str(db), "--start", "1,2", "-o", str(tmp_path / "p.json")])
+    assert rc == 2
+    assert "--start" in capsys.readouterr().err
+    assert main(["plan", "--db", str(tmp_path / "missing.sqlite"), "-o", str(tmp_path / "p.json")]) == 2

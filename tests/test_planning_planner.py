@@ -1,0 +1,130 @@
+"""Picking plans on synthetic canopies: validity, length vs scan order, picked/empty/unreachable."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fusion.model import MapFruit
+from planning.obstacles import Workspace
+from planning.planner import Plan, PickingPlanner, PlannerConfig, plan_picking, scan_order_ids
+from planning.synthetic import make_canopy
+
+
+@pytest.fixture(scope="module")
+def canopy50():
+    return make_canopy(50, seed=0)
+
+
+@pytest.fixture(scope="module")
+def planned50(canopy50):
+    ws = Workspace(canopy=canopy50.canopy, ee_radius=0.03)
+    planner = PickingPlanner(ws, PlannerConfig(tsp_time=0.2))
+    plan = planner.plan(canopy50.fruits, canopy50.start, compare=True)
+    return planner, ws, plan
+
+
+def _others_ok(ws, plan):
+    """Dense check (5 mm) of every leg with every fruit body and the canopy as obstacles."""
+    return all(ws.path_free(leg.waypoints, 0.005) for leg in plan.legs)
+
+
+def test_50_fruit_plan_valid_and_shorter_than_scan_order(canopy50, planned50):
+    planner, ws, plan = planned50
+    assert sorted(plan.order + [i for i, _ in plan.skipped]) == sorted(f.id for f in canopy50.fruits)
+    assert len(plan.order) >= 45
+    assert _others_ok(ws, plan)
+    # legs connect: each leg starts where the previous ended
+    pts = [plan.start] + [plan.approaches[i].pregrasp for i in plan.order]
+    for leg, a, b in zip(plan.legs, pts[:-1], pts[1:]):
+        assert np.allclose(leg.waypoints[0], a) and np.allclose(leg.waypoints[-1], b)
+    c = plan.comparison
+    assert c["planned"] <= 0.75 * c["scan_order"]
+    assert c["planned"] <= c["greedy"] + 1e-9
+    assert plan.total_length <= c["planned"] + 1e-6   # simplification only shortens
+    # final approaches are free when the target (and its leaves) are excluded
+    from planning.approach import target_exclusion
+    byid = {f.id: f for f in canopy50.fruits}
+    for i in plan.order:
+        a = plan.approaches[i]
+        assert ws.segment_free(a.pregrasp, a.grasp, exclude=target_exclusion(byid[i], planner.config.approach_distance))
+
+
+def test_replan_after_pick_reuses_cache_and_skips_picked(canopy50, planned50):
+    planner, ws, plan = planned50
+    picked = plan.order[0]
+    fruits = [dataclasses.replace(f, status="picked") if f.id == picked else f for f in canopy50.fruits]
+    p2 = planner.replan_after_pick(plan, picked, fruits)
+    assert picked not in p2.order and len(p2.order) == len(plan.order) - 1
+    assert p2.timings["cached_pairs"] > 0 and p2.timings.get("blocked_pairs", 0) == 0
+    assert np.allclose(p2.start, plan.approaches[picked].pregrasp)
+    assert _others_ok(ws, p2)
+
+
+def test_moved_fruit_invalidates_nearby_legs(canopy50):
+    ws = Workspace(canopy=canopy50.canopy, ee_radius=0.03)
+    fr = canopy50.fruits[:15]
+    planner = PickingPlanner(ws)
+    p1 = planner.plan(fr, canopy50.start)
+    # move one fruit onto the middle of a straight leg: that leg must not be reused
+    leg = next(l for l in p1.legs if l.method == "straight" and l.length > 0.3)
+    mid = 0.5 * (leg.waypoints[0] + leg.waypoints[-1])
+    moved_id = next(i for i in p1.order if i not in (leg.start, leg.end))
+    fr2 = [dataclasses.replace(f, position=mid + np.array([0, 0, 0.0])) if f.id == moved_id else f for f in fr]
+    p2 = planner.plan(fr2, canopy50.start)
+    assert _others_ok(ws, p2)
+
+
+def test_picked_fruit_never_visited(canopy50):
+    fr = [dataclasses.replace(f, status="picked") if k % 3 == 0 else f for k, f in enumerate(canopy50.fruits[:12])]
+    ws = Workspace(canopy=canopy50.canopy, ee_radius=0.03)
+    plan = plan_picking(fr, ws, canopy50.start)
+    picked = {f.id for f in fr if f.status == "picked"}
+    assert not picked & set(plan.order)
+    assert not picked & {l.end for l in plan.legs}
+    assert len(plan.order) + len(plan.skipped) == 8
+
+
+def test_empty_map_gives_empty_valid_plan(tmp_path):
+    plan = plan_picking([], Workspace(), start=[0, 0, 0])
+    assert plan.order == [] and plan.legs == [] and plan.total_length == 0.0 and plan.skipped == []
+    back = Plan.from_json(plan.to_json())
+    assert back.order == [] and back.total_length == 0.0
+
+
+def test_fruit_inside_obstacle_is_skipped_with_reason(canopy50):
+    rng = np.random.default_rng(4)
+    buried = np.array([1.2, 0.0, 2.6])
+    u = rng.normal(size=(15000, 3))
+    blob = buried + u / np.linalg.norm(u, axis=1, keepdims=True) * 0.3 * rng.uniform(0, 1, (15000, 1)) ** (1 / 3)
+    fr = list(canopy50.fruits[:8]) + [MapFruit("BURIED", buried, np.eye(3) * 1e-5, "confirmed", 1, "v000", "v000",
+                                                 np.array([[2.5, 0.0, 2.6]]), 0.041)]
+    ws = Workspace(canopy=np.vstack([canopy50.canopy, blob]), ee_radius=0.03)
+    plan = plan_picking(fr, ws, canopy50.start)
+    reasons = dict(plan.skipped)
+    assert "BURIED" in reasons and "no collision-free approach" in reasons["BURIED"]
+    assert "BURIED" not in plan.order and len(plan.order) == 8
+
+
+def test_return_to_start_and_drop_options(canopy50):
+    fr = canopy50.fruits[:8]
+    ws = Workspace(canopy=canopy50.canopy, ee_radius=0.03)
+    closed = plan_picking(fr, ws, canopy50.start, config=PlannerConfig(return_to_start=True))
+    assert closed.legs[-1].end == "start" and np.allclose(closed.legs[-1].waypoints[-1], canopy50.start)
+    drop = canopy50.start + np.array([0.3, 0.3, 0.0])
+    dp = plan_picking(fr, ws, canopy50.start, drop=drop)
+    assert [l.end for l in dp.legs][1::2] == ["drop"] * len(dp.order)
+    assert all(ws.path_free(l.waypoints, 0.005) for l in dp.legs)
+
+
+def test_json_round_trip(planned50):
+    _, _, plan = planned50
+    back = Plan.from_json(plan.to_json())
+    assert back.order == plan.order
+    assert back.total_length == pytest.approx(plan.total_length)
+    assert np.allclose(back.legs[3].waypoints, plan.legs[3].waypoints, atol=1e-6)
+
+
+def test_scan_order_uses_first_seen_then_id():
+    mk = lambda i, v: MapFruit(i, np.zeros(3), np.eye(3), "confirmed", 1, v, v)  # noqa: E731
+    fr = [mk("F10", "v2"), mk("F2", "v10"), mk("F1", "v2"), mk("F3", "v1")]
+    assert scan_order_ids(fr) == ["F3", "F1", "F10", "F2"]
