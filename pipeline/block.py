@@ -32,6 +32,20 @@ def block_mask(image_bgr: np.ndarray, model=None) -> np.ndarray:
     return m
 
 
+def front_face_mask(image_bgr: np.ndarray, mask: np.ndarray, tolerance: float = 0.10) -> np.ndarray:
+    """The part of the block mask shaded like the front face: side faces the other camera sees
+    are lit differently, and their outline would move the corners.  The front face is the
+    largest face, so its brightness is the mask's median; keep pixels within ``tolerance``."""
+    grey = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY).astype(float)
+    sel = mask > 0
+    if not sel.any():
+        return mask
+    med = float(np.median(grey[sel]))
+    face = (sel & (np.abs(grey - med) <= tolerance * max(med, 1.0))).astype(np.uint8) * 255
+    face = cv2.morphologyEx(face, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    return cv2.morphologyEx(face, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+
+
 def _line_intersection(l1, l2):
     (vx1, vy1, x1, y1), (vx2, vy2, x2, y2) = l1, l2
     A = np.array([[vx1, -vx2], [vy1, -vy2]])
@@ -40,8 +54,9 @@ def _line_intersection(l1, l2):
 
 
 def block_corners(image_bgr: np.ndarray, camera, model=None, min_area: float = 200.0) -> np.ndarray | None:
-    """(4, 2) block corners in ideal pixels (top-left, top-right, bottom-right, bottom-left), or None."""
-    mask = block_mask(image_bgr, model)
+    """(4, 2) block corners in ideal pixels (top-left, top-right, bottom-right, bottom-left), or
+    None when no block is found or it touches the image border."""
+    mask = front_face_mask(image_bgr, block_mask(image_bgr, model))
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return None
@@ -49,6 +64,9 @@ def block_corners(image_bgr: np.ndarray, camera, model=None, min_area: float = 2
     if cv2.contourArea(c) < min_area:
         return None
     raw = c.reshape(-1, 2).astype(float)
+    H, W = mask.shape
+    if raw[:, 0].min() <= 1 or raw[:, 1].min() <= 1 or raw[:, 0].max() >= W - 2 or raw[:, 1].max() >= H - 2:
+        return None  # cut by the image border: the corners are not all visible
     pts = camera.undistort_pixels(raw) if np.any(camera.D) else raw
     hull = cv2.convexHull(pts.astype(np.float32))
     peri = cv2.arcLength(hull, True)

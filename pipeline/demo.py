@@ -56,6 +56,8 @@ class DemoConfig:
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
         the nearest scan view).
     ee_radius_m : end-effector radius for the planner.
+    replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
+    detector : detector model name or path (None: the shipped default).
     max_steps_factor : safety stop after this many steps per initial map fruit.
     jpeg_quality : quality of the images in the recording.
     """
@@ -73,6 +75,7 @@ class DemoConfig:
     jpeg_quality: int = 75
     canopy_voxel_m: float = 0.01
     detector: str | None = None  # detector model name or path (None: the shipped default)
+    replan_move_m: float = 0.005  # a fruit moving less than this keeps its planned approach
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -366,9 +369,22 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             planner = PickingPlanner(Workspace.from_fruits([], canopy=canopy, ee_radius=config.ee_radius_m))
             current = {"plan": None}
 
+            planned_at: dict[str, np.ndarray] = {}  # fruit id -> the position the planner last saw
+
             def plan_now(picked_id: str | None = None):
-                """Plan (first time) or replan after a pick, reusing the planner's leg costs."""
-                live = store.fruits(include_picked=False)
+                """Plan (first time) or replan after a pick, reusing the planner's leg costs.
+
+                Every ingest moves every fused fruit by fractions of a millimetre; the planner
+                would take each as a new obstacle and recompute every approach.  So a fruit's
+                planning position only follows the map when it moved by more than
+                ``replan_move_m`` (a branch springing back does; re-estimation noise does not).
+                """
+                live = []
+                for f in store.fruits(include_picked=False):
+                    old = planned_at.get(f.id)
+                    if old is None or np.linalg.norm(f.position - old) > config.replan_move_m:
+                        planned_at[f.id] = f.position.copy()
+                    live.append(dataclasses.replace(f, position=planned_at[f.id]))
                 plan = current["plan"]
                 if plan is None or picked_id is None:
                     plan = planner.plan(live, start)

@@ -75,8 +75,8 @@ class DetectorConfig:
     close_frac: float = 0.3
     min_area_frac: float = 0.2
     max_fruits_per_blob: float = 12.0
-    peak_min_frac: float = 0.7
-    peak_merge: float = 1.5
+    peak_min_frac: float = 0.5
+    peak_merge: float = 1.0
     concavity_frac: float = 0.12
     ransac_iters: int = 40
     inlier_px: float = 1.2

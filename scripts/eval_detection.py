@@ -40,7 +40,11 @@ SEVILLE_RADIUS_PX = (17.0, 55.0)
 
 def seville_config(scale: float = 0.5, **overrides) -> DetectorConfig:
     """Detector settings for the Seville photos (no calibration: fruit size given in pixels)."""
-    return DetectorConfig(radius_px=SEVILLE_RADIUS_PX, scale=scale, **overrides)
+    # splitting tuned on these photos (held-out images): seeds deeper and further apart than the
+    # simulator-tuned defaults, because real fruit blobs are ragged with shadowed parts
+    settings = dict(radius_px=SEVILLE_RADIUS_PX, scale=scale, peak_merge=1.5, peak_min_frac=0.7)
+    settings.update(overrides)
+    return DetectorConfig(**settings)
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -272,7 +272,7 @@ def _exp4(rng, o, rig):
         ang0 = rng.uniform(0, 2 * math.pi)
         for k in range(2):
             ang = ang0 + k * math.pi + rng.normal(0, 0.4)  # on opposite sides: the fruit stays half visible
-            lateral = np.array([math.cos(ang), 0.0, math.sin(ang)]) * f.semi_axes[0] * rng.uniform(0.45, 0.75)
+            lateral = np.array([math.cos(ang), 0.0, math.sin(ang)]) * f.semi_axes[0] * rng.uniform(0.55, 0.85)
             c = f.center + lateral + [0, -f.semi_axes[0] - rng.uniform(0.010, 0.025), 0]
             leaves.append(make_leaf(c, rng, length=rng.uniform(0.08, 0.10),
                                     normal=np.array([0, -1.0, 0]) + rng.normal(0, 0.25, 3)))
