@@ -26,6 +26,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "scripts"))
 
 from pipeline.perceive import PerceptionConfig, perceive_images  # noqa: E402
 from pipeline.rig import rectify, rectify_images, thesis_rig  # noqa: E402
@@ -43,29 +44,25 @@ def cpu_model() -> str:
 
 def load_pairs(scenario: str, n: int, seed: int):
     """(rig, [(view_id, left, right, world_T_left)]) from the simulator, decoded up front."""
+    from perception_eval import session_dir
     from pipeline.session import load_session
-    from pipeline.sim import simulate_session
-    out = Path(tempfile.mkdtemp(prefix="bench-perception-"))
-    root = simulate_session(scenario, seed, out / scenario)
-    session = load_session(root if root is not None else out / scenario)
-    pairs = []
-    for view in session.views[:n]:
-        pairs.append((view.id, view.load_left(), view.load_right(), view.world_T_left))
+    session = load_session(session_dir(scenario, seed, n_views=n))
+    pairs = [(v.id, v.load_left(), v.load_right(), v.world_T_left) for v in session.views]
     return session.rig, pairs
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="canopy", help="simulator scenario providing the images")
-    ap.add_argument("--pairs", type=int, default=20, help="distinct stereo pairs")
+    ap.add_argument("--pairs", type=int, default=12, help="distinct stereo pairs (views of the scenario)")
     ap.add_argument("--repeat", type=int, default=5, help="timed passes over the pairs")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--write-docs", action="store_true", help="write the figures into docs/benchmarks.md")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
-    from pipeline.segment import load_model
-    model = load_model()
+    from perception_eval import detector_model
+    model, model_source = detector_model()
     rig, pairs = load_pairs(args.scenario, args.pairs, args.seed)
     config = PerceptionConfig(method="both")
     rect = rectify(rig)
@@ -93,7 +90,8 @@ def main(argv=None) -> int:
     machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, 1 thread"
     lines = [
         f"scenario {args.scenario} (seed {args.seed}), {len(pairs)} pairs × {args.repeat} passes, "
-        f"{np.mean(n_dets):.1f} detections (both images) and {np.mean(n_obs):.1f} observations per pair",
+        f"{np.mean(n_dets):.1f} detections (both images) and {np.mean(n_obs):.1f} observations per pair, "
+        f"model {model_source}",
         f"per stereo pair (detect both + rectify points + match + triangulate + covariances): "
         f"median {med:.2f} ms, p90 {p90:.2f} ms, max {times[-1]:.2f} ms  (goal ≤ 10 ms)",
         f"for reference, whole-image rectification of both images (cv2.remap, not on the pipeline's path): "
