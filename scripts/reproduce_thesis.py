@@ -133,6 +133,30 @@ def print_tables(name: str, rows: list[dict], per_target: bool = True) -> dict:
     return summary
 
 
+def stereo_variants(model, seeds) -> None:
+    """Depth error of the stereo choices (matching, centre, triangulation) on exp2 and exp4."""
+    from pipeline.estimate import MatchGates
+    print("\n=== stereo variants: mean % depth error (n) ===")
+    variants = [("Hungarian + size prior, cone axes, midpoint (default)", PerceptionConfig(method="stereo")),
+                ("Hungarian + size prior, cone axes, cv2.triangulatePoints", PerceptionConfig(method="stereo", triangulation="opencv")),
+                ("Hungarian + size prior, cone axes, rectified Q", PerceptionConfig(method="stereo", triangulation="rectified")),
+                ("Hungarian + size prior, ellipse centroids, midpoint", PerceptionConfig(method="stereo", stereo_centre="centroid")),
+                ("Hungarian, no size prior, cone axes", PerceptionConfig(method="stereo", gates=MatchGates(use_size_prior=False))),
+                ("greedy (thesis cost), cone axes", PerceptionConfig(method="stereo", matching="greedy")),
+                ("greedy (thesis cost), ellipse centroids (thesis)", PerceptionConfig(method="stereo", matching="greedy", stereo_centre="centroid"))]
+    for label, config in variants:
+        cells = []
+        for name in ("exp2", "exp4", "canopy"):
+            rows = []
+            for seed in seeds[name]:
+                sc, _, _ = score_session(session_dir(name, seed), config, model, method_label=label)
+                rows += sc
+            z = np.array([r.truth_cam[2] for r in rows])
+            e = np.array([r.err_true_cam[2] for r in rows])
+            cells.append(f"{name} {100 * np.mean(np.abs(e) / z):5.2f} % ({len(rows):3d})")
+        print(f"  {label:58s} " + "   ".join(cells))
+
+
 # --------------------------------------------------------------------------- honesty, recall
 def honesty(model, seeds) -> None:
     print("\n=== covariance honesty: share of true errors within 3σ (every axis |e_i| ≤ 3σ_i / "
@@ -268,6 +292,7 @@ def main(argv=None) -> int:
         rows = fruit_errors(name, seeds[name], model)
         print_tables(name, rows)
         fruit_rows += rows
+    stereo_variants(model, {"exp2": seeds["exp2"], "exp4": seeds["exp4"], "canopy": [1] if args.quick else [1, 2]})
     honesty(model, [1] if args.quick else [1, 2])
     canopy_detection(model, [1] if args.quick else [1, 2])
     if not args.no_figures:

@@ -131,3 +131,36 @@ def test_bad_images_give_empty_results(rig, orange_model, kind):
     assert res.observations == [] and res.matches == []
     res = perceive_images("v", None, None, rig, np.eye(4), orange_model)
     assert res.observations == []
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory):
+    sim = pytest.importorskip("pipeline.sim")
+    root = tmp_path_factory.mktemp("sim") / "exp2"
+    sim.simulate_session("exp2", 5, root, n_views=2, scale=0.5)
+    return root
+
+
+def test_detect_command_end_to_end(small_session, tmp_path):
+    """citrusmap detect on a small simulated session: every fruit observed by both methods,
+    stereo within 1 % and statistical within 8 % of the distance (or their 3σ); overlays written."""
+    from pipeline.cli import main
+    from pipeline.session import load_session
+    out = tmp_path / "det"
+    assert main(["detect", str(small_session), "--out", str(out), "--overlays", "--model", "sim"]) == 0
+    recs = read_observations(out / "observations.csv")
+    session = load_session(small_session)
+    truth = {g.id: g.center for g in session.ground_truth()}
+    assert sorted(p.name for p in (out / "overlays").iterdir()) == ["v000.png", "v001.png"]
+    for view in session.views:
+        cam_pos = view.world_T_left[:3, 3]
+        for method, tol in (("stereo", 0.01), ("statistical", 0.08)):
+            got = [r for r in recs if r.view == view.id and r.method == method]
+            # fruit near the image edge may be outside the other camera's view at this scale
+            assert len(got) >= (len(truth) if method == "statistical" else len(truth) - 1), (view.id, method)
+            for r in got:
+                c = min(truth.values(), key=lambda c: np.linalg.norm(r.xyz - c))
+                # within the tolerance, or (a partly cut-off fruit) within its own 3σ
+                bound = max(tol * np.linalg.norm(c - cam_pos), 3 * np.linalg.norm(r.sigma))
+                assert np.linalg.norm(r.xyz - c) < bound, (view.id, method, r)
+                assert np.all(r.sigma > 0)
