@@ -18,6 +18,8 @@ import numpy as np
 
 from .estimate import block_statistical, order_corners, triangulate_pixels
 
+EDGE_OFFSET_PX = 0.25
+
 
 def block_mask(image_bgr: np.ndarray, model=None) -> np.ndarray:
     """(H, W) uint8 mask of the block: the fruit model when given, else a saturated-orange rule."""
@@ -91,14 +93,16 @@ def block_corners(image_bgr: np.ndarray, camera, model=None, min_area: float = 2
         if np.count_nonzero(sel) < 5:
             return quad
         lines.append(cv2.fitLine(pts[sel].astype(np.float32), cv2.DIST_HUBER, 0, 0.01, 0.01).ravel())
-    # blob pixel centres sit ~half a pixel inside the true outline: move the lines outwards
+    # the blob's boundary pixels sit inside the true outline: move the lines outwards by the
+    # offset measured on simulated exp1 (0.25 px: mean signed depth error −0.1 % thesis, +0.25 %
+    # PnP, vs −0.75 % / −0.38 % with 0.5 px and +0.56 % / +0.89 % with none)
     centre = quad.mean(axis=0)
     shifted = []
     for vx, vy, x, y in lines:
         n = np.array([-vy, vx])
         if (np.array([x, y]) - centre) @ n < 0:
             n = -n
-        shifted.append((vx, vy, x + 0.5 * n[0], y + 0.5 * n[1]))
+        shifted.append((vx, vy, x + EDGE_OFFSET_PX * n[0], y + EDGE_OFFSET_PX * n[1]))
     try:
         corners = np.array([_line_intersection(shifted[(k - 1) % 4], shifted[k]) for k in range(4)])
     except np.linalg.LinAlgError:

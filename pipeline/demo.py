@@ -56,6 +56,8 @@ class DemoConfig:
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
         the nearest scan view).
     ee_radius_m : end-effector radius for the planner.
+    pick_sigma_m : a fruit whose largest 1-σ exceeds this gets a closer look (one view centred
+        on it) before the robot reaches for it.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
     detector : detector model name or path (None: the shipped default).
     max_steps_factor : safety stop after this many steps per initial map fruit.
@@ -71,15 +73,18 @@ class DemoConfig:
     displacement_m: tuple[float, float] = (0.01, 0.03)
     view_distance_m: float | None = None
     ee_radius_m: float = 0.03
-    max_steps_factor: float = 2.0
+    max_steps_factor: float = 4.0
     jpeg_quality: int = 75
     canopy_voxel_m: float = 0.01
     detector: str | None = None  # detector model name or path (None: the shipped default)
     replan_move_m: float = 0.005  # a fruit moving less than this keeps its planned approach
+    plan_statuses: tuple[str, ...] = ("confirmed",)  # which map fruit the robot reaches for
+    pick_sigma_m: float = 0.015  # a fruit less certain than this (largest 1-σ) is looked at before picking
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["displacement_m"] = list(self.displacement_m)
+        d["plan_statuses"] = list(self.plan_statuses)
         return d
 
 
@@ -94,6 +99,8 @@ class DemoResult:
     lost: list[str] = field(default_factory=list)            # map ids with no fruit there
     unreachable: dict = field(default_factory=dict)          # map id -> reason
     reappeared: list[str] = field(default_factory=list)      # map fruit that came back where one was picked
+    unconfirmed: list[str] = field(default_factory=list)     # tentative map fruit never reached for
+    looks: int = 0                                           # extra views of too-uncertain fruit
     left_on_tree: list[str] = field(default_factory=list)    # true fruit never picked
     summary: dict = field(default_factory=dict)              # evaluation after the scan
     rrd_bytes: int = 0
@@ -266,13 +273,14 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from fusion.mapper import Mapper
     from fusion.store import MapStore
     from planning.obstacles import Workspace, canopy_cloud_from_session
-    from planning.planner import PickingPlanner
+    from planning.planner import PickingPlanner, PlanningFailure, PlanningInputError
 
     from .evaluate import evaluate_map, read_truth_views
     from .perceive import PerceptionConfig, perceive_view
     from .progress import progress
     from .rerun_log import RerunLog
     from .session import load_session
+    from .sim.scenarios import perturb_pose
     from .sim.writer import append_view, scenario_of_session, simulate_session, write_scene_ground_truth
 
     t0 = time.perf_counter()
@@ -371,7 +379,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
 
             planned_at: dict[str, np.ndarray] = {}  # fruit id -> the position the planner last saw
 
-            def plan_now(picked_id: str | None = None):
+            def plan_now(at_fruit: str | None = None, picked: bool = False):
                 """Plan (first time) or replan after a pick, reusing the planner's leg costs.
 
                 Every ingest moves every fused fruit by fractions of a millimetre; the planner
@@ -381,15 +389,28 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 """
                 live = []
                 for f in store.fruits(include_picked=False):
+                    if f.status not in config.plan_statuses:
+                        continue  # a tentative fruit (one view) is not reached for until confirmed
                     old = planned_at.get(f.id)
                     if old is None or np.linalg.norm(f.position - old) > config.replan_move_m:
                         planned_at[f.id] = f.position.copy()
                     live.append(dataclasses.replace(f, position=planned_at[f.id]))
                 plan = current["plan"]
-                if plan is None or picked_id is None:
-                    plan = planner.plan(live, start)
-                else:
-                    plan = planner.replan_after_pick(plan, picked_id, live)
+                here = start
+                if plan is not None and at_fruit in plan.approaches:
+                    here = plan.approaches[at_fruit].pregrasp  # the robot backs out to the pre-grasp point
+                try:
+                    if plan is not None and picked and at_fruit is not None:
+                        plan = planner.replan_after_pick(plan, at_fruit, live)
+                    else:
+                        try:
+                            plan = planner.plan(live, here)
+                        except PlanningInputError:  # the pre-grasp point is now blocked: back off to start
+                            plan = planner.plan(live, start)
+                except PlanningFailure as exc:  # a cached leg went stale: plan again from scratch
+                    log.text(f"replanning from scratch ({exc})", level="WARN")
+                    planner.__init__(planner.ws, planner.config)
+                    plan = planner.plan(live, here)
                 current["plan"] = plan
                 pd = plan_as_dict(plan)
                 (out / "plan.json").write_text(json.dumps(pd, indent=1))
@@ -406,6 +427,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             step_no = len(manifest["steps"])
             picked_places: list[np.ndarray] = [np.array(st["position"]) for st in manifest["steps"]
                                                if st.get("truth_id")]
+            looked = {st["map_id"] for st in manifest["steps"] if st.get("action") == "look"}
             bar = progress(total=len(order), desc="picking")
             while order and step_no < max_steps:
                 step_no += 1
@@ -414,8 +436,23 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 truth_id = _true_fruit_of(fruit, scene)
                 rng = np.random.default_rng([seed, 3, step_no])
                 record = {"step": step_no, "map_id": fid, "truth_id": truth_id,
-                          "position": fruit.position.tolist(), "moved": {}}
-                if truth_id is None:
+                          "position": fruit.position.tolist(), "moved": {}, "action": "pick"}
+                if fruit.sigma.max() > config.pick_sigma_m and fid not in looked:
+                    # too uncertain to reach for: look at it first (a view centred on it), then replan
+                    looked.add(fid)
+                    record.update(action="look", truth_id=None)
+                    vid = f"p{step_no:03d}"
+                    T_true = verification_pose(fruit.position, scan_poses, config.view_distance_m)
+                    T_rep = T_true if spec.pose_sigma is None else perturb_pose(T_true, spec.pose_sigma, rng)
+                    if vid not in {v.id for v in load_session(session_dir).views}:
+                        append_view(session_dir, scene, T_true, view_id=vid, rig=session.rig, reported_pose=T_rep,
+                                    pose_sigma=spec.pose_sigma, seed=np.random.default_rng([seed, 4, step_no]))
+                    session = load_session(session_dir)
+                    see(session.view(vid), n_scan + step_no - 1, step_no)
+                    log.text(f"step {step_no}: {fid} too uncertain (σ max {1000 * fruit.sigma.max():.0f} mm); "
+                             f"looked at it")
+                    result.looks += 1
+                elif truth_id is None:
                     store.set_status(fid, "lost")
                     result.lost.append(fid)
                     log.set_time(view=n_scan + step_no - 1, pick=step_no)
@@ -433,10 +470,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     picked_places.append(true_centre)
                     # look at the emptied spot from the side the rig saw the fruit from
                     T_true = verification_pose(true_centre, scan_poses, config.view_distance_m)
-                    T_rep = T_true
-                    if spec.pose_sigma is not None:
-                        from .sim.scenarios import perturb_pose
-                        T_rep = perturb_pose(T_true, spec.pose_sigma, rng)
+                    T_rep = T_true if spec.pose_sigma is None else perturb_pose(T_true, spec.pose_sigma, rng)
                     vid = f"p{step_no:03d}"
                     session_views = load_session(session_dir).views
                     if vid not in {v.id for v in session_views}:
@@ -456,12 +490,16 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 log.log_map(store.fruits(include_lost=True))
                 log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
                               [f.semi_axes for f in scene.fruits])
-                order, skipped = plan_now(fid)
+                order, skipped = plan_now(fid, picked=record["action"] == "pick" and truth_id is not None)
                 bar.update(1)
                 bar.total = max(bar.total or 0, step_no + len(order))
             bar.close()
+            if order:
+                echo(f"stopped after {step_no} steps (the limit) with {len(order)} fruit still planned")
+                result.status = "step limit"
             result.unreachable = skipped
             result.left_on_tree = [f.id for f in scene.fruits]
+            result.unconfirmed = [f.id for f in store.fruits(include_picked=False) if f.status == "tentative"]
             write_scene_ground_truth(session_dir, scene, "ground_truth_after_picking.csv")
             final_fruits = store.fruits(include_picked=True, include_lost=True)
             log.log_map(final_fruits)
@@ -494,10 +532,12 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
              "## Picking loop", "",
              "| quantity | value |", "|---|---|",
              f"| true fruit on the tree | {result.n_true} |",
-             f"| steps | {len(manifest['steps'])} |",
+             f"| steps | {len(manifest['steps'])} (of which {sum(st.get('action') == 'look' for st in manifest['steps'])} "
+             f"closer looks at too-uncertain fruit) |",
              f"| picked (a real fruit was there) | {len(result.picked)} |",
              f"| map fruit with no fruit there (marked lost) | {len(result.lost)} |",
              f"| reported unreachable | {len(result.unreachable)} |",
+             f"| tentative map fruit not reached for (seen in one view only) | {len(result.unconfirmed)} |",
              f"| true fruit left on the tree | {len(result.left_on_tree)} |",
              f"| picked fruit that reappeared in the map | {len(result.reappeared)} |",
              f"| map fruit still live at the end | {sum(f.status in ('confirmed', 'tentative') for f in final_fruits)} |",
@@ -506,9 +546,11 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
         lines += ["Unreachable: " + ", ".join(f"{k} ({v})" for k, v in sorted(result.unreachable.items())), ""]
     if result.left_on_tree:
         lines += ["Left on the tree (true ids): " + ", ".join(result.left_on_tree), ""]
-    lines += ["| step | map fruit | true fruit | neighbours moved |", "|---|---|---|---|"]
+    lines += ["| step | action | map fruit | true fruit | neighbours moved |", "|---|---|---|---|---|"]
     for st in manifest["steps"]:
-        lines.append(f"| {st['step']} | {st['map_id']} | {st['truth_id'] or '— (nothing there)'} | "
+        look = st.get("action") == "look"
+        lines.append(f"| {st['step']} | {st.get('action', 'pick')} | {st['map_id']} | "
+                     f"{'' if look else st['truth_id'] or '— (nothing there: marked lost)'} | "
                      f"{len(st.get('moved') or {})} |")
     body = report_markdown(ev, title="Map after the scan (before picking)", plots=plots)
     lines += ["", body.replace("# Map after the scan", "## Map after the scan", 1)]

@@ -84,23 +84,25 @@ class NoiseModel:
 
     ``σ = √(base² + (residual_gain · fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power``
 
-    The occlusion term is steep because fits of fruit with less than about half of the
-    outline visible fail now and then (merged or split fruit), while fits of fruit with
-    70 % or more of the outline are within a pixel.  Defaults are calibrated on simulated
-    views (exp2, exp4, canopy; detector-visible fraction vs the exact silhouette; see
+    The occlusion term covers fits that fail now and then (merged or split fruit, a leaf edge
+    taken for fruit outline), which become more frequent as less of the outline is visible.
+    Defaults are calibrated on simulated views (exp2, exp4, canopy: the detector's visible
+    fraction vs its error against the exact silhouette of the true fruit; see
     docs/perception.md) so that ≥ 90 % of true errors fall within 3σ.
     """
 
     base_px: float = 0.12
     residual_gain: float = 0.25
-    occlusion_gain: float = 1.6
-    occlusion_power: float = 3.5
+    occlusion_gain: float = 0.35
+    occlusion_power: float = 1.0
     axis_gain: float = 1.0
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
 
     def centroid_sigma(self, det: Detection) -> float:
-        vis = float(np.clip(det.visible_fraction, 0.0, 1.0)) if np.isfinite(det.visible_fraction) else 0.0
-        res = float(det.fit_residual) if np.isfinite(det.fit_residual) else 1.0
+        vis = float(det.visible_fraction)
+        vis = min(1.0, max(0.0, vis)) if math.isfinite(vis) else 0.0
+        res = float(det.fit_residual)
+        res = res if math.isfinite(res) else 1.0
         major = float(det.semi_axes[0])
         return (math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2)
                 + self.occlusion_gain * major * (1.0 - vis) ** self.occlusion_power)
@@ -186,8 +188,20 @@ def silhouette_cone(centroid, semi_axes, angle, K: np.ndarray) -> SilhouetteCone
     return SilhouetteCone(axis=axis / np.linalg.norm(axis), half_angles=np.sort(halves)[::-1])
 
 
+_CONE_CACHE: dict[tuple, SilhouetteCone] = {}
+
+
 def detection_cone(det: Detection, camera: Camera) -> SilhouetteCone:
-    return silhouette_cone(det.centroid, det.semi_axes, det.angle, camera.K)
+    """Silhouette cone of a detection (memoised on its geometry: matching, both estimators and
+    the size prior all need it)."""
+    key = (float(det.centroid[0]), float(det.centroid[1]), float(det.semi_axes[0]), float(det.semi_axes[1]),
+           float(det.angle), camera.K.tobytes())
+    cone = _CONE_CACHE.get(key)
+    if cone is None:
+        if len(_CONE_CACHE) > 4096:
+            _CONE_CACHE.clear()
+        cone = _CONE_CACHE[key] = silhouette_cone(det.centroid, det.semi_axes, det.angle, camera.K)
+    return cone
 
 
 def ray_through(camera: Camera, uv_ideal) -> np.ndarray:
@@ -231,9 +245,9 @@ class PointEstimate:
 
 STATISTICAL_MODES = ("spheroid", "cone", "thesis")
 
-_BETA = np.radians(np.linspace(3.0, 90.0, 30))  # polar axis to viewing ray
+_BETA = np.radians(np.linspace(3.0, 90.0, 24))  # polar axis to viewing ray
 _BETA_PRIOR = np.sin(_BETA)  # uniform orientation on the sphere
-_D_STEPS = np.linspace(-0.16, 0.16, 129)
+_D_STEPS = np.linspace(-0.16, 0.16, 65)  # 0.5 % steps of the distance; the posterior σ is ≈ 3 %
 
 
 def spheroid_range(sin_major: float, sin_minor: float, fruit: FruitModel) -> tuple[float, float]:
@@ -550,8 +564,14 @@ def triangulate_midpoint(ray_left: np.ndarray, ray_right_in_left: np.ndarray,
     ``ray_right_in_left`` (both in the left frame).  Returns (3,) metres.
     """
     a, b, c = np.asarray(ray_left, float), np.asarray(ray_right_in_left, float), np.asarray(right_centre_in_left, float)
-    A = np.column_stack([a, -b])
-    s, t = np.linalg.lstsq(A, c, rcond=None)[0]
+    # normal equations of min ‖s·a − (c + t·b)‖ over (s, t)
+    aa, bb, ab = a @ a, b @ b, a @ b
+    ac, bc = a @ c, b @ c
+    den = aa * bb - ab * ab
+    if abs(den) < 1e-15:  # parallel rays: no depth
+        raise ValueError("parallel rays cannot be triangulated")
+    s = (ac * bb - ab * bc) / den
+    t = (ab * ac - aa * bc) / den
     return 0.5 * (s * a + (c + t * b))
 
 

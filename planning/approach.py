@@ -83,27 +83,42 @@ def candidate_directions(fruit, fallback_towards=None, rng=None, n_cone: int = 2
 
 
 def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, step: float = 0.005,
-                  standoff_factors=(1.0, 1.5, 2.0), fallback_towards=None) -> tuple[Approach | None, str]:
+                  standoff_factors=(1.0, 1.5, 2.0), fallback_towards=None,
+                  retreat: float = 0.25, clearance: float = 0.03) -> tuple[Approach | None, str]:
     """Pre-grasp point and final approach for ``fruit``, or (None, reason).
 
     The pre-grasp point must be free with every obstacle (the legs between fruits end there);
     the straight final approach pre-grasp → centre is checked densely (≤ ``step`` m) ignoring
     the target's body and the foliage within ``radius + approach_distance`` of its centre.
+    Candidates are preferred whose straight ``retreat`` (m) further out along the same direction
+    is free and whose pre-grasp point has ``clearance`` (m) beyond the end-effector radius: a
+    pre-grasp point in a pocket of leaves may be free yet unreachable from outside (and too
+    tight for the path planner's inflated obstacles), while one on a free line of sight with
+    some room around it leads out of the canopy.
     """
     p = np.asarray(fruit.position, float)
     r = float(fruit.radius)
     excl = target_exclusion(fruit, approach_distance)
-    blocked = {"pregrasp": 0, "approach": 0}
-    dirs = candidate_directions(fruit, fallback_towards=fallback_towards)
-    for factor in standoff_factors:
-        dist = r + approach_distance * factor
-        pre = p + np.array(dirs) * dist
-        pre_ok = ~workspace.in_collision(pre)
-        for k in np.flatnonzero(pre_ok):
-            if workspace.segment_free(pre[k], p, step=step, exclude=excl):
-                return Approach(fruit.id, pre[k], p.copy(), dirs[k]), "ok"
-            blocked["approach"] += 1
-        blocked["pregrasp"] += int((~pre_ok).sum())
-    return None, (f"no collision-free approach: {len(dirs) * len(standoff_factors)} candidate "
+    dirs = np.array(candidate_directions(fruit, fallback_towards=fallback_towards))
+    # every candidate (stand-off factor major, direction order within) checked in batches
+    factors = np.repeat(np.asarray(standoff_factors, float), len(dirs))
+    cand_dirs = np.tile(dirs, (len(standoff_factors), 1))
+    pre = p + cand_dirs * (r + approach_distance * factors)[:, None]
+    pre_ok = ~workspace.in_collision(pre)
+    ok = np.flatnonzero(pre_ok)
+    final_ok = workspace.segments_free_excluding(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
+    usable = ok[final_ok]
+    blocked = {"pregrasp": int((~pre_ok).sum()), "approach": int((~final_ok).sum())}
+    if len(usable):
+        out = (workspace.segments_free(pre[usable], pre[usable] + cand_dirs[usable] * retreat, step)
+               if retreat > 0 else np.ones(len(usable), bool))
+        roomy = (workspace.has_clearance(pre[usable], clearance) if clearance > 0
+                 else np.ones(len(usable), bool))
+        score = out.astype(int) + roomy.astype(int)
+        best = int(np.argmax(score))          # first candidate with the best score
+        k = usable[best]
+        reason = "ok" if score[best] == 2 else "ok (tight: no free retreat or little room)"
+        return Approach(fruit.id, pre[k], p.copy(), cand_dirs[k]), reason
+    return None, (f"no collision-free approach: {len(pre)} candidate "
                   f"pre-grasp points tried, {blocked['pregrasp']} inside obstacles, "
                   f"{blocked['approach']} with a blocked final approach")

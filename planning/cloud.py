@@ -22,12 +22,14 @@ import numpy as np
 from .obstacles import WorkspaceError, clean_cloud
 
 
-def _disparity_range(fx_baseline: float, min_depth: float, max_depth: float) -> tuple[int, int]:
-    """(minDisparity, numDisparities) for SGBM covering depths [min_depth, max_depth] metres."""
-    d_min = int(np.floor(fx_baseline / max_depth))
+def _disparity_range(fx_baseline: float, min_depth: float) -> tuple[int, int]:
+    """(minDisparity, numDisparities) for SGBM covering depths [min_depth, ∞) metres.
+
+    The search starts at disparity 0 even though far points are dropped afterwards: a far
+    background forced into a shorter range is matched at a wrong, nearer depth.
+    """
     d_max = int(np.ceil(fx_baseline / min_depth))
-    num = int(16 * np.ceil((d_max - d_min + 1) / 16))
-    return d_min, num
+    return 0, int(16 * np.ceil((d_max + 1) / 16))
 
 
 def make_matcher(min_disparity: int, num_disparities: int, block_size: int = 5):
@@ -162,7 +164,7 @@ def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_dept
         except KeyError as e:
             raise WorkspaceError(f"session {session.root}: no view {e.args[0]!r}") from None
     rect = rigmod.rectify(rig)
-    d_min, n_disp = _disparity_range(rect.fx * rect.baseline, min_depth, max_depth)
+    d_min, n_disp = _disparity_range(rect.fx * rect.baseline, min_depth)
     matcher = make_matcher(d_min, n_disp, block_size)
     depths, poses, clouds = [], [], []
     for view in progress(chosen, desc=progress_desc):

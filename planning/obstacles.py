@@ -138,11 +138,16 @@ class Workspace:
             _, _, counts = self._nns.hybrid_search(o3c.Tensor(points[far].astype(np.float32)),
                                                    self._search_radius, 1)
             hits[far] = counts.numpy().reshape(-1) > 0
-        for i in np.flatnonzero(near):
-            k, idx, _ = self._kdflann.search_radius_vector_3d(points[i], self.ee_radius)
-            if k:
-                cand = self.canopy[np.asarray(idx)]
-                hits[i] = bool(np.any(np.linalg.norm(cand - exclude.centre, axis=1) > exclude.radius))
+        if near.any():
+            # the obstacles that matter to the near queries: canopy points outside the ignored
+            # ball but within reach of it (a thin shell; searched exactly with one small tree)
+            from scipy.spatial import cKDTree
+
+            dc = np.linalg.norm(self.canopy - exclude.centre, axis=1)
+            shell = self.canopy[(dc > exclude.radius) & (dc < exclude.radius + 2.0 * self.ee_radius + 1e-6)]
+            if len(shell):
+                d, _ = cKDTree(shell).query(points[near], k=1, distance_upper_bound=self._search_radius)
+                hits[near] = np.isfinite(d)
         return hits
 
     def fruit_hits(self, points: np.ndarray, exclude: Exclusion | str | None = None) -> np.ndarray:
@@ -173,6 +178,24 @@ class Workspace:
         """(N,) bool: the end-effector sphere centred at each point (N, 3) touches an obstacle."""
         points = np.asarray(points, float).reshape(-1, 3)
         return self.fruit_hits(points, exclude) | self.canopy_hits(points, exclude)
+
+    def has_clearance(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """(N,) bool: the end-effector sphere grown by ``margin`` m at each point (N, 3) is free.
+
+        For a few candidate points (exact; fruit bodies and canopy, no exclusion).
+        """
+        points = np.asarray(points, float).reshape(-1, 3)
+        ok = np.ones(len(points), bool)
+        reach = self.ee_radius + margin
+        for i, p in enumerate(points):
+            if len(self.fruit_centres):
+                d2 = np.sum((self.fruit_centres - p) ** 2, axis=1)
+                if np.any(d2 < (self.fruit_radii + reach) ** 2):
+                    ok[i] = False
+                    continue
+            if self._kdflann is not None and self._kdflann.search_hybrid_vector_3d(p, reach, 1)[0]:
+                ok[i] = False
+        return ok
 
     def is_free(self, point, inflate: float = 0.0) -> bool:
         """Single-point query (for the OMPL validity callback), obstacles grown by ``inflate`` m."""
@@ -226,6 +249,21 @@ class Workspace:
         for c, r in zip(self.fruit_centres, self.fruit_radii):
             stamp(c[None], r + self.ee_radius + inflate)
         return padded[pad:-pad, pad:-pad, pad:-pad].copy()
+
+    def segments_free_excluding(self, starts, ends, step: float, exclude: Exclusion) -> np.ndarray:
+        """(S,) bool like :meth:`segments_free`, all with the same exclusion (one batched query)."""
+        A = np.asarray(starts, float).reshape(-1, 3)
+        B = np.asarray(ends, float).reshape(-1, 3)
+        if len(A) == 0:
+            return np.zeros(0, bool)
+        n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step).astype(int))
+        seg = np.repeat(np.arange(len(A)), n + 1)
+        first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
+        t = (np.arange(len(seg)) - first[seg]) / n[seg]
+        samples = A[seg] + t[:, None] * (B[seg] - A[seg])
+        bad = np.zeros(len(A), bool)
+        np.logical_or.at(bad, seg, self.in_collision(samples, exclude))
+        return ~bad
 
     def segment_free(self, a, b, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
         """True if the straight segment a→b is free, sampled every ≤ ``step`` metres (ends included)."""
@@ -320,8 +358,13 @@ CANOPY_CLOUD_NAME = "canopy"
 
 
 def load_workspace_from_store(store, fruits, ee_radius: float = 0.03,
-                              cloud_name: str = CANOPY_CLOUD_NAME) -> Workspace:
-    """Workspace from a map store: its canopy cloud (if stored) + the given fruits as bodies."""
+                              cloud_name: str = CANOPY_CLOUD_NAME, fruit_margin: float = 0.015) -> Workspace:
+    """Workspace from a map store: its canopy cloud (if stored) + the given fruits as bodies.
+
+    Cloud points within ``radius + fruit_margin`` of any mapped fruit that is on the tree or
+    was picked are dropped (:func:`planning.cloud.remove_fruit_points`): on-tree fruit are
+    obstacles as spheres already, and a picked fruit's surface points are stale.
+    """
     canopy = None
     try:
         canopy = store.get_cloud(cloud_name)
@@ -329,70 +372,21 @@ def load_workspace_from_store(store, fruits, ee_radius: float = 0.03,
         canopy = None
     if canopy is None:
         canopy = np.zeros((0, 3))
+    elif fruit_margin is not None:
+        from .cloud import remove_fruit_points
+
+        known = [f for f in store.fruits(include_picked=True) if f.status != "lost"] + list(fruits)
+        canopy = remove_fruit_points(np.asarray(canopy, float).reshape(-1, 3), [f.position for f in known],
+                                     [f.radius for f in known], margin=fruit_margin)
     return Workspace.from_fruits(fruits, canopy=np.asarray(canopy, float).reshape(-1, 3), ee_radius=ee_radius)
 
 
-def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, max_depth: float = 2.5,
-                              num_disparities: int = 128, block_size: int = 5,
-                              progress_desc: str = "dense stereo") -> np.ndarray:
-    """Canopy point cloud from dense stereo over a session's rectified pairs, world frame.
+def canopy_cloud_from_session(session, views=None, **options) -> np.ndarray:
+    """Canopy point cloud (N, 3) from dense stereo over a session, world metres.
 
-    For each view: rectify the pair (``pipeline.rig.rectify``), cv2.StereoSGBM disparity,
-    ``cv2.reprojectImageTo3D`` with Q, keep depths in (0, ``max_depth``] metres, map from the
-    rectified left frame into the world via ``world_T_left · R1ᵀ``; then fuse all views and
-    clean with Open3D voxel down-sampling (``voxel`` metres) + statistical outlier removal.
-
-    Parameters
-    ----------
-    session : pipeline.session.Session (stereo rig required).
-    views : iterable of view ids or View objects; default all views.
-
-    Returns
-    -------
-    (N, 3) float array, metres.
+    See :func:`planning.cloud.canopy_cloud_from_session` (SGBM over the planner's depth range,
+    fused over views, free-space carving, outlier removal).
     """
-    import cv2
+    from .cloud import canopy_cloud_from_session as _cloud
 
-    from pipeline import rig as rigmod
-    from pipeline.progress import progress
-
-    rig = session.rig
-    if not rig.is_stereo:
-        raise WorkspaceError(f"session {session.root}: dense stereo needs a stereo rig (no right camera)")
-    if views is None:
-        chosen = list(session.views)
-    else:
-        by_id = {v.id: v for v in session.views}
-        chosen = [by_id[v] if isinstance(v, str) else v for v in views]
-    rect = rigmod.rectify(rig)
-    R1 = np.asarray(_get(rect, "R1"), float)
-    Q = np.asarray(_get(rect, "Q"), float)
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=block_size,
-                                 P1=8 * 3 * block_size ** 2, P2=32 * 3 * block_size ** 2,
-                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    clouds = []
-    for view in progress(chosen, desc=progress_desc):
-        left, right = rigmod.rectify_images(rect, view.load_left(), view.load_right())
-        gl = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY) if left.ndim == 3 else left
-        gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
-        disp = sgbm.compute(gl, gr).astype(np.float32) / 16.0
-        xyz = cv2.reprojectImageTo3D(disp, Q)
-        ok = (disp > 0) & np.isfinite(xyz).all(axis=2) & (xyz[..., 2] > 0) & (xyz[..., 2] <= max_depth)
-        pts_rect = xyz[ok].reshape(-1, 3).astype(float)
-        # rectified-left coords → left camera: X_left = R1ᵀ X_rect
-        pts_left = pts_rect @ R1
-        pts_world = pts_left @ view.world_T_left[:3, :3].T + view.world_T_left[:3, 3]
-        clouds.append(clean_cloud(pts_world, voxel=voxel, nb_neighbors=1_000_000_000))  # down-sample only
-    if not clouds:
-        return np.zeros((0, 3))
-    return clean_cloud(np.vstack(clouds), voxel=voxel)
-
-
-def _get(obj, key):
-    """Read R1/Q/... from whatever ``rectify`` returns (dataclass, dict or tuple)."""
-    if isinstance(obj, dict):
-        return obj[key]
-    if hasattr(obj, key):
-        return getattr(obj, key)
-    raise WorkspaceError(f"rectification result has no {key!r}")
+    return _cloud(session, views, **options)

@@ -269,9 +269,16 @@ class PathPlanner:
         pi, kj = np.nonzero(idx < len(verts))
         vj = idx[pi, kj]
         ok = self.segments_free(points[pi], verts[vj])
+        lonely = np.setdiff1d(np.arange(len(points)), pi[ok])
+        if len(lonely) and k < 60:
+            # a point in a pocket of leaves: look further for a vertex it can see
+            extra = self._link(points[lonely], k=60, max_dist=max_dist)
         links = [[] for _ in points]
         for i, j, dj in zip(pi[ok], vj[ok], d[pi, kj][ok]):
             links[i].append((int(j), float(dj)))
+        if len(lonely) and k < 60:
+            for i, lk in zip(lonely, extra):
+                links[i] = lk
         return links
 
     def roadmap_costs(self, points: np.ndarray, direct=None):

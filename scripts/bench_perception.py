@@ -13,6 +13,7 @@ Usage:  .venv/bin/python scripts/bench_perception.py [--pairs N] [--scenario can
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import re
 import statistics
@@ -70,7 +71,8 @@ def main(argv=None) -> int:
         perceive_images(vid, left, right, rig, pose, model, config)
         rectify_images(rect, left, right)
 
-    times, remap_times, n_dets, n_obs = [], [], [], []
+    from pipeline.perceive import estimate_view
+    times, remap_times, est_times, n_dets, n_obs = [], [], [], [], []
     for _ in range(args.repeat):
         for vid, left, right, pose in pairs:
             t0 = time.perf_counter()
@@ -78,8 +80,11 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             rectify_images(rect, left, right)
             t2 = time.perf_counter()
+            estimate_view(vid, res.left_detections, res.right_detections, rig, pose, config)
+            t3 = time.perf_counter()
             times.append(1e3 * (t1 - t0))
             remap_times.append(1e3 * (t2 - t1))
+            est_times.append(1e3 * (t3 - t2))
             n_dets.append(len(res.left_detections) + len(res.right_detections))
             n_obs.append(len(res.observations))
     times.sort()
@@ -93,9 +98,13 @@ def main(argv=None) -> int:
         f"model {model_source}",
         f"per stereo pair (detect both + rectify points + match + triangulate + covariances): "
         f"median {med:.2f} ms, p90 {p90:.2f} ms, max {times[-1]:.2f} ms  (goal ≤ 10 ms)",
+        f"of which match + triangulate + statistical + covariances (estimate_view, detections given): "
+        f"median {statistics.median(est_times):.2f} ms; the rest is detection in both images (pipeline.detect)",
+        f"load average (1 min) at the end of the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} logical cores (shared machine)",
         f"for reference, whole-image rectification of both images (cv2.remap, not on the pipeline's path): "
         f"median {remap_med:.2f} ms",
         f"machine: {machine}",
+        f"goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)",
     ]
     print("\n".join(lines))
     if args.write_docs:

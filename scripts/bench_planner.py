@@ -4,6 +4,7 @@
     .venv/bin/python scripts/bench_planner.py --tsplib ../shared/data/tsplib
     .venv/bin/python scripts/bench_planner.py --canopy 25,50,100
     .venv/bin/python scripts/bench_planner.py --canopy 50 --sim      # H2's 'canopy' scenario + SGBM cloud
+    .venv/bin/python scripts/bench_planner.py --chain 25,50,100 --reuse  # simulate → citrusmap map → plan
     .venv/bin/python scripts/bench_planner.py --backends
 
 Prints what it measured and on what machine; no figure is hard-coded.
@@ -105,7 +106,11 @@ def _ortools_tour(d, budget):
     n = len(d)
     mgr = pywrapcp.RoutingIndexManager(n, 1, 0)
     routing = pywrapcp.RoutingModel(mgr)
-    cb = routing.RegisterTransitCallback(lambda i, j: int(d[mgr.IndexToNode(i), mgr.IndexToNode(j)]))
+    # a transit matrix is evaluated in C++ (a Python callback costs most of the time budget)
+    if hasattr(routing, "RegisterTransitMatrix"):
+        cb = routing.RegisterTransitMatrix(np.asarray(d, dtype=np.int64).tolist())
+    else:
+        cb = routing.RegisterTransitCallback(lambda i, j: int(d[mgr.IndexToNode(i), mgr.IndexToNode(j)]))
     routing.SetArcCostEvaluatorOfAllVehicles(cb)
     p = pywrapcp.DefaultRoutingSearchParameters()
     p.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PATH_CHEAPEST_ARC
@@ -127,17 +132,32 @@ def synthetic_inputs(n: int, seed: int):
     return sc.fruits, sc.canopy, sc.start, "synthetic (planning.synthetic.make_canopy)"
 
 
-def sim_inputs(n: int, seed: int, workdir: Path):
+def _simulated(n: int, seed: int, workdir: Path, reuse: bool) -> Path:
+    from pipeline.sim import simulate_session
+
+    root = workdir / f"canopy{n}"
+    sim_yaml = root / "simulation.yaml"
+    if reuse and sim_yaml.is_file():
+        import yaml
+
+        meta = yaml.safe_load(sim_yaml.read_text())
+        if meta.get("seed") == seed and (meta.get("options") or {}).get("n_fruits") == n:
+            return root
+    return Path(simulate_session("canopy", seed, root, overwrite=True, n_fruits=n))
+
+
+def sim_inputs(n: int, seed: int, workdir: Path, reuse: bool = False, carve: bool = True):
     """H2's 'canopy' scenario: ground-truth fruit as MapFruits + the SGBM canopy cloud."""
     from fusion.model import MapFruit
     from pipeline.session import load_session, read_ground_truth
-    from pipeline.sim import simulate_session
-    from planning.obstacles import canopy_cloud_from_session
+    from planning.cloud import canopy_cloud_from_session, remove_fruit_points
 
-    root = simulate_session("canopy", seed, workdir / f"canopy{n}", overwrite=True, n_fruits=n)
+    root = _simulated(n, seed, workdir, reuse)
     session = load_session(root)
     gt = read_ground_truth(Path(root) / "ground_truth.csv")
-    cloud = canopy_cloud_from_session(session)
+    t0 = time.perf_counter()
+    raw_cloud = canopy_cloud_from_session(session, carve=carve)
+    t_cloud = time.perf_counter() - t0
     centres = np.array([v.world_T_left[:3, 3] for v in session.views])
     cam = session.rig.left
     fruits = []
@@ -159,10 +179,14 @@ def sim_inputs(n: int, seed: int, workdir: Path):
                                n_views=len(seen), first_seen=session.views[seen[0]].id,
                                last_seen=session.views[seen[-1]].id, seen_from=centres[seen], radius=radius))
     start = centres.mean(0)
-    return fruits, cloud, start, f"simulated ('canopy' scenario, seed {seed}) + SGBM cloud ({len(cloud)} pts)"
+    # fruit are modelled as spheres: their own stereo surface points go (as citrusmap plan does)
+    cloud = remove_fruit_points(raw_cloud, [f.position for f in fruits], [f.radius for f in fruits])
+    return fruits, cloud, start, (f"simulated ('canopy' scenario, seed {seed}) + SGBM cloud ({len(raw_cloud)} pts "
+                                  f"in {t_cloud:.1f} s, carve={carve}; {len(cloud)} after removing fruit points)")
 
 
-def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path) -> list[dict]:
+def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = False,
+                 carve: bool = True) -> list[dict]:
     import dataclasses
 
     from planning.obstacles import Workspace
@@ -173,7 +197,7 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path) -> list[dict]:
     print("source,n,planned_m,greedy_m,scan_m,gain_vs_scan_pct,gain_vs_greedy_pct,final_m,skipped,"
           "straight_legs,roadmap_legs,plan_s,cost_matrix_s,replan_ms,legs_valid")
     for n in sizes:
-        fruits, cloud, start, source = (sim_inputs(n, seed, workdir) if use_sim else synthetic_inputs(n, seed))
+        fruits, cloud, start, source = (sim_inputs(n, seed, workdir, reuse, carve) if use_sim else synthetic_inputs(n, seed))
         ws = Workspace(canopy=cloud, ee_radius=0.03)
         planner = PickingPlanner(ws, PlannerConfig())
         t0 = time.perf_counter()
@@ -198,8 +222,65 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path) -> list[dict]:
               f"{plan.total_length:.3f},{len(plan.skipped)},{row['straight']},{row['roadmap']},{t_plan:.2f},"
               f"{row['cost_s']:.2f},{row['replan_ms']:.0f},{valid}", flush=True)
         print(f"#   source: {source}; timings {({k: round(v, 3) for k, v in plan.timings.items()})}")
+        for fid, reason in plan.skipped:
+            print(f"#   skipped {fid}: {reason}")
         print(f"#   replan timings {({k: round(v, 3) for k, v in p2.timings.items()})}")
     return rows
+
+
+def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
+    """The real chain: simulate → ``citrusmap map`` (perception, fusion, canopy cloud) → plan from the map."""
+    import argparse
+    import contextlib
+    import dataclasses
+    import io
+    import re
+
+    import pipeline.commands.map as map_cmd
+    from fusion.store import MapStore
+    from planning.obstacles import load_workspace_from_store
+    from planning.planner import ACTIVE_STATUSES, PickingPlanner, PlannerConfig
+
+    print("# real chain: simulate -> citrusmap map -> plan from the map (lengths over the cost matrix incl. approaches)")
+    print("n,true_fruit,mapped_active,map_s,cloud_s,cloud_pts,planned,skipped,planned_m,greedy_m,scan_m,"
+          "gain_vs_scan_pct,gain_vs_greedy_pct,final_m,plan_s,replan_ms,legs_valid")
+    for n in sizes:
+        root = _simulated(n, seed, workdir, reuse)
+        db = workdir / f"chain{n}.sqlite"
+        db.unlink(missing_ok=True)
+        args = argparse.Namespace(session=str(root), db=str(db), method="both", views=None, batch=False,
+                                  session_name=None, model=None, no_cloud=False)
+        out = io.StringIO()
+        t0 = time.perf_counter()
+        with contextlib.redirect_stdout(out):
+            map_cmd.run(args)
+        t_map = time.perf_counter() - t0
+        m = re.search(r"'canopy': (\d+) points .* in ([0-9.]+) s\)", out.getvalue())
+        with MapStore(db) as store:
+            fruits = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
+            ws = load_workspace_from_store(store, fruits)
+        start = np.vstack([f.seen_from for f in fruits if len(f.seen_from)]).mean(0)
+        planner = PickingPlanner(ws, PlannerConfig())
+        t0 = time.perf_counter()
+        plan = planner.plan(fruits, start, compare=True)
+        t_plan = time.perf_counter() - t0
+        valid = all(ws.path_free(l.waypoints, 0.005) for l in plan.legs)
+        t_replan = float("nan")
+        if plan.order:
+            picked = plan.order[0]
+            rest = [dataclasses.replace(f, status="picked") if f.id == picked else f for f in fruits]
+            t0 = time.perf_counter()
+            p2 = planner.replan_after_pick(plan, picked, rest)
+            t_replan = time.perf_counter() - t0
+            valid &= all(ws.path_free(l.waypoints, 0.005) for l in p2.legs)
+        c = plan.comparison or {"planned": 0.0, "greedy": 0.0, "scan_order": 0.0}
+        gain = lambda a, b: 100 * (1 - a / b) if b else float("nan")  # noqa: E731
+        print(f"{n},{n},{len(fruits)},{t_map:.1f},{m.group(2) if m else ''},{m.group(1) if m else ''},"
+              f"{len(plan.order)},{len(plan.skipped)},{c['planned']:.3f},{c['greedy']:.3f},{c['scan_order']:.3f},"
+              f"{gain(c['planned'], c['scan_order']):.1f},{gain(c['planned'], c['greedy']):.1f},"
+              f"{plan.total_length:.3f},{t_plan:.2f},{1e3 * t_replan:.0f},{valid}", flush=True)
+        for fid, reason in plan.skipped:
+            print(f"#   skipped {fid}: {reason}")
 
 
 # ----------------------------------------------------------------------------- backends
@@ -287,7 +368,10 @@ def main(argv=None) -> int:
     ap.add_argument("--sim", action="store_true", help="use the simulator's 'canopy' scenario + SGBM cloud")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/bench_planner"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reuse", action="store_true", help="--sim: reuse a session already simulated in --workdir")
+    ap.add_argument("--no-carve", action="store_true", help="--sim: skip free-space carving of the cloud")
     ap.add_argument("--backends", action="store_true", help="compare collision-query backends")
+    ap.add_argument("--chain", help="comma-separated fruit counts: simulate -> citrusmap map -> plan")
     args = ap.parse_args(argv)
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
     print(f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -295,10 +379,13 @@ def main(argv=None) -> int:
     if args.tsplib:
         bench_tsplib(args.tsplib, args.budget, args.max_n, args.solver)
     if args.canopy:
-        bench_canopy([int(s) for s in args.canopy.split(",")], args.seed, args.sim, args.workdir)
+        bench_canopy([int(s) for s in args.canopy.split(",")], args.seed, args.sim, args.workdir,
+                     args.reuse, not args.no_carve)
+    if args.chain:
+        bench_chain([int(s) for s in args.chain.split(",")], args.seed, args.workdir, args.reuse)
     if args.backends:
         bench_backends(args.seed)
-    if not (args.tsplib or args.canopy or args.backends):
+    if not (args.tsplib or args.canopy or args.backends or args.chain):
         ap.print_help()
     return 0
 

@@ -82,10 +82,10 @@ def block_errors(seeds) -> list[dict]:
     return rows
 
 
-def fruit_errors(name: str, seeds, model) -> list[dict]:
+def fruit_errors(name: str, seeds, model, **overrides) -> list[dict]:
     rows = []
     for seed in seeds:
-        root = session_dir(name, seed)
+        root = session_dir(name, seed, **overrides)
         for label, (config, keep) in FRUIT_METHODS.items():
             scored, _, _ = score_session(root, config, model, method_label=label)
             for sc in scored:
@@ -99,8 +99,12 @@ def fruit_errors(name: str, seeds, model) -> list[dict]:
 def stats(rows) -> dict:
     e = np.array([r["err"] for r in rows]) * 1000.0
     z = np.array([r["truth"][2] for r in rows]) * 1000.0
-    return dict(n=len(rows), mae=np.abs(e).mean(axis=0), sd=e.std(axis=0), depth_pct=100 * np.mean(np.abs(e[:, 2]) / z),
-                depth_pct_median=100 * np.median(np.abs(e[:, 2]) / z))
+    rel = np.abs(e[:, 2]) / z
+    # the estimates the method itself calls confident: σ_Z ≤ 10 % of Z (all, when no covariance)
+    conf = np.array([r["cov"] is None or np.sqrt(r["cov"][2, 2]) <= 0.1 * r["truth"][2] for r in rows])
+    return dict(n=len(rows), mae=np.abs(e).mean(axis=0), sd=e.std(axis=0), depth_pct=100 * np.mean(rel),
+                depth_pct_median=100 * np.median(rel), n_conf=int(conf.sum()),
+                depth_pct_conf=100 * np.mean(rel[conf]) if conf.any() else float("nan"))
 
 
 def print_tables(name: str, rows: list[dict], per_target: bool = True) -> dict:
@@ -122,13 +126,13 @@ def print_tables(name: str, rows: list[dict], per_target: bool = True) -> dict:
                 print(f"    {t:10s} n={s['n']:2d}  |e| {s['mae'][0]:6.2f} {s['mae'][1]:6.2f} {s['mae'][2]:7.2f}   "
                       f"sd {s['sd'][0]:6.2f} {s['sd'][1]:6.2f} {s['sd'][2]:7.2f}   depth {s['depth_pct']:5.2f} %")
     print(f"all targets and seeds: {'method':42s} {'n':>4s}  {'|eX|':>6s} {'|eY|':>6s} {'|eZ|':>7s} mm  "
-          f"{'depth %':>7s} (median)  thesis %")
+          f"{'depth %':>7s} (median) [σZ≤10%: n, %]  thesis %")
     for m in methods:
         sel = [r for r in rows if r["method"] == m]
         s = stats(sel)
         th = THESIS[name][0 if is_stat(m) else 1]
         print(f"  {m:59s} {s['n']:4d}  {s['mae'][0]:6.2f} {s['mae'][1]:6.2f} {s['mae'][2]:7.2f}     "
-              f"{s['depth_pct']:6.2f}  ({s['depth_pct_median']:5.2f})   {th}")
+              f"{s['depth_pct']:6.2f}  ({s['depth_pct_median']:5.2f})  [{s['n_conf']:4d}, {s['depth_pct_conf']:5.2f}]   {th}")
         summary[m] = s
     return summary
 
@@ -292,6 +296,10 @@ def main(argv=None) -> int:
         rows = fruit_errors(name, seeds[name], model)
         print_tables(name, rows)
         fruit_rows += rows
+    print("\n--- the same with identical fruit (size σ = 0, like the thesis's fake fruit; the estimator still "
+          "assumes σ 1.5 mm) ---")
+    for name in ("exp2", "exp4"):
+        print_tables(name, fruit_errors(name, seeds[name], model, size_sigma=0.0), per_target=False)
     stereo_variants(model, {"exp2": seeds["exp2"], "exp4": seeds["exp4"], "canopy": [1] if args.quick else [1, 2]})
     honesty(model, [1] if args.quick else [1, 2])
     canopy_detection(model, [1] if args.quick else [1, 2])

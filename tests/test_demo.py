@@ -84,7 +84,7 @@ def test_small_demo_end_to_end(tmp_path, detector):
 
     with MapStore(out / "map.sqlite") as store:
         final = store.fruits(include_picked=True, include_lost=True)
-    live = {f.id for f in final if f.status in ("confirmed", "tentative")}
+    live = {f.id for f in final if f.status == "confirmed"}
     # every fruit left in the map is one the planner reported unreachable
     assert live <= set(result.unreachable)
     assert result.picked, "nothing was picked"
@@ -105,7 +105,7 @@ def test_small_demo_end_to_end(tmp_path, detector):
     for e in ("/world/map/fruits", "/world/truth/fruits", "/world/canopy", "/world/plan/path", "/log"):
         assert e in rec["entities"], e
     last_map = rec["last"]["/world/map/fruits"].get("Ellipsoids3D:centers", [])
-    assert len(last_map) == len(live) + sum(f.status == "lost" for f in final)
+    assert len(last_map) == sum(f.status in ("confirmed", "tentative", "lost") for f in final)
     assert len(rec["last"]["/world/map/picked"]["Points3D:positions"]) == len(result.picked)
 
     # running again: already complete; another seed: refused; deleting the folder: runs again

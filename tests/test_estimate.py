@@ -212,3 +212,29 @@ def test_noise_model_grows_with_occlusion(rig):
     s_full = nm.centroid_sigma(det)
     det.visible_fraction = 0.5
     assert nm.centroid_sigma(det) > 3 * s_full
+
+
+def test_block_corners_from_drawn_block(rig):
+    """A drawn 88 × 74 mm block (outline through the lens distortion) at 0.7 m: corners to
+    sub-pixel, stereo centre within 2 mm, the monocular ones within 2 % (cv2.fillPoly also fills
+    the pixels the edge only touches, so the drawn block is ~½ px larger than the true one)."""
+    import cv2
+
+    from pipeline.block import block_estimates
+    w, h = 0.044, 0.037
+    t = np.linspace(0, 1, 60)[:, None]
+    local = np.array([[-w, -h, 0], [w, -h, 0], [w, h, 0], [-w, h, 0]])
+    outline = np.vstack([local[k] + t * (local[(k + 1) % 4] - local[k]) for k in range(4)])
+    centre = np.array([0.03, -0.02, 0.7])
+    images = []
+    for cam, pts in ((rig.left, outline + centre), (rig.right, (outline + centre) @ rig.R.T + rig.T)):
+        img = np.full((480, 640, 3), 200, np.uint8)
+        poly = np.round(cam.project(pts) * 16).astype(np.int32)
+        cv2.fillPoly(img, [poly], (20, 90, 230), cv2.LINE_8, 4)
+        images.append(img)
+    est = block_estimates(images[0], images[1], rig)
+    assert np.linalg.norm(est["stereo"] - centre) < 0.002
+    assert np.linalg.norm(est["pnp"] - centre) / 0.7 < 0.02
+    assert np.linalg.norm(est["thesis"] - centre) / 0.7 < 0.02
+    assert np.allclose(est["corners_stereo"], local + centre, atol=0.004)
+    assert block_estimates(np.zeros((480, 640, 3), np.uint8), None, rig) == {}

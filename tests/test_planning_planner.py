@@ -128,3 +128,22 @@ def test_scan_order_uses_first_seen_then_id():
     mk = lambda i, v: MapFruit(i, np.zeros(3), np.eye(3), "confirmed", 1, v, v)  # noqa: E731
     fr = [mk("F10", "v2"), mk("F2", "v10"), mk("F1", "v2"), mk("F3", "v1")]
     assert scan_order_ids(fr) == ["F3", "F1", "F10", "F2"]
+
+
+def test_approach_prefers_a_line_of_sight_that_leads_out_of_the_leaves():
+    """A pre-grasp point in a pocket (free, but walled in) loses to one with a free retreat."""
+    from planning.approach import find_approach
+
+    fruit = MapFruit(id="f", position=np.zeros(3), covariance=np.eye(3) * 1e-6, status="confirmed", n_views=2,
+                     first_seen="v0", last_seen="v1", seen_from=np.array([[0.0, 1.0, 0.0], [0.707, 0.707, 0.0]]),
+                     radius=0.041)
+    g = np.linspace(-0.1, 0.1, 41)
+    wall = np.array([[x, 0.2, z] for x in g for z in g])   # leaves 0.2 m in front, across the +y view
+    ws = Workspace(canopy=wall, ee_radius=0.03)
+    app, reason = find_approach(fruit, ws, 0.08)
+    assert reason == "ok"
+    assert ws.segment_free(app.pregrasp, app.pregrasp + 0.25 * app.direction)
+    assert app.direction[0] > 0.6           # the 45° line of sight, not the mean or the blocked +y one
+    # without the preference the first free candidate (the mean line of sight) is taken
+    app0, _ = find_approach(fruit, ws, 0.08, retreat=0.0, clearance=0.0)
+    assert not ws.segment_free(app0.pregrasp, app0.pregrasp + 0.25 * app0.direction)

@@ -24,6 +24,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--session-name", default=None, metavar="NAME",
                         help="name of the session inside the map (default: the folder name)")
     parser.add_argument("--model", default=None, metavar="PATH", help="detector model file (default: shipped)")
+    parser.add_argument("--no-cloud", action="store_true",
+                        help="skip the dense-stereo canopy cloud (the planner's foliage obstacles) for stereo sessions")
 
 
 def parse_view_range(text: str | None, n: int) -> range:
@@ -67,6 +69,7 @@ def run(args) -> int:
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
               "absorbed": 0, "merged": 0}
     update_s = []
+    ingested_ids = []
     with MapStore(args.db) as store:
         mapper = Mapper(store, session.rig, session=name)
         for view in progress(views, desc="map"):
@@ -75,6 +78,7 @@ def run(args) -> int:
                 continue
             observations = perceive_view(view, session.rig, model, config).observations
             r = mapper.ingest(view, observations)
+            ingested_ids.append(view.id)
             totals["ingested"] += 1
             totals["observations"] += r.n_observations
             for key in ("new", "matched", "moved", "absorbed", "merged"):
@@ -82,6 +86,7 @@ def run(args) -> int:
             update_s.append(r.update_seconds)
         if args.batch:
             mapper.optimize_batch()
+        cloud_note = _update_canopy_cloud(store, session, views, ingested_ids, args)
         fruits = store.fruits(include_lost=True)
         n_views = len(store.views())
     by_status = {s: sum(f.status == s for f in fruits) for s in ("confirmed", "tentative", "picked", "lost")}
@@ -91,4 +96,29 @@ def run(args) -> int:
           f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged")
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
           + f"); mean ISAM2 update {mean_ms:.1f} ms" + (", batch LM re-optimised" if args.batch else ""))
+    if cloud_note:
+        print(cloud_note)
     return 0
+
+
+def _update_canopy_cloud(store, session, views, ingested_ids, args) -> str | None:
+    """Dense-stereo canopy cloud of the newly ingested views, merged into the map's 'canopy' cloud."""
+    if args.no_cloud or not ingested_ids or not session.rig.is_stereo:
+        return None
+    import time
+
+    import numpy as np
+
+    from planning.obstacles import CANOPY_CLOUD_NAME, canopy_cloud_from_session, clean_cloud
+
+    t0 = time.perf_counter()
+    new = [v for v in views if v.id in set(ingested_ids)]
+    points = canopy_cloud_from_session(session, new)
+    old = store.get_cloud(CANOPY_CLOUD_NAME)
+    if old is not None and len(old):
+        # one voxel grid over both keeps the density even where the scans overlap
+        points = clean_cloud(np.vstack([np.asarray(old, float), points]), nb_neighbors=1_000_000_000)
+    store.put_cloud(CANOPY_CLOUD_NAME, points)
+    return (f"canopy cloud '{CANOPY_CLOUD_NAME}': {len(points)} points "
+            f"({'merged with the stored cloud, ' if old is not None and len(old) else ''}"
+            f"dense stereo over {len(new)} views in {time.perf_counter() - t0:.1f} s)")
