@@ -432,13 +432,16 @@ def write_plots(ev: Evaluation, out_dir: str | Path, prefix: str = "report-", tr
             cov = np.asarray(f.covariance)[:2, :2]
             w, v = np.linalg.eigh(cov)
             ang = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
-            ax.add_patch(Ellipse(f.position[:2], 2 * 3 * np.sqrt(max(w[1], 0)) * 20,
-                                 2 * 3 * np.sqrt(max(w[0], 0)) * 20, angle=ang,
-                                 color=colors.get(f.status, "b"), alpha=0.5))
+            ax.add_patch(Ellipse(f.position[:2], 2 * 3 * np.sqrt(max(w[1], 0)), 2 * 3 * np.sqrt(max(w[0], 0)),
+                                 angle=ang, color=colors.get(f.status, "b"), alpha=0.35))
             ax.plot(*f.position[:2], "+", color=colors.get(f.status, "b"), ms=6)
         for st, c in colors.items():
             if any(f.status == st for f in fruits):
-                ax.plot([], [], "s", color=c, alpha=0.6, label=f"map: {st} (3σ ×20)")
+                ax.plot([], [], "s", color=c, alpha=0.6, label=f"map: {st} (+ centre, 3σ ellipse)")
+    if truth is not None and len(truth):  # frame the tree, not the widest ellipse
+        lo, hi = tc[:, :2].min(axis=0) - 0.15, tc[:, :2].max(axis=0) + 0.15
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, world)")
     ax.set_ylabel("y (m, world)")

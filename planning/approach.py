@@ -37,9 +37,21 @@ class Approach:
         return float(np.linalg.norm(self.pregrasp - self.grasp))
 
 
-def target_exclusion(fruit, approach_distance: float) -> Exclusion:
-    """What a fruit's own approach may ignore: its body and the foliage within the approach distance."""
-    return Exclusion(fruit.id, np.asarray(fruit.position, float), float(fruit.radius) + approach_distance)
+def target_exclusion(fruit, approach_distance: float, workspace: Workspace | None = None) -> Exclusion:
+    """What a fruit's own approach may ignore: its body and the foliage within the approach distance.
+
+    With ``workspace``, also the bodies of map fruit that overlap the target's (centres closer
+    than the sum of the radii): real fruit cannot overlap, so such a pair is one fruit mapped
+    twice or two touching fruit whose estimates ran into each other — the gripper reaching the
+    one reaches the other, and neither should block the other's approach.
+    """
+    c = np.asarray(fruit.position, float)
+    also = ()
+    if workspace is not None and len(workspace.fruit_centres):
+        d = np.linalg.norm(workspace.fruit_centres - c, axis=1)
+        overlap = d < workspace.fruit_radii + float(fruit.radius)
+        also = tuple(fid for fid, o in zip(workspace.fruit_ids, overlap) if o and fid != fruit.id)
+    return Exclusion(fruit.id, c, float(fruit.radius) + approach_distance, also)
 
 
 def _unit(v):
@@ -83,7 +95,7 @@ def candidate_directions(fruit, fallback_towards=None, rng=None, n_cone: int = 2
 
 
 def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, step: float = 0.005,
-                  standoff_factors=(1.0, 1.5, 2.0), fallback_towards=None,
+                  standoff_factors=(1.0, 1.5, 2.0, 3.0), fallback_towards=None,
                   retreat: float = 0.25, clearance: float = 0.03) -> tuple[Approach | None, str]:
     """Pre-grasp point and final approach for ``fruit``, or (None, reason).
 
@@ -98,7 +110,7 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     """
     p = np.asarray(fruit.position, float)
     r = float(fruit.radius)
-    excl = target_exclusion(fruit, approach_distance)
+    excl = target_exclusion(fruit, approach_distance, workspace)
     dirs = np.array(candidate_directions(fruit, fallback_towards=fallback_towards))
     # every candidate (stand-off factor major, direction order within) checked in batches
     factors = np.repeat(np.asarray(standoff_factors, float), len(dirs))

@@ -26,11 +26,15 @@ class WorkspaceError(CitrusmapError):
 
 @dataclass
 class Exclusion:
-    """Ignore one target fruit: its body (by id) and canopy points within ``radius`` of ``centre``."""
+    """Ignore one target fruit: its body (by id) and canopy points within ``radius`` of ``centre``.
+
+    ``also_ids``: further fruit bodies to ignore (map fruit overlapping the target's body).
+    """
 
     fruit_id: str
     centre: np.ndarray
     radius: float
+    also_ids: tuple = ()
 
 
 @dataclass
@@ -110,6 +114,22 @@ class Workspace:
         self._build_index()
         self.version += 1
 
+    def remove_canopy_near(self, centres, radii, margin: float = 0.015) -> int:
+        """Drop canopy points within ``radius + margin`` of the given fruit centres; returns how many.
+
+        Fruit are obstacles as spheres: their own dense-stereo surface points would only block
+        their approach and crowd their neighbours' (see :func:`planning.cloud.remove_fruit_points`).
+        """
+        from .cloud import remove_fruit_points
+
+        if len(self.canopy) == 0 or len(np.asarray(centres).reshape(-1, 3)) == 0:
+            return 0
+        kept = remove_fruit_points(self.canopy, centres, radii, margin)
+        removed = len(self.canopy) - len(kept)
+        if removed:
+            self.set_canopy(kept)
+        return removed
+
     # ----------------------------------------------------------------- queries
     def bounds(self, margin: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) axis-aligned box around canopy and fruits, grown by ``margin`` metres."""
@@ -156,9 +176,12 @@ class Workspace:
         if len(self.fruit_centres) == 0 or len(points) == 0:
             return np.zeros(len(points), bool)
         centres, radii = self.fruit_centres, self.fruit_radii
-        excl_id = exclude.fruit_id if isinstance(exclude, Exclusion) else exclude
-        if excl_id is not None:
-            keep = np.array([fid != excl_id for fid in self.fruit_ids])
+        if isinstance(exclude, Exclusion):
+            excl_ids = {exclude.fruit_id, *exclude.also_ids}
+        else:
+            excl_ids = set() if exclude is None else {exclude}
+        if excl_ids:
+            keep = np.array([fid not in excl_ids for fid in self.fruit_ids])
             centres, radii = centres[keep], radii[keep]
             if len(centres) == 0:
                 return np.zeros(len(points), bool)

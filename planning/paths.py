@@ -111,6 +111,16 @@ class PathPlanner:
 
         return valid
 
+    def state_valid(self, p) -> bool:
+        """What OMPL's validity callback answers for position ``p`` (3,) (conservative grid)."""
+        p = np.asarray(p, float)
+        if not self._in_bounds(p):
+            return False
+        ijk = np.floor((p - self.lo) / self.voxel).astype(int)
+        if np.any(ijk < 0) or np.any(ijk >= self._shape):
+            return False
+        return not bool(self.grid[tuple(ijk)])
+
     @property
     def validity_calls(self) -> int:
         return int(self._calls[0])
@@ -196,7 +206,9 @@ class PathPlanner:
     def _finish(self, w, method, simplify=True) -> PathResult | None:
         if simplify:
             ws = self.simplify(w)
-            if self.validate(ws):
+            # OMPL repairs a path its conservative checker rejects (e.g. a tight end point),
+            # which can lengthen it: keep the simplified path only when it is shorter
+            if polyline_length(ws) <= polyline_length(w) and self.validate(ws):
                 w = ws
         if not self.validate(w):
             return None

@@ -46,6 +46,7 @@ class PlannerConfig:
     replan_tsp_time: float = 0.05     # fast-tsp budget when replanning (warm cache, goal ≤ 200 ms)
     return_to_start: bool = False
     simplify: bool = True
+    fruit_cloud_margin: float | None = 0.015  # drop canopy points within radius + this of a fruit (None: keep)
     seed: int = 1
 
 
@@ -190,7 +191,15 @@ class PickingPlanner:
         if not same:
             ids = list(new_state)
             self.ws.set_fruits(ids, [new_state[i][0] for i in ids], [new_state[i][1] for i in ids])
-        if not self._fruit_state:
+        first = not self._fruit_state
+        if self.config.fruit_cloud_margin is not None:
+            # a fruit's own stereo points are covered by its sphere: drop them (only ever drops,
+            # so the legs already cached stay valid)
+            bodies = [new_state[i] for i in new_state] if first else appeared
+            if bodies:
+                self.ws.remove_canopy_near([c for c, _ in bodies], [r for _, r in bodies],
+                                           self.config.fruit_cloud_margin)
+        if first:
             appeared = []   # first call: nothing cached yet
         self._fruit_state = new_state
         if appeared:
@@ -309,6 +318,63 @@ class PickingPlanner:
                 C[i, j] = C[j, i] = e.cost
         return C
 
+    def _rescue_unreachable(self, points: np.ndarray, C: np.ndarray, hubs: list[int], dirs) -> int:
+        """RRT-Connect from each hub (start, drop-off) to the points the roadmap left unconnected.
+
+        A pre-grasp point tight among leaves is not a valid state for OMPL's inflated obstacles:
+        RRT-Connect then aims at the first roomy point straight out along the approach direction
+        (``dirs[k]``) and the straight piece back in is appended.  A rescued point k gets the costs
+        through the hub, C[j, k] = C[j, h] + C[h, k], with the joined routes (valid, if not
+        shortest) cached: the roadmap could not link k elsewhere.  Failures are cached too.
+        Updates ``C`` in place; returns the number of points rescued.
+        """
+        keys = [_key(p) for p in points]
+        rescued = 0
+        for h in hubs:
+            lost = [k for k in range(1, len(points)) if k not in hubs and not np.isfinite(C[h, k])
+                    and not getattr(self._cache.get((keys[h], keys[k])), "finished", False)]
+            if not lost:
+                continue
+            pp = self._path_planner(points)
+            for k in lost:
+                res = self._rrt_with_escape(pp, points[h], points[k], dirs[k])
+                if res is None:
+                    self._cache[(keys[h], keys[k])] = _Entry(np.inf, None, "unreachable", finished=True)
+                    self._cache[(keys[k], keys[h])] = _Entry(np.inf, None, "unreachable", finished=True)
+                    continue
+                rescued += 1
+                self._cache[(keys[h], keys[k])] = _Entry(res.length, res.waypoints, res.method, True)
+                self._cache[(keys[k], keys[h])] = _Entry(res.length, res.waypoints[::-1].copy(), res.method, True)
+                C[h, k] = C[k, h] = res.length
+                for j in range(len(points)):
+                    if j in (h, k) or np.isfinite(C[j, k]) or not np.isfinite(C[j, h]):
+                        continue
+                    jh = self._cache.get((keys[j], keys[h]))
+                    if jh is None or jh.waypoints is None:
+                        continue
+                    w = np.vstack([jh.waypoints, res.waypoints[1:]])
+                    cost = float(C[j, h] + res.length)
+                    self._cache[(keys[j], keys[k])] = _Entry(cost, w, "via:" + jh.method)
+                    self._cache[(keys[k], keys[j])] = _Entry(cost, w[::-1].copy(), "via:" + jh.method)
+                    C[j, k] = C[k, j] = cost
+        return rescued
+
+    def _rrt_with_escape(self, pp, a, b, direction):
+        """RRT-Connect a → b; if b is too tight for OMPL, to a roomy point straight out from b."""
+        if pp.state_valid(b) or direction is None:
+            return pp.rrt_connect(a, b, self.config.rrt_time)
+        for t in np.arange(0.01, 0.301, 0.01):
+            q = b + np.asarray(direction, float) * t
+            if not self.ws.segment_free(b, q, step=self.config.step):
+                return None
+            if pp.state_valid(q):
+                res = pp.rrt_connect(a, q, self.config.rrt_time)
+                if res is None:
+                    return None
+                w = np.vstack([res.waypoints, b])
+                return type(res)(w, polyline_length(w), res.method)
+        return None
+
     def _finish_leg(self, a_key, b_key, a, b) -> _Entry | None:
         """Simplified, densely validated route for a chosen leg (cached both ways)."""
         e = self._cache.get((a_key, b_key))
@@ -336,8 +402,12 @@ class PickingPlanner:
 
     # ------------------------------------------------------------ main entry
     def plan(self, fruits, start, drop=None, return_to_start: bool | None = None,
-             compare: bool = False, tsp_time: float | None = None) -> Plan:
-        """Plan picking of the active fruits (status tentative/confirmed) from ``start`` (3,)."""
+             compare: bool = False, tsp_time: float | None = None, rescue: bool = True) -> Plan:
+        """Plan picking of the active fruits (status tentative/confirmed) from ``start`` (3,).
+
+        ``rescue``: try RRT-Connect for fruit the roadmap did not connect to the start (slow;
+        replanning skips it — rescued fruit keep their costs through the old start).
+        """
         cfg = self.config
         ret = cfg.return_to_start if return_to_start is None else bool(return_to_start)
         t_all = time.perf_counter()
@@ -372,8 +442,15 @@ class PickingPlanner:
         C = self._fill_costs(points, timings) if len(points) > 1 else np.zeros((1, 1))
         timings["cost_matrix_s"] = time.perf_counter() - t0
 
-        # fruit the start (and drop-off) cannot reach are skipped
         n = len(candidates)
+        if n:
+            t0 = time.perf_counter()
+            dirs = [None] + [approaches[f.id].direction for f in candidates] + ([None] if drop is not None else [])
+            timings["rescued"] = (self._rescue_unreachable(points, C, [0] + ([n + 1] if drop is not None else []), dirs)
+                                  if rescue else 0)
+            timings["rescue_s"] = time.perf_counter() - t0
+        # fruit the start (and drop-off) cannot reach are skipped
+
         drop_idx = n + 1 if drop is not None else None
         reachable = [k for k in range(1, n + 1) if np.isfinite(C[0, k]) and
                      (drop_idx is None or np.isfinite(C[drop_idx, k]))]
@@ -444,7 +521,7 @@ class PickingPlanner:
         start = plan.approaches[picked_id].pregrasp if picked_id in plan.approaches else plan.start
         rest = [f for f in fruits if f.id != picked_id]
         return self.plan(rest, start, drop=plan.drop if drop is None else drop, return_to_start=plan.return_to_start,
-                         tsp_time=self.config.replan_tsp_time)
+                         tsp_time=self.config.replan_tsp_time, rescue=False)
 
 
 class PlanningInputError(CitrusmapError):

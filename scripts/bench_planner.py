@@ -252,8 +252,12 @@ def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
                                   session_name=None, model=None, no_cloud=False)
         out = io.StringIO()
         t0 = time.perf_counter()
-        with contextlib.redirect_stdout(out):
-            map_cmd.run(args)
+        try:
+            with contextlib.redirect_stdout(out):
+                map_cmd.run(args)
+        except Exception as e:   # report and go on with the next size
+            print(f"{n},{n},,,,,,,,,,,,,,,  # citrusmap map failed: {type(e).__name__}: {str(e).strip()[:160]}")
+            continue
         t_map = time.perf_counter() - t0
         m = re.search(r"'canopy': (\d+) points .* in ([0-9.]+) s\)", out.getvalue())
         with MapStore(db) as store:

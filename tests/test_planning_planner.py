@@ -147,3 +147,40 @@ def test_approach_prefers_a_line_of_sight_that_leads_out_of_the_leaves():
     # without the preference the first free candidate (the mean line of sight) is taken
     app0, _ = find_approach(fruit, ws, 0.08, retreat=0.0, clearance=0.0)
     assert not ws.segment_free(app0.pregrasp, app0.pregrasp + 0.25 * app0.direction)
+
+
+def test_overlapping_map_fruit_do_not_block_each_other():
+    """One fruit mapped twice 3.5 cm apart (bodies overlap): both stay reachable, other bodies still block."""
+    def fruit(fid, p):
+        return MapFruit(id=fid, position=np.asarray(p, float), covariance=np.eye(3) * 1e-6, status="confirmed",
+                        n_views=2, first_seen="v0", last_seen="v1", seen_from=np.array([[0.0, -1.0, 1.0]]),
+                        radius=0.04)
+
+    twins = [fruit("a", [0.0, 0.0, 1.0]), fruit("b", [0.035, 0.0, 1.0])]
+    ws = Workspace.from_fruits(twins)
+    plan = PickingPlanner(ws, PlannerConfig()).plan(twins, np.array([0.0, -0.8, 1.0]))
+    assert sorted(plan.order) == ["a", "b"] and not plan.skipped
+    # a fruit in the way that does not overlap the target still blocks its line of sight
+    from planning.approach import target_exclusion
+
+    blocker = fruit("c", [0.0, -0.09, 1.0])
+    ws3 = Workspace.from_fruits(twins + [blocker])
+    assert target_exclusion(twins[0], 0.08, ws3).also_ids == ("b",)
+
+
+def test_planner_drops_fruit_surface_points_from_the_cloud():
+    rng = np.random.default_rng(2)
+    centre = np.array([0.0, 0.0, 1.0])
+    u = rng.normal(size=(300, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    leaves = np.array([[x, 0.15, z] for x in np.linspace(-0.3, 0.3, 13) for z in np.linspace(0.7, 1.3, 13)])
+    cloud = np.vstack([centre + 0.046 * u, leaves])     # the fruit's own stereo surface + leaves behind it
+    f = MapFruit(id="a", position=centre, covariance=np.eye(3) * 1e-6, status="confirmed", n_views=1,
+                 first_seen="v0", last_seen="v0", seen_from=np.array([[0.0, -1.0, 1.0]]), radius=0.042)
+    ws = Workspace(canopy=cloud, ee_radius=0.03)
+    plan = PickingPlanner(ws, PlannerConfig()).plan([f], np.array([0.0, -0.6, 1.0]))
+    assert plan.order == ["a"]
+    assert len(ws.canopy) == len(leaves)              # surface points gone, leaves kept
+    ws_keep = Workspace(canopy=cloud, ee_radius=0.03)
+    PickingPlanner(ws_keep, PlannerConfig(fruit_cloud_margin=None)).plan([f], np.array([0.0, -0.6, 1.0]))
+    assert len(ws_keep.canopy) == len(cloud)
