@@ -12,6 +12,13 @@ Factors
 * Statistical observations: ``GenericProjectionFactorCal3_S2`` (bearing, ideal left pixels) plus
   ``RangeFactor3D`` (Pose3–Point3 distance from the left optical centre) whose σ comes from the
   fruit-size spread, as the observation reports it.
+* A weak ``PriorFactorPoint3`` on every new landmark at its initial estimate (σ
+  :data:`LANDMARK_PRIOR_SIGMA` = 1 m: "the fruit is within a metre of where it was first
+  seen", honest because it is wide).  It keeps the system determinate when a landmark's
+  measurements give it too little information — a single bearing with a range σ of 0.4 m, or a
+  projection/stereo factor whose point went behind the camera during an update (GTSAM then
+  returns zero Jacobians: "Indeterminate linear system"); against real measurements
+  (information ≥ 10⁴ m⁻²) it is negligible.
 * Landmark links ``BetweenFactorPoint3``: loose between epochs of a moved fruit, tight between
   two landmarks merged as duplicates.
 
@@ -30,6 +37,11 @@ from gtsam.symbol_shorthand import L, X
 from pipeline.rig import StereoRig
 
 EXACT_POSE_SIGMA = (1e-6, 1e-6)  # (metres, radians) for views reported without pose_sigma
+LANDMARK_PRIOR_SIGMA = 1.0  # metres: weak prior of a new landmark at its initial estimate
+
+
+class GraphError(RuntimeError):
+    """GTSAM refused an update (e.g. an indeterminate linear system); the graph is unusable."""
 
 
 @dataclass
@@ -153,6 +165,11 @@ def observation_factors(rec: ObsRecord, model: RigModel, huber_k: float = 1.345)
     return factors
 
 
+def landmark_prior_factor(j: int, p_world: np.ndarray, sigma_m: float = LANDMARK_PRIOR_SIGMA):
+    """Weak isotropic prior (σ metres) on a new landmark ``L(j)`` at its initial estimate."""
+    return gtsam.PriorFactorPoint3(L(j), np.asarray(p_world, float), gtsam.noiseModel.Isotropic.Sigma(3, sigma_m))
+
+
 def landmark_link_factor(a: int, b: int, sigma_m: float):
     """``L(b) − L(a) = 0`` with isotropic σ (metres): epoch link (loose) or merge (tight)."""
     return gtsam.BetweenFactorPoint3(L(a), L(b), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma_m))
@@ -195,9 +212,12 @@ class FruitGraph:
         for j, p in new_points.items():
             values.insert(L(j), np.asarray(p, float))
             self.initial.insert(L(j), np.asarray(p, float))
-        self.isam.update(graph, values)
-        for _ in range(self.config.extra_iterations):
-            self.isam.update()
+        try:
+            self.isam.update(graph, values)
+            for _ in range(self.config.extra_iterations):
+                self.isam.update()
+        except RuntimeError as exc:  # GTSAM's IndeterminateLinearSystem, CheiralityException, …
+            raise GraphError(" ".join(str(exc).split()[:14])) from exc
         self.estimate = self.isam.calculateEstimate()
         self._batch_marginals = None
 

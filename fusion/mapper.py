@@ -26,8 +26,8 @@ from pipeline.observation import Observation
 from pipeline.rig import StereoRig
 
 from .associate import AssociationConfig, MapCandidate, associate
-from .graph import FruitGraph, GraphConfig, ObsRecord, RigModel, landmark_link_factor, observation_factors, \
-    pose_prior_factor, rig_model
+from .graph import LANDMARK_PRIOR_SIGMA, FruitGraph, GraphConfig, GraphError, ObsRecord, RigModel, \
+    landmark_link_factor, landmark_prior_factor, observation_factors, pose_prior_factor, rig_model
 from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
 
 
@@ -42,6 +42,16 @@ class MapperConfig:
     merge_sigma_m : σ of the tight link that merges them.
     epoch_link_sigma_m : σ of the loose link from a moved fruit's old landmark to its new one.
     default_radius_m : fruit radius used when observations give none.
+    landmark_prior_sigma_m : σ of the weak prior every new landmark gets at its initial estimate
+        (keeps the system determinate; see :mod:`fusion.graph`).  A map keeps the value it was
+        started with.
+    max_range_rel_sigma : a statistical observation whose range σ / range exceeds this is
+        rejected (stored, no factor): at 20 % it cannot tell a fruit's depth from its
+        neighbours', and it widens the gate so much that it matches anything.
+    min_depth_m : observations closer than this to the camera (or behind it) are rejected.
+    new_statistical_min_quality : on a stereo rig, a statistical observation (no right match)
+        starts a new fruit only with at least this quality; below it, it may still match an
+        existing fruit.  Low-quality single-camera detections are mostly false ones (phantoms).
     """
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -53,6 +63,10 @@ class MapperConfig:
     merge_sigma_m: float = 1e-4
     epoch_link_sigma_m: float = 0.1
     default_radius_m: float = 0.041
+    landmark_prior_sigma_m: float = LANDMARK_PRIOR_SIGMA
+    max_range_rel_sigma: float = 0.2
+    min_depth_m: float = 0.05
+    new_statistical_min_quality: float = 0.5
 
 
 @dataclass
@@ -67,6 +81,8 @@ class IngestResult:
     moved: int = 0
     absorbed: int = 0
     merged: int = 0
+    rejected: int = 0
+    ignored: int = 0
     seconds: float = 0.0
     update_seconds: float = 0.0
 
@@ -105,6 +121,11 @@ def _record_from_row(row) -> ObsRecord:
     return ObsRecord(view_idx, landmark, method, np.array([bu, bv]), bs, stereo, stereo_sigma, rm, rs)
 
 
+class FusionError(CitrusmapError):
+    """A view could not be fused; the map is unchanged (the view's transaction was rolled back)
+    and the caller may skip the view."""
+
+
 class Mapper:
     """Incremental fruit map over a :class:`MapStore`.
 
@@ -140,6 +161,11 @@ class Mapper:
         self.graph = FruitGraph(self.config.graph)
         self._view_index = {}
         views = db.execute("SELECT idx, session, view_id, reported_pose, sigma_t, sigma_r FROM views ORDER BY idx").fetchall()
+        stored_prior = self.store.get_meta("landmark_prior_sigma")
+        if stored_prior is not None:
+            self._landmark_prior = float(stored_prior) if float(stored_prior) > 0 else None
+        else:  # a map made before landmark priors replays without them
+            self._landmark_prior = None if views else self.config.landmark_prior_sigma_m
         for idx, session, view_id, reported, st, sr in views:
             self._view_index[idx] = view_id
             model = self._model(session)
@@ -187,6 +213,8 @@ class Mapper:
         for rec in records:
             factors += observation_factors(rec, model, self.config.graph.huber_k)
         factors += [landmark_link_factor(a, b, s) for a, b, s in epoch_links]
+        if self._landmark_prior is not None:
+            factors += [landmark_prior_factor(j, p, self._landmark_prior) for j, p in sorted(new_points.items())]
         self.graph.update(factors, {idx: world_T_left}, dict(sorted(new_points.items())))
 
     # -- ingest ---------------------------------------------------------------------------
@@ -223,9 +251,9 @@ class Mapper:
             if fid in self.fruits:
                 self.fruits[fid].status = status
 
-        obs = self._select(observations)
+        obs, rejected = self._select(observations)
         idx = self._next_view
-        result = IngestResult(view.id, n_observations=len(obs))
+        result = IngestResult(view.id, n_observations=len(obs), rejected=len(rejected))
         fruit_list = list(self.fruits.values())
         candidates = [MapCandidate(f.id, f.position, f.covariance, f.status) for f in fruit_list]
         assoc = associate(np.array([o.p_world for o in obs]).reshape(-1, 3),
@@ -254,7 +282,12 @@ class Mapper:
             touched[f.id] = f
         for k in assoc.absorbed:
             action[k] = ("absorbed", None, None)
+        stereo_rig = self.rig.right is not None
         for k in assoc.new:
+            if stereo_rig and obs[k].method != "stereo" and obs[k].quality < cfg.new_statistical_min_quality:
+                action[k] = ("ignored", None, None)
+                result.ignored += 1
+                continue
             j = self._next_landmark
             self._next_landmark += 1
             fid = f"F{self._next_fruit:04d}"
@@ -308,28 +341,61 @@ class Mapper:
                 self._refresh_estimates([self.fruits[k] for k, _ in merged])
             result.merged = len(merged)
             result.matched, result.moved = len(assoc.matches), len(assoc.moved)
-            result.absorbed, result.new = len(assoc.absorbed), len(assoc.new)
+            result.absorbed, result.new = len(assoc.absorbed), len(assoc.new) - result.ignored
+            for o, _why in rejected:
+                action[len(obs)] = ("rejected", None, None)
+                obs.append(o)
             self._write(idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,
                         epoch_links, merge_links, merged, on_before_commit)
-        except BaseException:
+        except BaseException as exc:
             # The graph or the fruit state may hold this view while the store does not: rebuild.
             self._rebuild()
+            if isinstance(exc, GraphError):
+                raise FusionError(f"view '{view.id}' ({len(obs)} observations) could not be fused and was "
+                                  f"skipped, the map is unchanged: {exc}") from exc
             raise
         self._view_index[idx] = view.id
         result.seconds = time.perf_counter() - t0
         return result
 
-    @staticmethod
-    def _select(observations: list[Observation]) -> list[Observation]:
-        """One observation per left detection: stereo when there is one."""
+    def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
+        """One valid observation per left detection (stereo when there is a valid one), and the
+        rejected ones with the reason: degenerate observations never reach the graph."""
         best: dict[int, Observation] = {}
+        rejected: dict[int, tuple[Observation, str]] = {}
         for o in observations:
-            if not (np.all(np.isfinite(o.p_world)) and np.all(np.isfinite(o.cov_world))):
+            why = self._invalid(o)
+            if why is not None:
+                rejected.setdefault(o.det_id, (o, why))
                 continue
             cur = best.get(o.det_id)
             if cur is None or (cur.method != "stereo" and o.method == "stereo"):
                 best[o.det_id] = o
-        return [best[k] for k in sorted(best)]
+        return [best[k] for k in sorted(best)], [rejected[k] for k in sorted(rejected) if k not in best]
+
+    def _invalid(self, o: Observation) -> str | None:
+        """Why ``o`` must not enter the graph, or None."""
+        cfg = self.config
+
+        def finite(*xs):
+            return all(x is not None and np.all(np.isfinite(np.asarray(x, float))) for x in xs)
+
+        if not finite(o.p_world, o.cov_world, o.p_left, o.bearing_px, o.bearing_sigma_px) or o.bearing_sigma_px <= 0:
+            return "not finite"
+        if float(o.p_left[2]) < cfg.min_depth_m:
+            return "behind or too close to the camera"
+        if o.method == "stereo":
+            if not finite(o.stereo_px, o.stereo_sigma_px) or np.any(np.asarray(o.stereo_sigma_px) <= 0):
+                return "stereo pixels or σ not finite/positive"
+            if float(o.stereo_px[0] - o.stereo_px[1]) <= 0:
+                return "non-positive disparity"
+        else:
+            if o.range_m is not None:
+                if not finite(o.range_m, o.range_sigma_m) or o.range_m <= 0 or o.range_sigma_m <= 0:
+                    return "range or σ not finite/positive"
+                if o.range_sigma_m > cfg.max_range_rel_sigma * o.range_m:
+                    return f"range σ {o.range_sigma_m:.3f} m > {cfg.max_range_rel_sigma:.0%} of range"
+        return None
 
     def _radius(self, o: Observation) -> float | None:
         """Fruit radius from the silhouette's mean semi-axis and the estimated depth."""
@@ -450,6 +516,7 @@ class Mapper:
             self.store.set_meta("next_fruit", self._next_fruit)
             self.store.set_meta("next_landmark", self._next_landmark)
             self.store.set_meta("next_view", idx + 1)
+            self.store.set_meta("landmark_prior_sigma", self._landmark_prior or 0.0)
             if on_before_commit is not None:
                 on_before_commit()
         self._next_view = idx + 1

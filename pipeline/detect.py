@@ -35,7 +35,10 @@ class DetectorConfig:
 
     Attributes
     ----------
-    fit : 'robust' (Fitzgibbon + RANSAC, default) or 'thesis' (least-squares conic, all points).
+    fit : 'arcs' (default: circular arcs of the blob outline extracted one by one, each refined
+        by Fitzgibbon's direct fit — :mod:`pipeline.arcs`), 'robust' (distance-transform split,
+        then Fitzgibbon + RANSAC per region) or 'thesis' (split, then the thesis's least-squares
+        conic on all boundary points).
     split : 'distance' (distance-transform peaks, default) or 'none'.
     radius_px : (min, max) expected fruit radius in pixels of the input image; None derives it
         from the camera's focal length, ``fruit_radius_m`` and ``distance_m``.
@@ -63,9 +66,11 @@ class DetectorConfig:
     min_visible : smallest visible-boundary fraction accepted.
     min_fill : smallest blob-area / ellipse-area ratio accepted.
     seed : RANSAC random seed (results are deterministic).
+    arc_min_coverage : 'arcs': least share of a fruit's outline that must be visible silhouette.
+    arc_min_fill : 'arcs': least share of a fruit's disc covered by fruit pixels.
     """
 
-    fit: str = "robust"
+    fit: str = "arcs"
     split: str = "distance"
     radius_px: tuple[float, float] | None = None
     fruit_radius_m: tuple[float, float] = (0.0375, 0.0445)
@@ -85,6 +90,8 @@ class DetectorConfig:
     min_visible: float = 0.3
     min_fill: float = 0.35
     seed: int = 0
+    arc_min_coverage: float = 0.3
+    arc_min_fill: float = 0.55
 
 
 # --------------------------------------------------------------------------------------------
@@ -417,6 +424,12 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     sx, sy = W / work.shape[1], H / work.shape[0]  # processing px → input px
     r_min, r_max = r_lo / sx, r_hi / sx
     mask = clean_mask(segment(work, model), r_min, config)
+    if config.fit == "arcs":
+        detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
+        if return_mask:
+            full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
+            return detections, full
+        return detections
     n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     area_lo = config.min_area_frac * np.pi * r_min ** 2
     area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
@@ -443,6 +456,57 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     if return_mask:
         full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, full
+    return detections
+
+
+def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
+    """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc."""
+    from .arcs import CONTOUR_SPACING_PX, extract_arcs, refine_circles
+
+    sx, sy = px_scale
+    k = 0.5 * (sx + sy)
+    r_min, r_max = radius_range
+    h_w, w_w = mask.shape
+    area_lo = config.min_area_frac * np.pi * r_min ** 2
+    area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    undistort = camera is not None and np.any(np.asarray(camera.D) != 0)
+    detections: list[Detection] = []
+    for cnt in contours:
+        if len(cnt) < 12 or not area_lo <= cv2.contourArea(cnt) <= area_hi:
+            continue
+        pts = cnt.reshape(-1, 2).astype(float)
+        usable = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w_w - 1) & (pts[:, 1] < h_w - 1)
+        arcs = extract_arcs(pts, usable, mask, (r_min, r_max), min_coverage=config.arc_min_coverage,
+                            min_fill=config.arc_min_fill)
+        for arc in arcs:
+            sel = pts[arc.inliers]
+            raw = np.column_stack([(sel[:, 0] + 0.5) * sx - 0.5, (sel[:, 1] + 0.5) * sy - 0.5])
+            ideal = camera.undistort_pixels(raw) if undistort else raw
+            circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
+            if not np.isfinite(circle_r[0]):
+                continue
+            centre, axes, angle = circle_c[0], np.array([circle_r[0], circle_r[0]]), 0.0
+            if arc.coverage >= 0.45:
+                # enough of the outline to pin an ellipse; keep it only if it agrees with the circle
+                fit = fit_ellipse_direct(ideal)
+                if fit is not None:
+                    c_e, a_e, ang_e = fit
+                    if (np.hypot(*(c_e - centre)) < 0.25 * circle_r[0]
+                            and 0.75 * circle_r[0] <= a_e[1] <= a_e[0] <= 1.35 * circle_r[0]):
+                        centre, axes, angle = c_e, a_e, ang_e
+            d = ellipse_distance(ideal, centre, axes, angle)
+            residual = float(np.sqrt(np.mean(d ** 2)))
+            axes = axes + BOUNDARY_OFFSET_PX * k
+            visible = _angular_coverage(ideal, centre, axes, angle)
+            if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
+                continue
+            quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
+            raw_c = camera.project(camera.rays(centre[None]), distort=True)[0] if undistort else centre.copy()
+            detections.append(Detection(
+                centroid=centre, semi_axes=axes, angle=float(angle), perimeter=ramanujan_perimeter(*axes),
+                area=float(arc.fill * np.pi * axes[0] * axes[1]), quality=quality, visible_fraction=visible,
+                fit_residual=residual, raw_centroid=raw_c, boundary=ideal, camera=camera_name))
     return detections
 
 

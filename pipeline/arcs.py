@@ -1,0 +1,219 @@
+"""Fruit outlines from blob contours: sequential extraction of circular arcs, then ellipse fits.
+
+A blob of fruit-coloured pixels may be one whole fruit, a fruit with a leaf biting into it, two
+or three touching or overlapping fruit, or a fruit cut by the image border.  In every case the
+parts of the blob's outline that are fruit silhouette are arcs of (near-)circles, while the
+rest (leaf edges across a fruit, the notch between two fruit, the image border) is not.  So we
+find the arcs, not the blobs:
+
+1. **Hypotheses**: for every contour point ``i`` and a few arc spans ``k`` the circle through
+   points ``i − k, i, i + k`` (vectorised closed form), then refined by an algebraic
+   least-squares circle fit (Kåsa) on the points within a loose tolerance of it — batched
+   normal equations, no Python loop over hypotheses.
+2. **Plausibility**: radius inside the expected fruit-radius range; the disc mostly covered by
+   fruit pixels (sampled on rings); the arc's interior on the blob side.
+3. **Sequential selection**: take the hypothesis with the most inliers among points not yet
+   explained, accept it when its arc covers enough of its circle, mark its inliers as
+   explained, suppress hypotheses centred inside it, repeat.  Two touching fruit give two arcs
+   and stay two; a fruit seen twice along its outline gives one.
+4. **Refinement**: Fitzgibbon's direct ellipse fit (``cv2.fitEllipseDirect``) on the accepted
+   arc's points in *ideal* pixels when the arc spans enough of the outline to pin an ellipse,
+   else the circle.
+
+Everything is in pixels; the caller maps contour points to ideal pixels for the final fit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Mean spacing of 8-connected contour points along a smooth curve (steps of 1 and √2 px).
+CONTOUR_SPACING_PX = 1.12
+
+
+@dataclass
+class Arc:
+    """One accepted circle and the contour points that support it.
+
+    Attributes
+    ----------
+    centre : (2,) circle centre, contour pixels.
+    radius : pixels.
+    inliers : (M,) int indices into the contour.
+    coverage : share of the circle's circumference supported by inliers, in [0, 1].
+    fill : share of disc samples that are fruit pixels, in [0, 1].
+    """
+
+    centre: np.ndarray
+    radius: float
+    inliers: np.ndarray
+    coverage: float
+    fill: float
+
+
+def circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray):
+    """Circles through point triples, vectorised.
+
+    Parameters
+    ----------
+    p1, p2, p3 : (H, 2) points.
+
+    Returns
+    -------
+    centres (H, 2), radii (H,); NaN where the points are collinear.
+    """
+    ax, ay = p1.T
+    bx, by = p2.T
+    cx, cy = p3.T
+    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
+    centres = np.column_stack([ux, uy])
+    radii = np.hypot(ax - ux, ay - uy)
+    bad = np.abs(d) < 1e-9
+    centres[bad] = np.nan
+    radii[bad] = np.nan
+    return centres, radii
+
+
+def refine_circles(points: np.ndarray, weights: np.ndarray):
+    """Kåsa least-squares circles, one per row of ``weights``.
+
+    Minimises Σ w (x² + y² + D x + E y + F)² for each hypothesis at once.
+
+    Parameters
+    ----------
+    points : (M, 2).
+    weights : (H, M) non-negative (0/1 inlier masks).
+
+    Returns
+    -------
+    centres (H, 2), radii (H,); NaN where fewer than 3 points or degenerate.
+    """
+    x, y = points[:, 0], points[:, 1]
+    z = x * x + y * y
+    feats = np.column_stack([x * x, x * y, x, y * y, y, np.ones_like(x), x * z, y * z, z])
+    s = weights @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
+    A = np.empty((len(weights), 3, 3))
+    A[:, 0] = s[:, [0, 1, 2]]
+    A[:, 1] = s[:, [1, 3, 4]]
+    A[:, 2] = s[:, [2, 4, 5]]
+    b = -s[:, [6, 7, 8]]
+    ok = (s[:, 5] >= 3) & (np.abs(np.linalg.det(A)) > 1e-9)
+    sol = np.full((len(weights), 3), np.nan)
+    if ok.any():
+        sol[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+    D, E, F = sol.T
+    centres = np.column_stack([-D / 2, -E / 2])
+    with np.errstate(invalid="ignore"):
+        radii = np.sqrt(centres[:, 0] ** 2 + centres[:, 1] ** 2 - F)
+    return centres, radii
+
+
+def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:
+    t = np.linspace(0, 2 * np.pi, n_angles, endpoint=False)
+    return np.concatenate([np.column_stack([r * np.cos(t + 0.5 * j), r * np.sin(t + 0.5 * j)])
+                           for j, r in enumerate(rings)])
+
+
+_RING = _ring_samples()
+
+
+def disc_fill(mask: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Share of sample points inside each disc that fall on non-zero ``mask`` pixels (H,)."""
+    pts = centres[:, None, :] + radii[:, None, None] * _RING[None]
+    h, w = mask.shape
+    xi = np.clip(np.rint(pts[..., 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(pts[..., 1]).astype(int), 0, h - 1)
+    inside_image = (pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= h - 1)
+    hit = mask[yi, xi] > 0
+    # samples off the image are unknown, not background: leave them out of the share
+    n = np.maximum(inside_image.sum(1), 1)
+    return (hit & inside_image).sum(1) / n
+
+
+def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
+                 radius_range: tuple[float, float], *, min_coverage: float = 0.3,
+                 min_fill: float = 0.55, tol_frac: float = 0.05, tol_min_px: float = 1.2,
+                 spans=(0.25, 0.5), step: int = 3, max_fruits: int = 12) -> list[Arc]:
+    """Find the circles whose arcs make up a blob's outline.
+
+    Parameters
+    ----------
+    contour : (M, 2) float, ordered closed contour of one blob, pixels.
+    usable : (M,) bool, False for points that cannot be fruit silhouette (image border).
+    mask : (H, W) uint8, fruit pixels of the whole image (for the disc-fill test).
+    radius_range : (min, max) plausible fruit radius, pixels.
+    min_coverage : least share of a circle's circumference its arc must cover.
+    min_fill : least share of disc samples on fruit pixels.
+    tol_frac, tol_min_px : inlier tolerance = max(tol_min_px, tol_frac · r), pixels.
+    spans : arc half-spans for the 3-point hypotheses, as fractions of the blob's size
+        (the square root of its area over π).
+    step : hypotheses start at every ``step``-th contour point.
+    max_fruits : at most this many arcs per blob.
+
+    Returns
+    -------
+    list of :class:`Arc`, best first.
+    """
+    M = len(contour)
+    r_lo, r_hi = radius_range
+    if M < 12 or np.count_nonzero(usable) < 8:
+        return []
+    area = 0.5 * abs(np.dot(contour[:, 0], np.roll(contour[:, 1], 1)) - np.dot(contour[:, 1], np.roll(contour[:, 0], 1)))
+    size = max(np.sqrt(area / np.pi), 3.0)
+    idx = np.arange(0, M, step)
+    p1s, p2s, p3s = [], [], []
+    for frac in spans:
+        k = int(np.clip(round(frac * size / CONTOUR_SPACING_PX), 3, M // 3))
+        p1s.append(contour[(idx - k) % M])
+        p2s.append(contour[idx])
+        p3s.append(contour[(idx + k) % M])
+    centres, radii = circles_through(np.concatenate(p1s), np.concatenate(p2s), np.concatenate(p3s))
+    ok = np.isfinite(radii) & (radii >= 0.7 * r_lo) & (radii <= 1.3 * r_hi)
+    centres, radii = centres[ok], radii[ok]
+    if len(radii) == 0:
+        return []
+    use = usable.astype(float)
+
+    def inlier_matrix(c, r, loose):
+        d = np.abs(np.hypot(contour[None, :, 0] - c[:, None, 0], contour[None, :, 1] - c[:, None, 1]) - r[:, None])
+        tol = np.maximum(tol_min_px, tol_frac * r) * loose
+        return (d <= tol[:, None]) * use[None, :]
+
+    # two rounds of refinement: loose inliers, then normal ones
+    for loose in (2.0, 1.0):
+        centres, radii = refine_circles(contour, inlier_matrix(centres, radii, loose))
+        ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
+        centres, radii = centres[ok], radii[ok]
+        if len(radii) == 0:
+            return []
+    fill = disc_fill(mask, centres, radii)
+    ok = fill >= min_fill
+    centres, radii, fill = centres[ok], radii[ok], fill[ok]
+    if len(radii) == 0:
+        return []
+    inl = inlier_matrix(centres, radii, 1.0) > 0
+    expected = 2 * np.pi * radii / CONTOUR_SPACING_PX
+    explained = np.zeros(M, bool)
+    alive = np.ones(len(radii), bool)
+    arcs: list[Arc] = []
+    while alive.any() and len(arcs) < max_fruits:
+        # rank by the share of each circle's outline still unexplained: a cluster's outer hull
+        # is a big circle with many inliers but little coverage, a true fruit the reverse
+        score = np.where(alive, (inl & ~explained).sum(1) / expected, -1.0)
+        best = int(np.argmax(score))
+        if score[best] < min_coverage:
+            break
+        members = np.flatnonzero(inl[best])
+        arcs.append(Arc(centres[best], float(radii[best]), members,
+                        float(min(1.0, len(members) / expected[best])), float(fill[best])))
+        explained |= inl[best]
+        # hypotheses centred inside the accepted fruit describe the same fruit
+        near = np.hypot(*(centres - centres[best]).T) < 0.6 * np.maximum(radii, radii[best])
+        alive &= ~near
+        alive[best] = False
+    return arcs
