@@ -177,12 +177,24 @@ def landmark_link_factor(a: int, b: int, sigma_m: float):
 
 @dataclass
 class GraphConfig:
-    """ISAM2 settings.  ``relinearize_threshold`` is on the tangent-space delta."""
+    """ISAM2 settings.
 
-    relinearize_threshold: float = 0.001
+    relinearize_threshold : tangent-space delta (m, rad) above which a variable is relinearized.
+    wildfire_threshold : back-substitution stops where the delta changes less than this.
+        GTSAM's default (1e-3) leaves estimates up to ~1 mm stale — the size of our errors.
+    extra_iterations : after each view, up to this many further ISAM2 updates without new
+        factors, stopped as soon as one relinearizes nothing.  ISAM2 does one Gauss–Newton step
+        per update; the stereo factor is nonlinear in depth, and a single step left fused fruit
+        1–2 mm from the batch optimum on exp3/exp4.
+    factorization : 'CHOLESKY' (fast) or 'QR' (slower, more robust numerically).
+    """
+
+    relinearize_threshold: float = 1e-4
     relinearize_skip: int = 1
+    wildfire_threshold: float = 1e-6
     huber_k: float = 1.345
-    extra_iterations: int = 0  # further ISAM2 updates without new factors after each view
+    extra_iterations: int = 2
+    factorization: str = "CHOLESKY"
 
 
 class FruitGraph:
@@ -193,6 +205,10 @@ class FruitGraph:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.config.relinearize_threshold)
         params.relinearizeSkip = self.config.relinearize_skip
+        params.setFactorization(self.config.factorization)
+        gauss_newton = gtsam.ISAM2GaussNewtonParams()
+        gauss_newton.setWildfireThreshold(self.config.wildfire_threshold)
+        params.setOptimizationParams(gauss_newton)
         self.isam = gtsam.ISAM2(params)
         self.all_factors = gtsam.NonlinearFactorGraph()
         self.initial = gtsam.Values()
@@ -215,7 +231,8 @@ class FruitGraph:
         try:
             self.isam.update(graph, values)
             for _ in range(self.config.extra_iterations):
-                self.isam.update()
+                if self.isam.update().getVariablesRelinearized() == 0:
+                    break
         except RuntimeError as exc:  # GTSAM's IndeterminateLinearSystem, CheiralityException, …
             raise GraphError(" ".join(str(exc).split()[:14])) from exc
         self.estimate = self.isam.calculateEstimate()

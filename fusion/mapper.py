@@ -165,7 +165,7 @@ class Mapper:
         if stored_prior is not None:
             self._landmark_prior = float(stored_prior) if float(stored_prior) > 0 else None
         else:  # a map made before landmark priors replays without them
-            self._landmark_prior = None if views else self.config.landmark_prior_sigma_m
+            self._landmark_prior = None if views else (self.config.landmark_prior_sigma_m or None)
         for idx, session, view_id, reported, st, sr in views:
             self._view_index[idx] = view_id
             model = self._model(session)
@@ -342,7 +342,9 @@ class Mapper:
             result.merged = len(merged)
             result.matched, result.moved = len(assoc.matches), len(assoc.moved)
             result.absorbed, result.new = len(assoc.absorbed), len(assoc.new) - result.ignored
-            for o, _why in rejected:
+            for o, why in rejected:  # kept for the record (a non-finite one cannot be stored)
+                if why == "not finite":
+                    continue
                 action[len(obs)] = ("rejected", None, None)
                 obs.append(o)
             self._write(idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,

@@ -159,16 +159,22 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     -------
     list of :class:`Arc`, best first.
     """
-    M = len(contour)
     r_lo, r_hi = radius_range
-    if M < 12 or np.count_nonzero(usable) < 8:
+    if len(contour) < 12 or np.count_nonzero(usable) < 8:
         return []
+    full, full_usable = contour, usable
+    # hypotheses and scores on a thinned contour (cost grows with points × hypotheses);
+    # the accepted arcs collect their inliers from the full contour at the end
+    thin = max(1, len(contour) // 160)
+    contour, usable = contour[::thin], usable[::thin]
+    spacing = CONTOUR_SPACING_PX * thin
+    M = len(contour)
     area = 0.5 * abs(np.dot(contour[:, 0], np.roll(contour[:, 1], 1)) - np.dot(contour[:, 1], np.roll(contour[:, 0], 1)))
     size = max(np.sqrt(area / np.pi), 3.0)
-    idx = np.arange(0, M, step)
+    idx = np.arange(0, M, max(1, step // thin))
     p1s, p2s, p3s = [], [], []
     for frac in spans:
-        k = int(np.clip(round(frac * size / CONTOUR_SPACING_PX), 3, M // 3))
+        k = int(np.clip(round(frac * size / spacing), 2, M // 3))
         p1s.append(contour[(idx - k) % M])
         p2s.append(contour[idx])
         p3s.append(contour[(idx + k) % M])
@@ -177,16 +183,15 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     centres, radii = centres[ok], radii[ok]
     if len(radii) == 0:
         return []
-    use = usable.astype(float)
 
-    def inlier_matrix(c, r, loose):
-        d = np.abs(np.hypot(contour[None, :, 0] - c[:, None, 0], contour[None, :, 1] - c[:, None, 1]) - r[:, None])
+    def inlier_matrix(pts, use, c, r, loose):
+        d = np.abs(np.hypot(pts[None, :, 0] - c[:, None, 0], pts[None, :, 1] - c[:, None, 1]) - r[:, None])
         tol = np.maximum(tol_min_px, tol_frac * r) * loose
-        return (d <= tol[:, None]) * use[None, :]
+        return (d <= tol[:, None]) & use[None, :]
 
     # two rounds of refinement: loose inliers, then normal ones
     for loose in (2.0, 1.0):
-        centres, radii = refine_circles(contour, inlier_matrix(centres, radii, loose))
+        centres, radii = refine_circles(contour, inlier_matrix(contour, usable, centres, radii, loose).astype(float))
         ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
         centres, radii = centres[ok], radii[ok]
         if len(radii) == 0:
@@ -196,24 +201,37 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     centres, radii, fill = centres[ok], radii[ok], fill[ok]
     if len(radii) == 0:
         return []
-    inl = inlier_matrix(centres, radii, 1.0) > 0
-    expected = 2 * np.pi * radii / CONTOUR_SPACING_PX
+    inl = inlier_matrix(contour, usable, centres, radii, 1.0)
+    expected = 2 * np.pi * radii / spacing
     explained = np.zeros(M, bool)
     alive = np.ones(len(radii), bool)
-    arcs: list[Arc] = []
-    while alive.any() and len(arcs) < max_fruits:
+    chosen: list[int] = []
+    while alive.any() and len(chosen) < max_fruits:
         # rank by the share of each circle's outline still unexplained: a cluster's outer hull
         # is a big circle with many inliers but little coverage, a true fruit the reverse
         score = np.where(alive, (inl & ~explained).sum(1) / expected, -1.0)
         best = int(np.argmax(score))
         if score[best] < min_coverage:
             break
-        members = np.flatnonzero(inl[best])
-        arcs.append(Arc(centres[best], float(radii[best]), members,
-                        float(min(1.0, len(members) / expected[best])), float(fill[best])))
+        chosen.append(best)
         explained |= inl[best]
         # hypotheses centred inside the accepted fruit describe the same fruit
-        near = np.hypot(*(centres - centres[best]).T) < 0.6 * np.maximum(radii, radii[best])
-        alive &= ~near
+        dist = np.hypot(*(centres - centres[best]).T)
+        near = dist < 0.6 * np.maximum(radii, radii[best])
+        # smaller circles centred inside it are highlights, shadow edges or notches of it
+        inside = (dist < 0.9 * radii[best]) & (radii < radii[best])
+        alive &= ~(near | inside)
         alive[best] = False
+    # a circle accepted early may turn out to sit inside a bigger one accepted later
+    chosen = [h for h in chosen if not any(
+        radii[g] > radii[h] and np.hypot(*(centres[h] - centres[g])) < 0.9 * radii[g] for g in chosen)]
+    arcs: list[Arc] = []
+    if chosen:
+        c, r = centres[chosen], radii[chosen]
+        full_inl = inlier_matrix(full, full_usable, c, r, 1.0)
+        full_expected = 2 * np.pi * r / CONTOUR_SPACING_PX
+        for j, h in enumerate(chosen):
+            members = np.flatnonzero(full_inl[j])
+            arcs.append(Arc(c[j], float(r[j]), members, float(min(1.0, len(members) / full_expected[j])),
+                            float(fill[h])))
     return arcs

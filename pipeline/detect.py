@@ -479,22 +479,40 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
         usable = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w_w - 1) & (pts[:, 1] < h_w - 1)
         arcs = extract_arcs(pts, usable, mask, (r_min, r_max), min_coverage=config.arc_min_coverage,
                             min_fill=config.arc_min_fill)
-        for arc in arcs:
-            sel = pts[arc.inliers]
-            raw = np.column_stack([(sel[:, 0] + 0.5) * sx - 0.5, (sel[:, 1] + 0.5) * sy - 0.5])
-            ideal = camera.undistort_pixels(raw) if undistort else raw
+        if not arcs:
+            continue
+        # every contour point belongs to the arc whose circle it lies closest to (relative);
+        # an arc then grows over its points with a tolerance loose enough for ellipses
+        rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
+        owner = np.argmin(rel, axis=0)
+        raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
+        ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
+        for j, arc in enumerate(arcs):
+            ideal = ideal_all[arc.inliers]
             circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
             if not np.isfinite(circle_r[0]):
                 continue
-            centre, axes, angle = circle_c[0], np.array([circle_r[0], circle_r[0]]), 0.0
-            if arc.coverage >= 0.45:
-                # enough of the outline to pin an ellipse; keep it only if it agrees with the circle
-                fit = fit_ellipse_direct(ideal)
+            rc = float(circle_r[0])
+            centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
+            grow = usable & (owner == j) & (rel[j] < 0.3)
+            cand = ideal_all[grow]
+            if len(cand) >= 8 and _angular_coverage(cand, centre, axes, 0.0) >= 0.5:
+                fit = fit_ellipse_direct(cand)
+                for _ in range(2):
+                    if fit is None:
+                        break
+                    tol_e = max(1.2 * k, 0.04 * fit[1][0])
+                    sel = np.abs(ellipse_distance(cand, *fit)) <= tol_e
+                    if np.count_nonzero(sel) < 8:
+                        fit = None
+                        break
+                    fit = fit_ellipse_direct(cand[sel])
                 if fit is not None:
                     c_e, a_e, ang_e = fit
-                    if (np.hypot(*(c_e - centre)) < 0.25 * circle_r[0]
-                            and 0.75 * circle_r[0] <= a_e[1] <= a_e[0] <= 1.35 * circle_r[0]):
+                    if (np.hypot(*(c_e - centre)) < 0.35 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 1.6 * rc):
                         centre, axes, angle = c_e, a_e, ang_e
+                        tol_e = max(1.2 * k, 0.04 * a_e[0])
+                        ideal = cand[np.abs(ellipse_distance(cand, *fit)) <= tol_e]
             d = ellipse_distance(ideal, centre, axes, angle)
             residual = float(np.sqrt(np.mean(d ** 2)))
             axes = axes + BOUNDARY_OFFSET_PX * k

@@ -96,7 +96,7 @@ def test_touching_fruits_are_split(synthetic_model):
         d = min(dets, key=lambda d: np.hypot(*(d.centroid - (x, y))))
         assert np.hypot(*(d.centroid - (x, y))) < 2.5
         assert abs(d.semi_axes[0] - r) < 2.5
-    unsplit = detect_fruits(img, None, synthetic_model, DetectorConfig(radius_px=(20, 90), split="none"))
+    unsplit = detect_fruits(img, None, synthetic_model, DetectorConfig(radius_px=(20, 90), fit="robust", split="none"))
     assert len(unsplit) < 4
 
 

@@ -1,0 +1,93 @@
+"""Fusion never crashes on valid observations; degenerate ones are rejected; phantom policy."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fusion.mapper import FusionError, Mapper, MapperConfig
+from fusion.store import MapStore
+from fusion.synthetic import orbit_views, synthetic_observations
+from pipeline.rig import thesis_rig
+from pipeline.session import PoseSigma
+
+CENTRES = np.array([[0.0, 0.0, 1.0], [0.15, 0.02, 1.05], [-0.12, -0.05, 0.95]])
+
+
+def _views(n=3, sigma=None, seed=0):
+    return orbit_views(n, np.array([0.0, 0.0, 1.0]), 0.8, np.radians(20), np.random.default_rng(seed), sigma)
+
+
+def _bearing_only(obs):
+    """Statistical observations without a range: a landmark seen once has rank-2 information."""
+    return [replace(o, method="statistical", stereo_px=None, stereo_sigma_px=None, range_m=None,
+                    range_sigma_m=None) for o in obs]
+
+
+def test_underconstrained_landmark_needs_the_weak_prior(tmp_path):
+    """The demo's crash ("Indeterminate linear system … l21"): a landmark with too little
+    information from its measurements.  Without the weak landmark prior GTSAM refuses the
+    update; the mapper then rolls back, raises FusionError and can go on with the next view."""
+    rig = thesis_rig()
+    (v0, T0), (v1, T1), _ = _views()  # exact poses (tight priors), as in the demo scan
+    obs0, _ = synthetic_observations(v0, T0, CENTRES, rig, np.random.default_rng(1), method="statistical")
+    obs1, _ = synthetic_observations(v1, T1, CENTRES, rig, np.random.default_rng(2))
+    with MapStore(tmp_path / "off.sqlite") as store:
+        mapper = Mapper(store, rig, MapperConfig(landmark_prior_sigma_m=0.0))
+        with pytest.raises(FusionError, match="v000"):
+            mapper.ingest(v0, _bearing_only(obs0))
+        assert store.views() == [] and store.fruits() == []
+        assert not mapper.ingest(v1, obs1).skipped  # the map goes on
+        assert len(store.fruits()) == 3
+    with MapStore(tmp_path / "on.sqlite") as store:
+        mapper = Mapper(store, rig)
+        r = mapper.ingest(v0, _bearing_only(obs0))
+        assert r.new == 3
+        r = mapper.ingest(v1, obs1)  # the stereo view pins them down
+        fruits = store.fruits()
+        assert r.matched == 3 and len(fruits) == 3
+        err = [np.min(np.linalg.norm(CENTRES - f.position, axis=1)) for f in fruits]
+        assert max(err) < 0.01
+        assert all(np.all(np.isfinite(f.covariance)) and np.all(np.linalg.eigvalsh(f.covariance) > 0) for f in fruits)
+    with MapStore(tmp_path / "on.sqlite") as store:  # the replay uses the same priors
+        again = Mapper(store)
+        assert again._landmark_prior == pytest.approx(1.0)
+        assert all(np.linalg.norm(again.fruits[f.id].position - f.position) < 1e-9 for f in fruits)
+
+
+def test_degenerate_observations_are_rejected(tmp_path):
+    rig = thesis_rig()
+    (v0, T0), = _views(1, PoseSigma(0.003, np.radians(0.1)))
+    stereo, _ = synthetic_observations(v0, T0, CENTRES, rig, np.random.default_rng(3))
+    stat, _ = synthetic_observations(v0, T0, CENTRES, rig, np.random.default_rng(4), method="statistical")
+    bad = [
+        replace(stereo[0], stereo_px=stereo[0].stereo_px[[1, 0, 2]]),           # negative disparity
+        replace(stat[1], det_id=1, range_sigma_m=0.4 * stat[1].range_m),       # 40 % range σ
+        replace(stereo[2], p_world=np.full(3, np.nan)),                         # not finite
+    ]
+    with MapStore(tmp_path / "m.sqlite") as store:
+        r = Mapper(store, rig).ingest(v0, bad)
+        assert (r.n_observations, r.rejected, r.new) == (0, 3, 0)
+        assert store.fruits() == []
+        rows = store.db.execute("SELECT action, landmark FROM observations").fetchall()
+        assert rows == [("rejected", None), ("rejected", None)]  # the non-finite one cannot be stored
+
+
+def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp_path):
+    rig = thesis_rig()
+    views = _views(2)
+    stat, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(5),
+                                     method="statistical")
+    stat = [replace(o, quality=q) for o, q in zip(stat, (0.9, 0.3, 0.3))]
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig)
+        r = mapper.ingest(views[0][0], stat)
+        assert (r.new, r.ignored) == (1, 2)
+        assert len(store.fruits()) == 1
+        # … but such an observation still measures a fruit the map has.
+        stereo, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+        mapper.ingest(views[1][0], stereo)
+        low = replace(stat[1], view_id="x", det_id=0)
+        v2 = replace(views[0][0], id="again")
+        assert mapper.ingest(v2, [low]).matched == 1
