@@ -181,17 +181,18 @@ class GraphConfig:
 
     relinearize_threshold : tangent-space delta (m, rad) above which a variable is relinearized.
     wildfire_threshold : back-substitution stops where the delta changes less than this.
-        GTSAM's default (1e-3) leaves estimates up to ~1 mm stale — the size of our errors.
     extra_iterations : after each view, up to this many further ISAM2 updates without new
         factors, stopped as soon as one relinearizes nothing.  ISAM2 does one Gauss–Newton step
         per update; the stereo factor is nonlinear in depth, and a single step left fused fruit
-        1–2 mm from the batch optimum on exp3/exp4.
+        1–2 mm from the batch optimum on exp3/exp4 (2 extra: ≤ 0.8 mm).  Thresholds of 1e-4
+        (relinearize) / 1e-6 (wildfire) reach the batch optimum to 0.1 mm but cost 4–8× the
+        update time at 1000 fruits (see docs/fusion.md); use ``optimize_batch`` offline.
     factorization : 'CHOLESKY' (fast) or 'QR' (slower, more robust numerically).
     """
 
-    relinearize_threshold: float = 1e-4
+    relinearize_threshold: float = 1e-3
     relinearize_skip: int = 1
-    wildfire_threshold: float = 1e-6
+    wildfire_threshold: float = 1e-3
     huber_k: float = 1.345
     extra_iterations: int = 2
     factorization: str = "CHOLESKY"

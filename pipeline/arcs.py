@@ -138,7 +138,7 @@ def disc_fill(mask: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.nd
 def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
                  radius_range: tuple[float, float], *, min_coverage: float = 0.3,
                  min_fill: float = 0.55, tol_frac: float = 0.05, tol_min_px: float = 1.2,
-                 spans=(0.25, 0.5), step: int = 3, max_fruits: int = 12) -> list[Arc]:
+                 spans=(0.25, 0.5), step: int = 4, max_fruits: int = 12) -> list[Arc]:
     """Find the circles whose arcs make up a blob's outline.
 
     Parameters
@@ -185,7 +185,9 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
         return []
 
     def inlier_matrix(pts, use, c, r, loose):
-        d = np.abs(np.hypot(pts[None, :, 0] - c[:, None, 0], pts[None, :, 1] - c[:, None, 1]) - r[:, None])
+        # float32: this (hypotheses × points) matrix is the detector's main cost
+        p32, c32 = pts.astype(np.float32), c.astype(np.float32)
+        d = np.abs(np.hypot(p32[None, :, 0] - c32[:, None, 0], p32[None, :, 1] - c32[:, None, 1]) - r[:, None].astype(np.float32))
         tol = np.maximum(tol_min_px, tol_frac * r) * loose
         return (d <= tol[:, None]) & use[None, :]
 

@@ -56,10 +56,13 @@ class DemoConfig:
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
         the nearest scan view).
     ee_radius_m : end-effector radius for the planner.
-    pick_sigma_m : a fruit whose largest 1-σ exceeds this gets a closer look (one view centred
-        on it) before the robot reaches for it.
+    max_sweeps, sweep_views, sweep_shift_m : when no planned fruit is left, up to ``max_sweeps``
+        sweeps of ``sweep_views`` views each (scan viewpoints moved ``sweep_shift_m`` sideways)
+        look at the whole tree again; picking goes on while a sweep brings new fruit.
+    roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
+        keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
-    detector : detector model name or path (None: the shipped default).
+    detector : detector model name or path (None: the model trained on the simulator's renders).
     max_steps_factor : safety stop after this many steps per initial map fruit.
     jpeg_quality : quality of the images in the recording.
     """
@@ -76,10 +79,13 @@ class DemoConfig:
     max_steps_factor: float = 4.0
     jpeg_quality: int = 75
     canopy_voxel_m: float = 0.01
-    detector: str | None = None  # detector model name or path (None: the shipped default)
+    detector: str | None = None  # detector model name or path (None: the simulator's model)
     replan_move_m: float = 0.005  # a fruit moving less than this keeps its planned approach
     plan_statuses: tuple[str, ...] = ("confirmed",)  # which map fruit the robot reaches for
-    pick_sigma_m: float = 0.015  # a fruit less certain than this (largest 1-σ) is looked at before picking
+    max_sweeps: int = 2  # whole-tree sweeps when the plan is done (fruit hidden before come into view)
+    sweep_views: int = 4  # views per sweep, spread over the scan
+    sweep_shift_m: float = 0.05  # sweep viewpoints sit this far beside the scan's (alternating sides)
+    roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -100,8 +106,11 @@ class DemoResult:
     unreachable: dict = field(default_factory=dict)          # map id -> reason
     reappeared: list[str] = field(default_factory=list)      # map fruit that came back where one was picked
     unconfirmed: list[str] = field(default_factory=list)     # tentative map fruit never reached for
-    looks: int = 0                                           # extra views of too-uncertain fruit
+    skipped_views: list[str] = field(default_factory=list)   # views fusion could not take
+    n_views: int = 0                                         # views in the session at the end
+    phase_seconds: dict = field(default_factory=dict)        # wall time per phase
     left_on_tree: list[str] = field(default_factory=list)    # true fruit never picked
+    missed: list[str] = field(default_factory=list)          # … of them, not reported unreachable
     summary: dict = field(default_factory=dict)              # evaluation after the scan
     rrd_bytes: int = 0
     status: str = "done"
@@ -256,6 +265,39 @@ def _plan_parts(pd: dict, fruits_by_id: dict):
     return order, legs, targets, {str(k): str(v) for k, v in skipped.items()}
 
 
+def sweep_poses(scan_poses: list[np.ndarray], n_views: int, shift_m: float) -> list[np.ndarray]:
+    """``n_views`` poses spread over the scan, each moved ``shift_m`` along its own image x axis.
+
+    A sweep looks at the whole tree again after picking: fruit that were hidden behind picked
+    ones are in sight now, and the shifted viewpoints see gaps between leaves the scan did not.
+    """
+    idx = np.unique(np.round(np.linspace(0, len(scan_poses) - 1, max(1, n_views))).astype(int))
+    out = []
+    for i in idx:
+        T = np.array(scan_poses[i], float)
+        T[:3, 3] = T[:3, 3] + T[:3, 0] * shift_m
+        out.append(T)
+    return out
+
+
+class _Phases:
+    """Wall-clock seconds per phase of the run (``with phases("render"): ...``)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        phases = self
+
+        class _Timer:
+            def __enter__(self):
+                self.t = time.perf_counter()
+
+            def __exit__(self, *exc):
+                phases.seconds[name] = phases.seconds.get(name, 0.0) + time.perf_counter() - self.t
+        return _Timer()
+
+
 # --------------------------------------------------------------------------- the run
 def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: DemoConfig | None = None, *,
              mode: str = "auto", spawn: bool = False, serve_web: bool = False, echo=print) -> DemoResult:
@@ -273,7 +315,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from fusion.mapper import Mapper
     from fusion.store import MapStore
     from planning.obstacles import Workspace, canopy_cloud_from_session
-    from planning.planner import PickingPlanner, PlanningFailure, PlanningInputError
+    from planning.planner import PickingPlanner, PlannerConfig, PlanningFailure, PlanningInputError
 
     from .evaluate import evaluate_map, read_truth_views
     from .perceive import PerceptionConfig, perceive_view
@@ -284,6 +326,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from .sim.writer import append_view, scenario_of_session, simulate_session, write_scene_ground_truth
 
     t0 = time.perf_counter()
+    phases = _Phases()
     config = config or DemoConfig()
     out = Path(out_dir)
     manifest = prepare_output(out, seed, config, mode)
@@ -301,7 +344,8 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
         if session_dir.exists():
             shutil.rmtree(session_dir)  # a half-written scan of this run: render it again
         echo(f"simulating the {config.scenario} scan (seed {seed}) into {session_dir}")
-        simulate_session(config.scenario, seed, session_dir, **overrides)
+        with phases("simulate scan"):
+            simulate_session(config.scenario, seed, session_dir, **overrides)
     spec = scenario_of_session(session_dir)
     scene = spec.scene
     n_scan = len(spec.view_ids)
@@ -322,40 +366,69 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from .segment import load_model
     model = load_model(config.detector)
     result = DemoResult(out, 0.0, len(truth0))
+    result.skipped_views = list(manifest.get("skipped_views", []))
     detections_by_view: dict[str, np.ndarray] = {}
     try:
         with MapStore(out / "map.sqlite") as store:
             session = load_session(session_dir)
-            mapper = Mapper(store, session.rig, session="demo")
+            fusion = {"mapper": Mapper(store, session.rig, session="demo")}
 
-            def see(view, k, pick_step):
-                """Perceive one view, ingest it (once), log it."""
-                vr = perceive_view(view, session.rig, model=model, config=pconf)
+            def see(view, pick_step):
+                """Perceive one view, ingest it (once), log it.
+
+                A view that fusion cannot take is logged and skipped: the store's transaction
+                leaves the map as it was, and the mapper is rebuilt from the store.
+                """
+                with phases("perceive"):
+                    vr = perceive_view(view, session.rig, model=model, config=pconf)
                 detections_by_view[view.id] = np.array([d.raw_centroid for d in vr.left_detections]).reshape(-1, 2)
-                if not store.has_view("demo", view.id):
-                    mapper.ingest(view, vr.observations)
-                log.set_time(view=k, pick=pick_step)
-                log.log_view(view.id, view.world_T_left, session.rig, view.load_left(), view.load_right(),
-                             left_mask=vr.left_mask, right_mask=vr.right_mask, left_detections=vr.left_detections,
-                             right_detections=vr.right_detections, matches=vr.matches,
-                             observations=vr.observations)
+                if not store.has_view("demo", view.id) and view.id not in result.skipped_views:
+                    with phases("ingest"):
+                        try:
+                            fusion["mapper"].ingest(view, vr.observations)
+                        except Exception as exc:  # noqa: BLE001 — one bad view must not end the run
+                            result.skipped_views.append(view.id)
+                            manifest["skipped_views"] = result.skipped_views
+                            msg = f"view {view.id}: fusion failed ({type(exc).__name__}: {exc}); view skipped"
+                            echo(msg)
+                            log.text(msg, level="ERROR")
+                            fusion["mapper"] = Mapper(store, session.rig, session="demo")
+                with phases("rerun logging"):
+                    log.set_time(view=[v.id for v in session.views].index(view.id), pick=pick_step)
+                    log.log_view(view.id, view.world_T_left, session.rig, view.load_left(), view.load_right(),
+                                 left_mask=vr.left_mask, right_mask=vr.right_mask,
+                                 left_detections=vr.left_detections, right_detections=vr.right_detections,
+                                 matches=vr.matches, observations=vr.observations)
                 return vr
+
+            def render_and_see(T_true, vid, rng_pose, view_seed, pick_step):
+                """Render the current scene from ``T_true`` as view ``vid`` (once), then :func:`see` it."""
+                nonlocal session
+                if vid not in {v.id for v in session.views}:
+                    T_rep = T_true if spec.pose_sigma is None else perturb_pose(T_true, spec.pose_sigma, rng_pose)
+                    with phases("render"):
+                        append_view(session_dir, scene, T_true, view_id=vid, rig=session.rig, reported_pose=T_rep,
+                                    pose_sigma=spec.pose_sigma, seed=view_seed)
+                        session = load_session(session_dir)
+                return see(session.view(vid), pick_step)
 
             # 2. map the scan (views already in the map are only logged)
             log.log_truth([t.id for t in truth0], [t.center for t in truth0], [t.semi_axes for t in truth0])
-            for k, view in enumerate(progress(session.views[:n_scan], desc="map scan")):
-                see(view, k, 0)
-                log.log_map(store.fruits(include_lost=True))
+            for view in progress(session.views[:n_scan], desc="map scan"):
+                see(view, 0)
+                with phases("rerun logging"):
+                    log.log_map(store.fruits(include_lost=True))
             scan_fruits = store.fruits(include_picked=True, include_lost=True)
             if not continuing:
                 manifest["scan_map"] = [{"id": f.id, "status": f.status} for f in scan_fruits]
             truth_views = read_truth_views(session_dir / "ground_truth_views.csv")
             scan_views = session.views[:n_scan]
             # picked fruit count too: a continued run has picked some of the scan's fruit already
-            ev = evaluate_map(scan_fruits, truth0, scan_views, session.rig,
-                              [r for r in truth_views if r["view"] in {v.id for v in scan_views}],
-                              statuses=("confirmed", "tentative", "picked"),
-                              detections_by_view={v.id: detections_by_view[v.id] for v in scan_views})
+            with phases("evaluate"):
+                ev = evaluate_map(scan_fruits, truth0, scan_views, session.rig,
+                                  [r for r in truth_views if r["view"] in {v.id for v in scan_views}],
+                                  statuses=("confirmed", "tentative", "picked"),
+                                  detections_by_view={v.id: detections_by_view[v.id] for v in scan_views})
             result.summary = ev.summary()
             s = result.summary
             echo(f"scan mapped: {s['n_map']} fruit in the map for {s['n_truth']} true fruit; mean depth error "
@@ -367,14 +440,17 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             canopy = store.get_cloud("canopy")
             if canopy is None:
                 echo("dense stereo for the canopy obstacle cloud")
-                canopy = canopy_cloud_from_session(session, views=[v.id for v in scan_views],
-                                                   voxel=config.canopy_voxel_m)
+                with phases("canopy cloud"):
+                    canopy = canopy_cloud_from_session(session, views=[v.id for v in scan_views],
+                                                       voxel=config.canopy_voxel_m)
                 store.put_cloud("canopy", canopy)
             log.log_canopy(canopy)
             scan_poses = [v.world_T_left for v in scan_views]
             start = np.mean([T[:3, 3] for T in scan_poses], axis=0)
 
-            planner = PickingPlanner(Workspace.from_fruits([], canopy=canopy, ee_radius=config.ee_radius_m))
+            # a roadmap of a fixed size (not a time budget) makes the plan, and so the run, repeatable
+            pconfig = PlannerConfig(roadmap_milestones=config.roadmap_milestones)
+            planner = PickingPlanner(Workspace.from_fruits([], canopy=canopy, ee_radius=config.ee_radius_m), pconfig)
             current = {"plan": None}
 
             planned_at: dict[str, np.ndarray] = {}  # fruit id -> the position the planner last saw
@@ -399,37 +475,63 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 here = start
                 if plan is not None and at_fruit in plan.approaches:
                     here = plan.approaches[at_fruit].pregrasp  # the robot backs out to the pre-grasp point
-                try:
-                    if plan is not None and picked and at_fruit is not None:
-                        plan = planner.replan_after_pick(plan, at_fruit, live)
-                    else:
+                with phases("plan"):
+                    try:
                         try:
-                            plan = planner.plan(live, here)
+                            if plan is not None and picked and at_fruit is not None:
+                                plan = planner.replan_after_pick(plan, at_fruit, live)
+                            else:
+                                plan = planner.plan(live, here)
                         except PlanningInputError:  # the pre-grasp point is now blocked: back off to start
                             plan = planner.plan(live, start)
-                except PlanningFailure as exc:  # a cached leg went stale: plan again from scratch
-                    log.text(f"replanning from scratch ({exc})", level="WARN")
-                    planner.__init__(planner.ws, planner.config)
-                    plan = planner.plan(live, here)
+                    except PlanningFailure as exc:  # a cached leg went stale: plan again from scratch
+                        log.text(f"replanning from scratch ({exc})", level="WARN")
+                        planner.__init__(planner.ws, planner.config)
+                        plan = planner.plan(live, start)
                 current["plan"] = plan
                 pd = plan_as_dict(plan)
                 (out / "plan.json").write_text(json.dumps(pd, indent=1))
                 order, legs, targets, skipped = _plan_parts(pd, {f.id: f for f in live})
-                log.log_plan(legs, order, targets, start=np.asarray(pd.get("start", start), float))
+                with phases("rerun logging"):
+                    log.log_plan(legs, order, targets, start=np.asarray(pd.get("start", start), float))
                 return order, skipped
 
             order, skipped = plan_now()
             echo(f"plan: {len(order)} fruit in order, {len(skipped)} unreachable")
 
-            # 4. picking loop
+            # 4. picking loop: one new view per pick; a sweep of the whole tree when the plan is done
             n_initial = max(1, len(order) + len(skipped))
-            max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2
+            max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2 + config.max_sweeps
             step_no = len(manifest["steps"])
+            sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
             picked_places: list[np.ndarray] = [np.array(st["position"]) for st in manifest["steps"]
                                                if st.get("truth_id")]
-            looked = {st["map_id"] for st in manifest["steps"] if st.get("action") == "look"}
             bar = progress(total=len(order), desc="picking")
-            while order and step_no < max_steps:
+            while step_no < max_steps:
+                if not order:
+                    if sweeps >= config.max_sweeps:
+                        break
+                    # the plan is done: look at the whole tree again for fruit not yet in the map
+                    step_no += 1
+                    sweeps += 1
+                    before = {f.id for f in store.fruits(include_picked=False) if f.status in config.plan_statuses}
+                    poses = sweep_poses([spec.true_poses[i] for i in range(n_scan)], config.sweep_views,
+                                        config.sweep_shift_m * (1 if sweeps % 2 else -1))
+                    vids = [f"s{step_no:03d}{k}" for k in range(len(poses))]
+                    for k, (T_true, vid) in enumerate(zip(poses, vids)):
+                        render_and_see(T_true, vid, np.random.default_rng([seed, 5, step_no, k]),
+                                       np.random.default_rng([seed, 6, step_no, k]), step_no)
+                    record = {"step": step_no, "action": "sweep", "map_id": None, "truth_id": None,
+                              "position": None, "moved": {}, "views": vids}
+                    manifest["steps"].append(record)
+                    _write_manifest(out, manifest)
+                    order, skipped = plan_now()
+                    new = [i for i in order if i not in before]
+                    log.text(f"step {step_no}: sweep of {len(vids)} views; {len(new)} new fruit to pick")
+                    if not new:
+                        break  # the sweep found nothing more to pick
+                    bar.total = (bar.total or 0) + len(order)
+                    continue
                 step_no += 1
                 fid = order[0]
                 fruit = {f.id: f for f in store.fruits()}[fid]
@@ -437,25 +539,10 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 rng = np.random.default_rng([seed, 3, step_no])
                 record = {"step": step_no, "map_id": fid, "truth_id": truth_id,
                           "position": fruit.position.tolist(), "moved": {}, "action": "pick"}
-                if fruit.sigma.max() > config.pick_sigma_m and fid not in looked:
-                    # too uncertain to reach for: look at it first (a view centred on it), then replan
-                    looked.add(fid)
-                    record.update(action="look", truth_id=None)
-                    vid = f"p{step_no:03d}"
-                    T_true = verification_pose(fruit.position, scan_poses, config.view_distance_m)
-                    T_rep = T_true if spec.pose_sigma is None else perturb_pose(T_true, spec.pose_sigma, rng)
-                    if vid not in {v.id for v in load_session(session_dir).views}:
-                        append_view(session_dir, scene, T_true, view_id=vid, rig=session.rig, reported_pose=T_rep,
-                                    pose_sigma=spec.pose_sigma, seed=np.random.default_rng([seed, 4, step_no]))
-                    session = load_session(session_dir)
-                    see(session.view(vid), n_scan + step_no - 1, step_no)
-                    log.text(f"step {step_no}: {fid} too uncertain (σ max {1000 * fruit.sigma.max():.0f} mm); "
-                             f"looked at it")
-                    result.looks += 1
-                elif truth_id is None:
+                if truth_id is None:
                     store.set_status(fid, "lost")
                     result.lost.append(fid)
-                    log.set_time(view=n_scan + step_no - 1, pick=step_no)
+                    log.set_time(view=len(session.views) - 1, pick=step_no)
                     log.text(f"step {step_no}: no fruit at {fid}; marked lost", level="WARN")
                 else:
                     store.mark_picked(fid)
@@ -468,17 +555,10 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                         scene = scene.with_displacements(moves)
                     record["moved"] = {k: v.tolist() for k, v in moves.items()}
                     picked_places.append(true_centre)
-                    # look at the emptied spot from the side the rig saw the fruit from
+                    # one new view: the emptied spot, from the side the rig saw the fruit from
                     T_true = verification_pose(true_centre, scan_poses, config.view_distance_m)
-                    T_rep = T_true if spec.pose_sigma is None else perturb_pose(T_true, spec.pose_sigma, rng)
-                    vid = f"p{step_no:03d}"
-                    session_views = load_session(session_dir).views
-                    if vid not in {v.id for v in session_views}:
-                        append_view(session_dir, scene, T_true, view_id=vid, rig=session.rig, reported_pose=T_rep,
-                                    pose_sigma=spec.pose_sigma, seed=np.random.default_rng([seed, 4, step_no]))
-                    session = load_session(session_dir)
                     before = {f.id for f in store.fruits(include_picked=True, include_lost=True)}
-                    see(session.view(vid), n_scan + step_no - 1, step_no)
+                    render_and_see(T_true, f"p{step_no:03d}", rng, np.random.default_rng([seed, 4, step_no]), step_no)
                     log.text(f"step {step_no}: picked {fid} (true {truth_id}); moved {len(moves)} neighbour(s)")
                     # a new fruit where one was picked means the picked one came back
                     for f in store.fruits(include_picked=False):
@@ -487,19 +567,24 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                             result.reappeared.append(f.id)
                 manifest["steps"].append(record)
                 _write_manifest(out, manifest)
-                log.log_map(store.fruits(include_lost=True))
-                log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
-                              [f.semi_axes for f in scene.fruits])
-                order, skipped = plan_now(fid, picked=record["action"] == "pick" and truth_id is not None)
+                with phases("rerun logging"):
+                    log.log_map(store.fruits(include_lost=True))
+                    log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
+                                  [f.semi_axes for f in scene.fruits])
+                order, skipped = plan_now(fid, picked=truth_id is not None)
                 bar.update(1)
-                bar.total = max(bar.total or 0, step_no + len(order))
+                bar.total = max(bar.total or 0, bar.n + len(order))
             bar.close()
             if order:
                 echo(f"stopped after {step_no} steps (the limit) with {len(order)} fruit still planned")
                 result.status = "step limit"
             result.unreachable = skipped
             result.left_on_tree = [f.id for f in scene.fruits]
+            by_id = {f.id: f for f in store.fruits(include_picked=True, include_lost=True)}
+            unreachable_truth = {_true_fruit_of(by_id[i], scene) for i in skipped if i in by_id}
+            result.missed = [i for i in result.left_on_tree if i not in unreachable_truth]
             result.unconfirmed = [f.id for f in store.fruits(include_picked=False) if f.status == "tentative"]
+            result.n_views = len(session.views)
             write_scene_ground_truth(session_dir, scene, "ground_truth_after_picking.csv")
             final_fruits = store.fruits(include_picked=True, include_lost=True)
             log.log_map(final_fruits)
@@ -508,9 +593,12 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             _write_manifest(out, manifest)
     finally:
         log.close()
-    result.seconds = time.perf_counter() - t0
     result.rrd_bytes = (out / "demo.rrd").stat().st_size if (out / "demo.rrd").exists() else 0
-    write_demo_report(out, result, ev, truth0, scan_fruits, manifest, config, seed, final_fruits, continuing)
+    with phases("report"):
+        result.seconds = time.perf_counter() - t0
+        result.phase_seconds = phases.seconds
+        write_demo_report(out, result, ev, truth0, scan_fruits, manifest, config, seed, final_fruits, continuing)
+    result.seconds = time.perf_counter() - t0
     echo(f"done in {result.seconds:.0f} s: picked {len(result.picked)}, unreachable {len(result.unreachable)}, "
          f"lost {len(result.lost)}, left on the tree {len(result.left_on_tree)}; recording "
          f"{result.rrd_bytes / 1e6:.1f} MB; report {out / 'report.md'}")
@@ -524,33 +612,43 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
 
     plots = write_plots(ev, out, prefix="report-", truth=truth0,
                         fruits=[f for f in scan_fruits if f.status in ("confirmed", "tentative", "picked")])
-    s = result.summary
+    n_sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
     lines = [f"# citrusmap demo report (seed {seed})", "",
              f"Scenario `{config.scenario}`; wall time **{result.seconds:.0f} s**"
              + (" (this invocation; the run was continued)" if continuing else "")
-             + f"; recording `demo.rrd` **{result.rrd_bytes / 1e6:.2f} MB**.", "",
+             + f"; {result.n_views} stereo views; recording `demo.rrd` **{result.rrd_bytes / 1e6:.2f} MB**.", "",
              "## Picking loop", "",
              "| quantity | value |", "|---|---|",
              f"| true fruit on the tree | {result.n_true} |",
-             f"| steps | {len(manifest['steps'])} (of which {sum(st.get('action') == 'look' for st in manifest['steps'])} "
-             f"closer looks at too-uncertain fruit) |",
+             f"| steps | {len(manifest['steps'])} (of which {n_sweeps} whole-tree sweeps) |",
              f"| picked (a real fruit was there) | {len(result.picked)} |",
              f"| map fruit with no fruit there (marked lost) | {len(result.lost)} |",
-             f"| reported unreachable | {len(result.unreachable)} |",
+             f"| reported unreachable (map fruit) | {len(result.unreachable)} |",
              f"| tentative map fruit not reached for (seen in one view only) | {len(result.unconfirmed)} |",
              f"| true fruit left on the tree | {len(result.left_on_tree)} |",
+             f"| … of which reported unreachable | {len(result.left_on_tree) - len(result.missed)} |",
+             f"| … **never confirmed in the map (failures)** | {len(result.missed)} |",
              f"| picked fruit that reappeared in the map | {len(result.reappeared)} |",
+             f"| views fusion could not take (skipped) | {len(result.skipped_views)} |",
              f"| map fruit still live at the end | {sum(f.status in ('confirmed', 'tentative') for f in final_fruits)} |",
              ""]
     if result.unreachable:
         lines += ["Unreachable: " + ", ".join(f"{k} ({v})" for k, v in sorted(result.unreachable.items())), ""]
-    if result.left_on_tree:
-        lines += ["Left on the tree (true ids): " + ", ".join(result.left_on_tree), ""]
+    if result.missed:
+        lines += ["True fruit never confirmed in the map, so never reached for (failures): "
+                  + ", ".join(result.missed), ""]
+    if result.skipped_views:
+        lines += ["Views skipped because fusion failed on them: " + ", ".join(result.skipped_views), ""]
+    if result.phase_seconds:
+        lines += ["Wall time by phase (s): " + ", ".join(f"{k} {v:.1f}" for k, v in result.phase_seconds.items()),
+                  ""]
     lines += ["| step | action | map fruit | true fruit | neighbours moved |", "|---|---|---|---|---|"]
     for st in manifest["steps"]:
-        look = st.get("action") == "look"
+        if st.get("action") == "sweep":
+            lines.append(f"| {st['step']} | sweep | {len(st.get('views') or [])} views | | |")
+            continue
         lines.append(f"| {st['step']} | {st.get('action', 'pick')} | {st['map_id']} | "
-                     f"{'' if look else st['truth_id'] or '— (nothing there: marked lost)'} | "
+                     f"{st['truth_id'] or '— (nothing there: marked lost)'} | "
                      f"{len(st.get('moved') or {})} |")
     body = report_markdown(ev, title="Map after the scan (before picking)", plots=plots)
     lines += ["", body.replace("# Map after the scan", "## Map after the scan", 1)]

@@ -459,6 +459,39 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     return detections
 
 
+def _merge_elongated(arcs, pts, max_aspect: float):
+    """Merge arcs that are the two ends of one elongated fruit.
+
+    A fruit seen side-on is an ellipse whose ends each look like a circular arc; two touching
+    round fruit also give two arcs.  One ellipse through both arcs' points fits the first case
+    to pixel noise and the second badly (its ends are too sharp), which is the test.
+    """
+    from .arcs import Arc
+
+    merged = True
+    while merged and len(arcs) > 1:
+        merged = False
+        for i in range(len(arcs)):
+            for j in range(i + 1, len(arcs)):
+                a, b = arcs[i], arcs[j]
+                if np.hypot(*(a.centre - b.centre)) > a.radius + b.radius:
+                    continue
+                union = np.union1d(a.inliers, b.inliers)
+                fit = fit_ellipse_direct(pts[union])
+                if fit is None or fit[1][0] / fit[1][1] > max_aspect:
+                    continue
+                rms = float(np.sqrt(np.mean(ellipse_distance(pts[union], *fit) ** 2)))
+                if rms <= 0.5 + 0.02 * fit[1][0]:
+                    r = float(np.sqrt(fit[1][0] * fit[1][1]))
+                    arcs[i] = Arc(fit[0], r, union, min(1.0, a.coverage + b.coverage), min(a.fill, b.fill))
+                    del arcs[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return arcs
+
+
 def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
     """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc."""
     from .arcs import CONTOUR_SPACING_PX, extract_arcs, refine_circles
@@ -481,6 +514,7 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
                             min_fill=config.arc_min_fill)
         if not arcs:
             continue
+        arcs = _merge_elongated(arcs, pts, config.max_aspect)
         # every contour point belongs to the arc whose circle it lies closest to (relative);
         # an arc then grows over its points with a tolerance loose enough for ellipses
         rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
@@ -494,25 +528,30 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
                 continue
             rc = float(circle_r[0])
             centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
-            grow = usable & (owner == j) & (rel[j] < 0.3)
-            cand = ideal_all[grow]
-            if len(cand) >= 8 and _angular_coverage(cand, centre, axes, 0.0) >= 0.5:
-                fit = fit_ellipse_direct(cand)
-                for _ in range(2):
-                    if fit is None:
-                        break
-                    tol_e = max(1.2 * k, 0.04 * fit[1][0])
-                    sel = np.abs(ellipse_distance(cand, *fit)) <= tol_e
-                    if np.count_nonzero(sel) < 8:
-                        fit = None
-                        break
-                    fit = fit_ellipse_direct(cand[sel])
-                if fit is not None:
-                    c_e, a_e, ang_e = fit
-                    if (np.hypot(*(c_e - centre)) < 0.35 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 1.6 * rc):
-                        centre, axes, angle = c_e, a_e, ang_e
-                        tol_e = max(1.2 * k, 0.04 * a_e[0])
-                        ideal = cand[np.abs(ellipse_distance(cand, *fit)) <= tol_e]
+            # grow from the arc's circle to the ellipse of the fruit: refit on the points of
+            # this arc's share of the outline that lie near the current shape, with a
+            # tolerance that tightens (elongated fruit need a few rounds to reach their ends)
+            own = ideal_all[usable & (owner == j)]
+            prev = None
+            for frac in (0.1,) * 6 + (0.04,):
+                tol_e = max(1.2 * k, frac * axes[0])
+                sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= tol_e
+                if prev is not None and frac == 0.1 and np.array_equal(sel, prev):
+                    continue  # converged: go on to the tight refit
+                prev = sel
+                if np.count_nonzero(sel) < 8 or _angular_coverage(own[sel], centre, axes, angle) < 0.4:
+                    break
+                fit = fit_ellipse_direct(own[sel])
+                if fit is None:
+                    break
+                c_e, a_e, ang_e = fit
+                if not (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
+                        and a_e[0] / a_e[1] <= config.max_aspect):
+                    break
+                centre, axes, angle = c_e, a_e, ang_e
+                ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
+            if len(ideal) < 5:
+                continue
             d = ellipse_distance(ideal, centre, axes, angle)
             residual = float(np.sqrt(np.mean(d ** 2)))
             axes = axes + BOUNDARY_OFFSET_PX * k

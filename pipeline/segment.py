@@ -236,6 +236,20 @@ def load_model(path: str | Path | None = None) -> LDAModel:
     return model
 
 
+def model_for_session(session_root: str | Path, requested: str | Path | None = None) -> LDAModel:
+    """The detector model to use for a session.
+
+    ``requested`` (a path or a bare name) wins.  Otherwise a simulated session (one with the
+    simulator's ``simulation.yaml``) gets ``configs/detector-sim.json``, trained on the
+    simulator's renders, and any other session the shipped default trained on real photos.
+    """
+    if requested is not None:
+        return load_model(requested)
+    if (Path(session_root) / "simulation.yaml").is_file():
+        return load_model("sim")
+    return load_model(None)
+
+
 # --------------------------------------------------------------------------------------------
 # training
 # --------------------------------------------------------------------------------------------

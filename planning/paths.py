@@ -242,8 +242,12 @@ class PathPlanner:
         return self.rrt_connect(a, b, time_limit)
 
     # ----------------------------------------------------------------- roadmap
-    def build_roadmap(self, time_limit: float = 0.5) -> int:
-        """Grow a PRM* roadmap for ``time_limit`` s; returns its vertex count."""
+    def build_roadmap(self, time_limit: float = 0.5, max_milestones: int | None = None) -> int:
+        """Grow a PRM* roadmap for ``time_limit`` s; returns its vertex count.
+
+        ``max_milestones``: grow to this many milestones instead (``time_limit`` is then only a
+        safety cap), so the roadmap and the costs from it do not depend on the machine's load.
+        """
         from ompl import base as ob
         from ompl import geometric as og
         from scipy.sparse import csr_matrix
@@ -252,7 +256,12 @@ class PathPlanner:
         # PRM* defers its setup (and crashes in growRoadmap) without a problem definition
         planner.setProblemDefinition(ob.ProblemDefinition(self.si))
         planner.setup()
-        planner.growRoadmap(float(time_limit))
+        if max_milestones is None:
+            planner.growRoadmap(float(time_limit))
+        else:
+            enough = ob.PlannerTerminationCondition(lambda: planner.milestoneCount() >= int(max_milestones))
+            planner.growRoadmapPtc(ob.plannerOrTerminationCondition(
+                enough, ob.timedPlannerTerminationCondition(max(float(time_limit), 60.0))))
         pd = ob.PlannerData(self.si)
         planner.getPlannerData(pd)
         nv = pd.numVertices()

@@ -41,6 +41,7 @@ class PlannerConfig:
     step: float = 0.005               # dense validation step
     ompl_resolution: float = 0.02     # OMPL motion-check spacing (obstacles inflated by half)
     roadmap_time: float = 0.5         # PRM* roadmap growth for the cost matrix
+    roadmap_milestones: int | None = None  # grow the roadmap to this many milestones instead (repeatable under load)
     rrt_time: float = 0.5             # RRT-Connect fallback per leg
     tsp_time: float = 0.2             # fast-tsp budget (n > 12)
     replan_tsp_time: float = 0.05     # fast-tsp budget when replanning (warm cache, goal ≤ 200 ms)
@@ -301,7 +302,7 @@ class PickingPlanner:
         if blocked:
             t0 = time.perf_counter()
             if pp._roadmap is None:
-                pp.build_roadmap(self.config.roadmap_time)
+                pp.build_roadmap(self.config.roadmap_time, self.config.roadmap_milestones)
             direct = [(i, j, C[i, j]) for i in range(P) for j in range(i + 1, P)
                       if self._cache.get((keys[i], keys[j])) is not None
                       and self._cache[(keys[i], keys[j])].method == "straight"]

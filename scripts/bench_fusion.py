@@ -3,11 +3,14 @@
 Usage::
 
     .venv/bin/python scripts/bench_fusion.py [--sizes 100,1000] [--write docs/benchmarks.md]
+        [--python-memory] [--relinearize-threshold T] [--relinearize-skip N] [--extra-iterations N]
+        [--factorization CHOLESKY|QR] [--wildfire-threshold T]
 
 Synthetic stereo observations (fusion.synthetic) of a canopy wall scanned by a row of views,
 twice: the first pass builds the map, the second re-visits it, and the second pass's views are
-timed (the map then holds all N fruits).  Peak memory: ``tracemalloc`` (Python allocations)
-and ``ru_maxrss`` (whole process, includes GTSAM's C++ heap).
+timed (the map then holds all N fruits).  Peak memory: ``ru_maxrss`` (whole process, includes
+GTSAM's C++ heap); with ``--python-memory`` also ``tracemalloc`` (Python allocations — it slows
+Python code, so the times are then pessimistic).
 """
 from __future__ import annotations
 
@@ -26,7 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusion.mapper import Mapper  # noqa: E402
+from fusion.graph import GraphConfig  # noqa: E402
+from fusion.mapper import Mapper, MapperConfig  # noqa: E402
 from fusion.store import MapStore  # noqa: E402
 from fusion.synthetic import perturb_pose, random_canopy, score_map, synthetic_observations  # noqa: E402
 from pipeline.frames import look_at  # noqa: E402
@@ -46,16 +50,17 @@ def scan_views(width: float, n_views: int, rng, sigma: PoseSigma, distance: floa
     return out
 
 
-def bench(n_fruits: int, seed: int = 0) -> dict:
+def bench(n_fruits: int, seed: int = 0, graph: GraphConfig | None = None, python_memory: bool = False) -> dict:
     rng = np.random.default_rng(seed)
     rig = thesis_rig()
     width = 0.6 * n_fruits / 100  # keeps the density (and fruits per view) the same
     centres = random_canopy(n_fruits, rng, center=(0.0, 0.0, 1.0), extent=(width, 0.4, 0.9))
     sigma = PoseSigma(0.003, np.radians(0.1))
     views = scan_views(width, max(4, int(round(width / 0.12))), rng, sigma)
-    tracemalloc.start()
+    if python_memory:
+        tracemalloc.start()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "bench.sqlite") as store:
-        mapper = Mapper(store, rig)
+        mapper = Mapper(store, rig, MapperConfig(graph=graph or GraphConfig()))
         rows = []
         for i, (view, true) in enumerate(views):
             obs, _ = synthetic_observations(view, true, centres, rig, np.random.default_rng([seed, i]))
@@ -63,10 +68,12 @@ def bench(n_fruits: int, seed: int = 0) -> dict:
             rows.append((view.id.startswith("p1"), r.update_seconds, r.seconds, r.n_observations, len(mapper.fruits)))
         fruits = store.fruits()
         t0 = time.perf_counter()
-        Mapper(store)  # reopen cost: replay of every stored view
+        Mapper(store, config=MapperConfig(graph=graph or GraphConfig()))  # reopen cost: replay of every stored view
         reopen = time.perf_counter() - t0
-    _, py_peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    py_peak = float("nan")
+    if python_memory:
+        _, py_peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
     timed = [r for r in rows if r[0]]
     upd = np.array([r[1] for r in timed]) * 1000
     ing = np.array([r[2] for r in timed]) * 1000
@@ -93,13 +100,16 @@ def machine() -> str:
             f"{platform.system()} {platform.release()}")
 
 
-def markdown(results: list[dict]) -> str:
+def markdown(results: list[dict], graph: GraphConfig) -> str:
     lines = ["## Fusion", "",
              f"`scripts/bench_fusion.py` on {machine()}; measured {time.strftime('%Y-%m-%d')}. Synthetic stereo "
              "observations of a canopy wall scanned twice by a row of views (pose σ 3 mm / 0.1°); the second "
              "pass is timed, when the map holds every fruit. *update* is the ISAM2 update of one view "
              "(`FruitGraph.update`); *ingest* is the whole `Mapper.ingest` (association, update, marginals of "
-             "touched fruits, one SQLite transaction). Goals: update ≤ 20 ms at 100 fruits, ≤ 100 ms at 1000.", "",
+             "touched fruits, one SQLite transaction). Goals: update ≤ 20 ms at 100 fruits, ≤ 100 ms at 1000. "
+             f"ISAM2: {graph.factorization}, relinearize threshold {graph.relinearize_threshold:g} / skip "
+             f"{graph.relinearize_skip}, wildfire {graph.wildfire_threshold:g}, up to {graph.extra_iterations} "
+             "extra iterations per view.", "",
              "| fruits | views | obs/view | update mean (p95) ms | ingest mean (p95) ms | reopen (replay) s | "
              "RMS error mm | Python peak MB | max RSS MB |",
              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -123,13 +133,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="100,1000")
     ap.add_argument("--write", type=Path, default=None, help="update the '## Fusion' section of this file")
+    ap.add_argument("--python-memory", action="store_true", help="also trace Python allocations (slower)")
+    d = GraphConfig()
+    ap.add_argument("--relinearize-threshold", type=float, default=d.relinearize_threshold)
+    ap.add_argument("--relinearize-skip", type=int, default=d.relinearize_skip)
+    ap.add_argument("--wildfire-threshold", type=float, default=d.wildfire_threshold)
+    ap.add_argument("--extra-iterations", type=int, default=d.extra_iterations)
+    ap.add_argument("--factorization", default=d.factorization, choices=("CHOLESKY", "QR"))
     args = ap.parse_args(argv)
+    graph = GraphConfig(relinearize_threshold=args.relinearize_threshold, relinearize_skip=args.relinearize_skip,
+                        wildfire_threshold=args.wildfire_threshold, extra_iterations=args.extra_iterations,
+                        factorization=args.factorization)
     results = []
     for n in (int(s) for s in args.sizes.split(",")):
-        r = bench(n)
+        r = bench(n, graph=graph, python_memory=args.python_memory)
         print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()), flush=True)
         results.append(r)
-    section = markdown(results)
+    section = markdown(results, graph)
     print(section)
     if args.write:
         write_section(args.write, section)

@@ -76,7 +76,7 @@ def evaluate(root: Path, method: str) -> dict:
     half_visible = {r["fruit"] for r in vis if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
     obs_by_view = perceive_all(session, root)
 
-    single_err, single_depth, per_view_rms = [], [], []
+    single_err, single_depth, per_view_rms, detected = [], [], [], set()
     for v in session.views:
         errs = []
         for o in select(obs_by_view[v.id], method):
@@ -84,6 +84,7 @@ def evaluate(root: Path, method: str) -> dict:
             k = int(np.argmin(d))
             if d[k] < 0.05:
                 errs.append(d[k])
+                detected.add(ids[k])
                 p_true = transform_points(invert_transform(true_poses[v.id]), centres[k])
                 p_est = transform_points(invert_transform(true_poses[v.id]), o.p_world)
                 single_depth.append(abs(p_est[2] - p_true[2]) / p_true[2])
@@ -101,7 +102,9 @@ def evaluate(root: Path, method: str) -> dict:
         fruits = store.fruits(include_picked=True, include_lost=False)
         lost = [f for f in store.fruits(include_lost=True) if f.status == "lost"]
         views = store.views()
-    elapsed = time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        mapper.optimize_batch()  # the offline optimum, for comparison
+        batch = score_map(store.fruits(include_picked=True, include_lost=False), centres)
     score = score_map(fruits, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
     depth = []
@@ -119,7 +122,10 @@ def evaluate(root: Path, method: str) -> dict:
         "session": root.name, "method": method, "views": len(session.views), "true_fruits": len(truth),
         "half_visible": len(half_visible), "map_fruits": len(fruits), "lost": len(lost),
         "recall_half_visible": len(half_visible & matched_true) / max(1, len(half_visible)),
+        "obs_recall_half_visible": len(half_visible & detected) / max(1, len(half_visible)),  # the ceiling
         "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
+        "fused_batch_rms_mm": 1000 * batch["rms"],
+        "single_mean_mm": 1000 * float(np.mean(single_err)) if single_err else float("nan"),
         "single_rms_mm": 1000 * float(np.sqrt(np.mean(np.square(single_err)))) if single_err else float("nan"),
         "best_view_rms_mm": 1000 * min(per_view_rms) if per_view_rms else float("nan"),
         "single_depth_pct": 100 * float(np.mean(single_depth)) if single_depth else float("nan"),

@@ -43,7 +43,7 @@ def synthetic_model():
 CFG = DetectorConfig(radius_px=(20, 90))
 
 
-@pytest.mark.parametrize("fit", ["thesis", "robust"])
+@pytest.mark.parametrize("fit", ["thesis", "robust", "arcs"])
 def test_fits_recover_unoccluded_ellipse(fit, synthetic_model):
     rng = np.random.default_rng(1)
     img = _background(rng)
@@ -182,3 +182,39 @@ def test_seville_photo_downscaled(shared_data):
     dets = detect_fruits(img, None, load_model(), cfg)
     p, r, f = prf(*match_boxes(detection_boxes(dets), boxes))
     assert p > 0.5 and r > 0.5, (p, r)
+
+
+def test_circles_through_and_kasa_refinement_recover_a_circle():
+    from pipeline.arcs import circles_through, refine_circles
+
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    pts = np.column_stack([100 + 30 * np.cos(t), 50 + 30 * np.sin(t)])
+    c, r = circles_through(pts[[0, 5]], pts[[10, 20]], pts[[20, 40]])
+    np.testing.assert_allclose(c, [[100, 50], [100, 50]], atol=1e-9)
+    np.testing.assert_allclose(r, [30, 30], atol=1e-9)
+    w = np.zeros((2, 60))
+    w[0, :20] = 1  # a third of the outline
+    w[1, ::7] = 1
+    c, r = refine_circles(pts, w)
+    np.testing.assert_allclose(c, [[100, 50], [100, 50]], atol=1e-6)
+    np.testing.assert_allclose(r, [30, 30], atol=1e-6)
+
+
+def test_arcs_split_a_chain_of_three_and_keep_an_elongated_fruit_whole(synthetic_model):
+    """Three overlapping fruit in a row are three; a fruit seen side-on (aspect 1.4) is one."""
+    rng = np.random.default_rng(11)
+    img = _background(rng)
+    chain = [(150.0, 200.0, 36.0), (212.0, 206.0, 34.0), (272.0, 198.0, 35.0)]
+    for x, y, r in chain:
+        _paint(img, _ellipse_mask((x, y), (r, r * 0.95), 0.0), FRUIT_BGR, rng)
+    long_fruit = ((470.0, 300.0), (70.0, 50.0), 0.5)
+    _paint(img, _ellipse_mask(*long_fruit), FRUIT_BGR, rng)
+    dets = detect_fruits(img, None, synthetic_model, CFG)
+    assert len(dets) == 4
+    for x, y, r in chain:
+        d = min(dets, key=lambda d: np.hypot(*(d.centroid - (x, y))))
+        assert np.hypot(*(d.centroid - (x, y))) < 3.0
+        assert abs(d.semi_axes[0] - r) < 3.0
+    d = min(dets, key=lambda d: np.hypot(*(d.centroid - long_fruit[0])))
+    np.testing.assert_allclose(d.centroid, long_fruit[0], atol=1.0)
+    np.testing.assert_allclose(d.semi_axes, long_fruit[1], atol=1.0)

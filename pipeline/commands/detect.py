@@ -22,7 +22,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--triangulation", default="midpoint", choices=["midpoint", "opencv", "rectified"],
                         help="stereo triangulation")
     parser.add_argument("--model", default=None, metavar="PATH",
-                        help="detector model file (default: the shipped configs/ model)")
+                        help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
     parser.add_argument("--overlays", action="store_true",
                         help="also write DIR/overlays/<view>.png (mask and fitted ellipses on the left image)")
 
@@ -33,11 +33,11 @@ def run(args) -> int:
     from pipeline.observations_io import write_observations
     from pipeline.perceive import PerceptionConfig, perceive_view
     from pipeline.progress import progress
-    from pipeline.segment import load_model
+    from pipeline.segment import model_for_session
     from pipeline.session import load_session
 
     session = load_session(args.session)
-    model = load_model(args.model)
+    model = model_for_session(session.root, args.model)
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,
                               keep_masks=bool(args.overlays))

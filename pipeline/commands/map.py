@@ -23,7 +23,7 @@ def add_arguments(parser) -> None:
                         help="after ingesting, re-optimise the whole graph with Levenberg-Marquardt (offline)")
     parser.add_argument("--session-name", default=None, metavar="NAME",
                         help="name of the session inside the map (default: the folder name)")
-    parser.add_argument("--model", default=None, metavar="PATH", help="detector model file (default: shipped)")
+    parser.add_argument("--model", default=None, metavar="PATH", help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
     parser.add_argument("--no-cloud", action="store_true",
                         help="skip the dense-stereo canopy cloud (the planner's foliage obstacles) for stereo sessions")
 
@@ -57,7 +57,7 @@ def run(args) -> int:
     from fusion.store import MapStore
     from pipeline.perceive import PerceptionConfig, perceive_view
     from pipeline.progress import progress
-    from pipeline.segment import load_model
+    from pipeline.segment import model_for_session
     from pipeline.session import load_session
 
     session = load_session(args.session)
@@ -65,7 +65,7 @@ def run(args) -> int:
     views = [session.views[i] for i in parse_view_range(args.views, len(session.views))]
     perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
     config = PerceptionConfig(method=perception_method)
-    model = load_model(args.model)
+    model = model_for_session(session.root, args.model)
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
               "absorbed": 0, "merged": 0}
     update_s = []
