@@ -9,7 +9,8 @@ Stages, each a global assignment (``scipy.optimize.linear_sum_assignment``):
    pairs beyond the χ²(3) gate are not allowed.
 2. **move**: observations still unmatched may match a visible, still unmatched fruit within
    ``move_radius_m`` (Euclidean) — a fruit whose branch sprang back.  The caller gives it a new
-   landmark epoch instead of spawning a duplicate.
+   landmark epoch instead of spawning a duplicate.  Fruit predicted just outside the image
+   (``move_margin_share``) count too: a fruit by the border may have moved into view.
 3. **absorb**: observations within ``absorb_radius_m`` of a picked fruit are dropped (the empty
    place where a fruit was picked must not spawn a new fruit).
 4. everything else starts a new tentative fruit.
@@ -36,6 +37,7 @@ class AssociationConfig:
     move_radius_m: float = 0.06
     absorb_radius_m: float = 0.04
     image_margin_px: float = 0.0
+    move_margin_share: float = 0.15  # stage 2 also looks at fruit this share of the image outside it
 
     @property
     def gate_chi2(self) -> float:
@@ -136,7 +138,10 @@ def associate(obs_world: np.ndarray, obs_cov: np.ndarray, candidates: list[MapCa
 
         # Stage 2: large innovation on an otherwise free fruit → the fruit moved.
         free_obs = [k for k in range(n_obs) if k not in taken_obs]
-        free_cand = [int(m) for m in idx_active if int(m) not in taken_cand]
+        margin = cfg.move_margin_share * max(width, height)
+        near_view = predicted_visible(pos, world_T_left, K, width, height, margin) & np.isin(
+            status, ("tentative", "confirmed"))
+        free_cand = [int(m) for m in np.flatnonzero(near_view) if int(m) not in taken_cand]
         if free_obs and free_cand:
             dist = np.linalg.norm(obs_world[free_obs][:, None] - pos[free_cand][None], axis=2)
             cost = np.where(dist <= cfg.move_radius_m, dist, _FORBIDDEN)

@@ -33,6 +33,8 @@ from .scene import Scene
 POSES_FILE = "ground_truth_poses.csv"
 VIEWS_FILE = "ground_truth_views.csv"
 SIM_FILE = "simulation.yaml"
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when available
+_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 POSE_HEADER = ["view", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
 VIEW_HEADER = ["view", "camera", "fruit", "visible_fraction", "visible_px", "full_px", "u", "v"]
 OUTPUTS = ("session.yaml", "calibration.yaml", "ground_truth.csv", POSES_FILE, VIEWS_FILE, SIM_FILE)
@@ -190,7 +192,7 @@ def append_view(session_dir, scene: Scene, world_T_left: np.ndarray, *, view_id:
     meta_path = root / "session.yaml"
     if not meta_path.is_file():
         raise SimulationError(f"{meta_path}: session.yaml not found")
-    meta = yaml.safe_load(meta_path.read_text())
+    meta = yaml.load(meta_path.read_text(), Loader=_YAML_LOADER)  # C loader: a long session loads fast
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise SimulationError(f"{meta_path}: key 'format': not a {FORMAT} session")
     views = meta.get("views") or []
@@ -222,7 +224,7 @@ def append_view(session_dir, scene: Scene, world_T_left: np.ndarray, *, view_id:
         entry["pose_sigma"] = {"t": float(pose_sigma.t), "r": float(pose_sigma.r)}
     meta["views"] = views + [entry]
     tmp = meta_path.with_suffix(".yaml.tmp")
-    tmp.write_text(yaml.safe_dump(meta, sort_keys=False))
+    tmp.write_text(yaml.dump(meta, Dumper=_YAML_DUMPER, sort_keys=False))
     os.replace(tmp, meta_path)  # atomic: a crash leaves the old or the new session.yaml, never half
     return view_id, rv
 
