@@ -9,9 +9,16 @@
 4. picking loop: take the plan's next fruit, mark it picked in the map, remove it from the
    simulated scene and move its neighbours 1–3 cm (branches spring back), render a view of
    the spot from the side the rig saw it from, append that view to the session, perceive and
-   ingest it, replan — until every fruit is picked or reported unreachable;
+   ingest it, replan — until no planned fruit is left; then a sweep of a few views over the
+   whole tree (fruit hidden behind picked ones come into sight) and picking goes on while a
+   sweep brings new fruit (at most ``max_sweeps``);
 5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
-   loop's record, the recording's size and the wall time.
+   loop's record (true fruit left on the tree that were never confirmed are reported as
+   failures), the recording's size and the wall time per phase.
+
+A seed gives the same run: the simulator, the displacements and the views are seeded, and the
+planner's roadmap has a fixed size instead of a time budget.  A view that fusion cannot take
+is logged and skipped (the store's transaction keeps the map intact).
 
 Everything is logged to ``OUT/demo.rrd`` (:mod:`pipeline.rerun_log`).  ``OUT/run.json`` is the
 run manifest (seed, configuration, steps done): a second run into the same folder continues

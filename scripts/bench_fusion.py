@@ -116,9 +116,13 @@ def markdown(results: list[dict], graph: GraphConfig) -> str:
     for r in results:
         lines.append(f"| {r['n_fruits']} | {r['views']} | {r['obs_per_view']:.0f} | {r['update_ms_mean']:.1f} "
                      f"({r['update_ms_p95']:.1f}) | {r['ingest_ms_mean']:.1f} ({r['ingest_ms_p95']:.1f}) | "
-                     f"{r['reopen_s']:.2f} | {r['rms_mm']:.2f} | {r['py_peak_mb']:.1f} | {r['maxrss_mb']:.0f} |")
+                     f"{r['reopen_s']:.2f} | {r['rms_mm']:.2f} | "
+                     f"{'–' if np.isnan(r['py_peak_mb']) else format(r['py_peak_mb'], '.1f')} | {r['maxrss_mb']:.0f} |")
     lines.append("")
-    lines.append("max RSS is the whole process after all sizes ran (includes GTSAM's heap and imported libraries).")
+    lines.append("max RSS is the whole process after all sizes ran (includes GTSAM's heap and imported libraries); "
+                 "Python peak (tracemalloc) only with `--python-memory`, which slows Python code. Times vary "
+                 "about 2× with the load other jobs put on the 2 shared cores (same config at 1000 fruits: "
+                 "update mean 21–37 ms, p95 36–77 ms in three runs).")
     return "\n".join(lines) + "\n"
 
 

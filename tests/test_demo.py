@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 from pipeline.demo import DemoConfig, DemoError, neighbour_displacements, prepare_output, run_demo, \
-    verification_pose
+    sweep_poses, verification_pose
 from pipeline.frames import look_at
 
 SMALL = dict(n_fruits=5, n_views=3)
+#: the end-to-end test's run: one sweep of two views keeps it quick
+SMALL_RUN = dict(SMALL, max_sweeps=1, sweep_views=2)
 
 
 def test_verification_pose_centres_the_fruit():
@@ -20,6 +22,16 @@ def test_verification_pose_centres_the_fruit():
     assert np.allclose(T[:3, :3], scan[2][:3, :3])  # the scan view that had it nearest its axis
     p = np.linalg.inv(T) @ np.r_[fruit, 1]
     assert np.allclose(p[:2], 0, atol=1e-9) and p[2] == pytest.approx(1.0)
+
+
+def test_sweep_poses_spread_over_the_scan_and_shifted():
+    scan = [look_at([x, 0, 1.2], [x, 1, 1.2]) for x in np.arange(8) * 0.1]
+    poses = sweep_poses(scan, 4, 0.05)
+    assert len(poses) == 4
+    assert np.allclose([T[0, 3] for T in poses], [0.05, 0.35, 0.45, 0.75])  # views 0, 2, 5, 7 moved 5 cm along x
+    for T in poses:
+        assert np.allclose(T[:3, :3], scan[0][:3, :3])
+    assert len(sweep_poses(scan[:2], 4, 0.0)) == 2  # never more views than the scan had
 
 
 def test_neighbour_displacements_lengths_and_radius():
@@ -67,16 +79,30 @@ def detector(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_small_demo_end_to_end(tmp_path, detector):
+def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     from fusion.store import MapStore
     from pipeline.rerun_log import read_recording_summary
     from pipeline.session import load_session
 
+    from fusion.mapper import Mapper
+
     out = tmp_path / "out"
-    config = DemoConfig(**SMALL, detector=detector)
+    config = DemoConfig(**SMALL_RUN, detector=detector)
     lines = []
+    # fusion failing on a view must not end the run: the view is logged and skipped
+    ingest = Mapper.ingest
+
+    def flaky_ingest(self, view, observations, **kw):
+        if view.id == "p001":
+            raise RuntimeError("Indeterminate linear system (injected)")
+        return ingest(self, view, observations, **kw)
+
+    monkeypatch.setattr(Mapper, "ingest", flaky_ingest)
     result = run_demo(out, 5, config, echo=lines.append)
     assert result.status == "done"
+    if "p001" in {v.id for v in load_session(out / "session").views}:
+        assert result.skipped_views == ["p001"]
+        assert any("p001: fusion failed" in line for line in lines)
     for name in ("demo.rrd", "map.sqlite", "plan.json", "report.md", "run.json", "session/session.yaml"):
         assert (out / name).exists(), name
     manifest = json.loads((out / "run.json").read_text())
@@ -84,12 +110,15 @@ def test_small_demo_end_to_end(tmp_path, detector):
 
     with MapStore(out / "map.sqlite") as store:
         final = store.fruits(include_picked=True, include_lost=True)
+        assert not store.has_view("demo", "p001")
     live = {f.id for f in final if f.status == "confirmed"}
     # every fruit left in the map is one the planner reported unreachable
     assert live <= set(result.unreachable)
     assert result.picked, "nothing was picked"
     assert {f.id for f in final if f.status == "picked"} == set(result.picked)
     assert result.reappeared == []
+    assert set(result.missed) <= set(result.left_on_tree)
+    assert any(st["action"] == "sweep" for st in manifest["steps"])
     s = result.summary
     assert s["n_matched"] >= 1 and np.isfinite(s["depth_error_pct"])
     report = (out / "report.md").read_text()
