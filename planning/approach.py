@@ -118,7 +118,7 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     pre = p + cand_dirs * (r + approach_distance * factors)[:, None]
     pre_ok = ~workspace.in_collision(pre)
     ok = np.flatnonzero(pre_ok)
-    final_ok = workspace.segments_free_excluding(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
+    final_ok = workspace.segments_free(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
     usable = ok[final_ok]
     blocked = {"pregrasp": int((~pre_ok).sum()), "approach": int((~final_ok).sum())}
     if len(usable):

@@ -273,30 +273,17 @@ class Workspace:
             stamp(c[None], r + self.ee_radius + inflate)
         return padded[pad:-pad, pad:-pad, pad:-pad].copy()
 
-    def segments_free_excluding(self, starts, ends, step: float, exclude: Exclusion) -> np.ndarray:
-        """(S,) bool like :meth:`segments_free`, all with the same exclusion (one batched query)."""
-        A = np.asarray(starts, float).reshape(-1, 3)
-        B = np.asarray(ends, float).reshape(-1, 3)
-        if len(A) == 0:
-            return np.zeros(0, bool)
-        n = np.maximum(1, np.ceil(np.linalg.norm(B - A, axis=1) / step).astype(int))
-        seg = np.repeat(np.arange(len(A)), n + 1)
-        first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
-        t = (np.arange(len(seg)) - first[seg]) / n[seg]
-        samples = A[seg] + t[:, None] * (B[seg] - A[seg])
-        bad = np.zeros(len(A), bool)
-        np.logical_or.at(bad, seg, self.in_collision(samples, exclude))
-        return ~bad
-
     def segment_free(self, a, b, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
         """True if the straight segment a→b is free, sampled every ≤ ``step`` metres (ends included)."""
         return not self.in_collision(densify([np.asarray(a, float), np.asarray(b, float)], step),
                                      exclude).any()
 
-    def segments_free(self, starts: np.ndarray, ends: np.ndarray, step: float = 0.005) -> np.ndarray:
+    def segments_free(self, starts: np.ndarray, ends: np.ndarray, step: float = 0.005,
+                      exclude: Exclusion | None = None) -> np.ndarray:
         """(S,) bool: each straight segment starts[s] → ends[s] (S, 3) is free, sampled ≤ ``step`` m.
 
-        All samples go into one batched query (the cost matrix checks thousands of segments).
+        All samples go into one batched query (the cost matrix checks thousands of segments);
+        ``exclude`` applies to every segment.
         """
         A = np.asarray(starts, float).reshape(-1, 3)
         B = np.asarray(ends, float).reshape(-1, 3)
@@ -308,7 +295,7 @@ class Workspace:
         t = (np.arange(len(seg)) - first[seg]) / n[seg]
         samples = A[seg] + t[:, None] * (B[seg] - A[seg])
         bad = np.zeros(len(A), bool)
-        np.logical_or.at(bad, seg, self.in_collision(samples))
+        np.logical_or.at(bad, seg, self.in_collision(samples, exclude))
         return ~bad
 
     def path_free(self, waypoints: np.ndarray, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
