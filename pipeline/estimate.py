@@ -80,35 +80,48 @@ class FruitModel:
 
 @dataclass
 class NoiseModel:
-    """Pixel uncertainty (1-σ, pixels) of a detection's centre and semi-axes from its quality.
+    """Pixel uncertainty (1-σ, pixels) of a detection's centre and size from what the detector reports.
 
-    ``σ = √(base² + (residual_gain · fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power``
+    ``σ_centre = √(base² + (residual_gain · fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power``
 
-    The occlusion term covers fits that fail now and then (merged or split fruit, a leaf edge
-    taken for fruit outline), which become more frequent as less of the outline is visible.
-    Defaults are calibrated on simulated views (exp2, exp4, canopy: the detector's visible
-    fraction vs its error against the exact silhouette of the true fruit; see
-    docs/perception.md) so that ≥ 90 % of true errors fall within 3σ.
+    and the same form with the ``axis_*`` parameters for the size (the major half-angle, as
+    f·Δα pixels, which the statistical range uses).  The occlusion term covers fits of partly
+    hidden fruit, whose errors grow steeply as less of the outline is visible.  Defaults are
+    calibrated on simulated views by ``scripts/calibrate_noise.py`` against the detector
+    ``fit='arcs'``: quantile regression of |error| (cone axis vs the true centre's projection;
+    half-angle vs the true silhouette's) at τ = 0.683, so σ is the conditional 68th
+    percentile; held-out seeds give 71–76 % within 1σ and 92–95 % within 3σ per coordinate.
+    The remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel, not
+    folded into σ.  ``base_px`` is a floor (exact detections have no residual).
     """
 
-    base_px: float = 0.12
-    residual_gain: float = 0.25
-    occlusion_gain: float = 0.35
-    occlusion_power: float = 1.0
-    axis_gain: float = 1.0
+    base_px: float = 0.05
+    residual_gain: float = 0.50
+    occlusion_gain: float = 0.68
+    occlusion_power: float = 2.5
+    axis_base_px: float = 0.05
+    axis_residual_gain: float = 0.30
+    axis_occlusion_gain: float = 0.83
+    axis_occlusion_power: float = 2.4
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
 
-    def centroid_sigma(self, det: Detection) -> float:
+    @staticmethod
+    def _terms(det: Detection) -> tuple[float, float, float]:
         vis = float(det.visible_fraction)
         vis = min(1.0, max(0.0, vis)) if math.isfinite(vis) else 0.0
         res = float(det.fit_residual)
         res = res if math.isfinite(res) else 1.0
-        major = float(det.semi_axes[0])
+        return 1.0 - vis, res, float(det.semi_axes[0])
+
+    def centroid_sigma(self, det: Detection) -> float:
+        hidden, res, major = self._terms(det)
         return (math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2)
-                + self.occlusion_gain * major * (1.0 - vis) ** self.occlusion_power)
+                + self.occlusion_gain * major * hidden ** self.occlusion_power)
 
     def axis_sigma(self, det: Detection) -> float:
-        return self.axis_gain * self.centroid_sigma(det)
+        hidden, res, major = self._terms(det)
+        return (math.sqrt(self.axis_base_px ** 2 + (self.axis_residual_gain * res) ** 2)
+                + self.axis_occlusion_gain * major * hidden ** self.axis_occlusion_power)
 
 
 DEFAULT_FRUIT = FruitModel()

@@ -227,3 +227,28 @@ def draw_map_png(rrd: str | Path, out_png: str | Path, view: int | None = None, 
     fig.savefig(out_png)
     plt.close(fig)
     return out_png
+
+
+def write_doc_figures(out_dir: str | Path, docs_dir: str | Path, view_id: str = "v003",
+                      scan_view: int | None = None) -> list[Path]:
+    """The docs' pictures from a finished demo folder: ``rerun-view.png``, ``rerun-map-scan.png``,
+    ``rerun-map-end.png`` (from ``demo.rrd``) and copies of the report plots ``report-*.png``.
+
+    ``scan_view``: index on the ``view`` timeline of the scan's last view (default: the number of
+    views in the session's ``simulation.yaml`` scenario minus one).
+    """
+    import shutil
+
+    out_dir, docs_dir = Path(out_dir), Path(docs_dir)
+    rrd = out_dir / "demo.rrd"
+    rows = read_rows(rrd)
+    if scan_view is None:
+        from .sim.writer import scenario_of_session
+        scan_view = len(scenario_of_session(out_dir / "session").view_ids) - 1
+    written = [draw_view_png(rrd, view_id, docs_dir / "rerun-view.png", rows=rows),
+               draw_map_png(rrd, docs_dir / "rerun-map-scan.png", view=scan_view, rows=rows,
+                            title="map after the scan"),
+               draw_map_png(rrd, docs_dir / "rerun-map-end.png", rows=rows, title="map at the end of picking")]
+    for png in sorted(out_dir.glob("report-*.png")):
+        written.append(Path(shutil.copy(png, docs_dir / png.name)))
+    return written

@@ -5,7 +5,7 @@ Usage::
     .venv/bin/python scripts/eval_fusion.py SESSION_DIR [SESSION_DIR ...] [--methods stereo,statistical,best]
 
 For each session and method: perceives every view once (method 'both', cached in the session
-folder as ``.fusion_obs.pkl``), builds a map from the stereo / statistical / best observations,
+folder as ``.fusion_obs-<noise model hash>.pkl``), builds a map from the stereo / statistical / best observations,
 and prints single-view vs fused errors, depth error %, recall/precision, 3-σ consistency, and
 the reported vs fused pose errors against ``ground_truth_poses.csv``.
 """
@@ -29,13 +29,23 @@ from pipeline.frames import invert_transform, transform_points  # noqa: E402
 from pipeline.session import load_session  # noqa: E402
 
 
+NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
+
+
 def perceive_all(session, root: Path):
-    cache = root / ".fusion_obs.pkl"
-    if cache.exists():
-        return pickle.loads(cache.read_bytes())
+    import hashlib
+    import json
+
+    from pipeline.estimate import NoiseModel
     from pipeline.perceive import PerceptionConfig, perceive_view
 
-    config = PerceptionConfig(method="both")
+    noise = NoiseModel(**NOISE_OVERRIDES)
+    # the cache is keyed by the noise model: a changed model must not reuse old covariances
+    key = hashlib.sha1(json.dumps(vars(noise), sort_keys=True).encode()).hexdigest()[:10]
+    cache = root / f".fusion_obs-{key}.pkl"
+    if cache.exists():
+        return pickle.loads(cache.read_bytes())
+    config = PerceptionConfig(method="both", noise=noise)
     model = detector_model()
     out = {v.id: perceive_view(v, session.rig, model, config).observations for v in session.views}
     cache.write_bytes(pickle.dumps(out))
@@ -141,7 +151,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--methods", default="stereo,statistical,best")
+    ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
+                    "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
     args = ap.parse_args(argv)
+    import json
+    NOISE_OVERRIDES.update(json.loads(args.noise))
     for root in args.sessions:
         for method in args.methods.split(","):
             m = evaluate(root, method)

@@ -5,6 +5,7 @@ Not part of the product (it reads the simulator's ground-truth files)."""
 from __future__ import annotations
 
 import csv
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,7 +15,8 @@ from scipy.optimize import linear_sum_assignment
 from pipeline.frames import invert_transform, make_transform, quaternion_to_matrix, transform_points
 
 REPO = Path(__file__).resolve().parents[1]
-CACHE = Path("/tmp/citrusmap-perception-eval")
+# regenerate (point elsewhere, or delete) after the renderer or a scenario changes
+CACHE = Path(os.environ.get("CITRUSMAP_EVAL_CACHE", "/tmp/citrusmap-perception-eval"))
 
 
 def session_dir(name: str, seed: int, **overrides) -> Path:

@@ -28,7 +28,7 @@ def test_sweep_poses_spread_over_the_scan_and_shifted():
     scan = [look_at([x, 0, 1.2], [x, 1, 1.2]) for x in np.arange(8) * 0.1]
     poses = sweep_poses(scan, 4, 0.05)
     assert len(poses) == 4
-    assert np.allclose([T[0, 3] for T in poses], [0.05, 0.35, 0.45, 0.75])  # views 0, 2, 5, 7 moved 5 cm along x
+    assert np.allclose([T[0, 3] for T in poses], [0.05, 0.25, 0.55, 0.75])  # views 0, 2, 5, 7 moved 5 cm along x
     for T in poses:
         assert np.allclose(T[:3, :3], scan[0][:3, :3])
     assert len(sweep_poses(scan[:2], 4, 0.0)) == 2  # never more views than the scan had
@@ -100,9 +100,9 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     monkeypatch.setattr(Mapper, "ingest", flaky_ingest)
     result = run_demo(out, 5, config, echo=lines.append)
     assert result.status == "done"
-    if "p001" in {v.id for v in load_session(out / "session").views}:
-        assert result.skipped_views == ["p001"]
-        assert any("p001: fusion failed" in line for line in lines)
+    assert "p001" in {v.id for v in load_session(out / "session").views}  # step 1 picked a fruit
+    assert result.skipped_views == ["p001"]
+    assert any("p001: fusion failed" in line for line in lines)
     for name in ("demo.rrd", "map.sqlite", "plan.json", "report.md", "run.json", "session/session.yaml"):
         assert (out / name).exists(), name
     manifest = json.loads((out / "run.json").read_text())
