@@ -459,6 +459,27 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     return detections
 
 
+def _whole_ellipse(pts, usable, radius_range, max_aspect: float):
+    """The common case cheaply: a blob whose whole outline is one ellipse (one unoccluded fruit).
+
+    Returns a one-element list of :class:`~pipeline.arcs.Arc`, or None when the outline touches
+    the image border or deviates from its Fitzgibbon ellipse by more than pixel noise.
+    """
+    from .arcs import Arc
+
+    if not usable.all():
+        return None
+    fit = fit_ellipse_direct(pts)
+    if fit is None or fit[1][0] / fit[1][1] > max_aspect:
+        return None
+    if not radius_range[0] <= fit[1][1] <= fit[1][0] <= radius_range[1]:
+        return None
+    rms = float(np.sqrt(np.mean(ellipse_distance(pts, *fit) ** 2)))
+    if rms > 0.35 + 0.015 * fit[1][0]:
+        return None
+    return [Arc(fit[0], float(np.sqrt(fit[1][0] * fit[1][1])), np.arange(len(pts)), 1.0, 1.0)]
+
+
 def _merge_elongated(arcs, pts, max_aspect: float):
     """Merge arcs that are the two ends of one elongated fruit.
 
@@ -510,11 +531,13 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
             continue
         pts = cnt.reshape(-1, 2).astype(float)
         usable = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w_w - 1) & (pts[:, 1] < h_w - 1)
-        arcs = extract_arcs(pts, usable, mask, (r_min, r_max), min_coverage=config.arc_min_coverage,
-                            min_fill=config.arc_min_fill)
+        arcs = _whole_ellipse(pts, usable, (r_min, r_max), config.max_aspect)
+        if arcs is None:  # not one clean, whole fruit: look for the arcs
+            arcs = extract_arcs(pts, usable, mask, (r_min, r_max), min_coverage=config.arc_min_coverage,
+                                min_fill=config.arc_min_fill)
+            arcs = _merge_elongated(arcs, pts, config.max_aspect)
         if not arcs:
             continue
-        arcs = _merge_elongated(arcs, pts, config.max_aspect)
         # every contour point belongs to the arc whose circle it lies closest to (relative);
         # an arc then grows over its points with a tolerance loose enough for ellipses
         rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
