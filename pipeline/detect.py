@@ -552,27 +552,40 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
             rc = float(circle_r[0])
             centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
             # grow from the arc's circle to the ellipse of the fruit: refit on the points of
-            # this arc's share of the outline that lie near the current shape, with a
-            # tolerance that tightens (elongated fruit need a few rounds to reach their ends)
+            # this arc's share of the outline within 0.1 a of the current shape until the set
+            # stops changing (elongated fruit need a few rounds to reach their ends), then
+            # once more within 0.04 a
             own = ideal_all[usable & (owner == j)]
-            prev = None
-            for frac in (0.1,) * 6 + (0.04,):
-                tol_e = max(1.2 * k, frac * axes[0])
-                sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= tol_e
-                if prev is not None and frac == 0.1 and np.array_equal(sel, prev):
-                    continue  # converged: go on to the tight refit
-                prev = sel
+
+            def refit(tol_frac, centre, axes, angle):
+                """Fitzgibbon on the owned points near the current shape, or None."""
+                sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, tol_frac * axes[0])
                 if np.count_nonzero(sel) < 8 or _angular_coverage(own[sel], centre, axes, angle) < 0.4:
-                    break
+                    return None, sel
                 fit = fit_ellipse_direct(own[sel])
                 if fit is None:
+                    return None, sel
+                c_e, a_e, _ = fit
+                ok = (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
+                      and a_e[0] / a_e[1] <= config.max_aspect)
+                return (fit if ok else None), sel
+
+            whole = arc.coverage >= 1.0 and (fit := fit_ellipse_direct(own)) is not None
+            if whole:  # the whole outline is one ellipse (see _whole_ellipse): nothing to grow
+                centre, axes, angle = fit
+            prev = None
+            for _ in range(0 if whole else 6):
+                fit, sel = refit(0.1, centre, axes, angle)
+                if fit is None:
                     break
-                c_e, a_e, ang_e = fit
-                if not (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
-                        and a_e[0] / a_e[1] <= config.max_aspect):
-                    break
-                centre, axes, angle = c_e, a_e, ang_e
-                ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
+                centre, axes, angle = fit
+                if prev is not None and np.array_equal(sel, prev):
+                    break  # converged
+                prev = sel
+            fit, _ = refit(0.04, centre, axes, angle)
+            if fit is not None:
+                centre, axes, angle = fit
+            ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
             if len(ideal) < 5:
                 continue
             d = ellipse_distance(ideal, centre, axes, angle)

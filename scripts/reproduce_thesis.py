@@ -162,15 +162,24 @@ def stereo_variants(model, seeds) -> None:
 
 
 # --------------------------------------------------------------------------- honesty, recall
-def honesty(model, seeds) -> None:
+# seeds not used by scripts/calibrate_noise.py to fit the noise model (its TEST seeds)
+HELD_OUT_SEEDS = {"exp2": [5, 6, 7, 8], "exp3": [2, 3], "exp4": [4, 5], "canopy": [3, 4]}
+
+
+def honesty(model, seeds: dict[str, list[int]], noise=None) -> None:
+    """Shares of true errors within 3σ per scenario (``seeds``: scenario → seeds)."""
+    from pipeline.estimate import DEFAULT_NOISE
+    noise = noise or DEFAULT_NOISE
     print("\n=== covariance honesty: share of true errors within 3σ (every axis |e_i| ≤ 3σ_i / "
-          "Mahalanobis d² ≤ 14.16), true camera frame ===")
-    for name in ("exp2", "exp4", "canopy"):
-        for label, config in (("statistical, spheroid (default)", PerceptionConfig(method="statistical")),
-                              ("statistical, thesis", PerceptionConfig(method="statistical", statistical_mode="thesis")),
-                              ("stereo (default)", PerceptionConfig(method="stereo"))):
+          "Mahalanobis d² ≤ 14.16), true camera frame; seeds " + ", ".join(f"{k} {v}" for k, v in seeds.items())
+          + " ===")
+    for name in seeds:
+        for label, config in (("statistical, spheroid (default)", PerceptionConfig(method="statistical", noise=noise)),
+                              ("statistical, thesis", PerceptionConfig(method="statistical", statistical_mode="thesis",
+                                                                       noise=noise)),
+                              ("stereo (default)", PerceptionConfig(method="stereo", noise=noise))):
             scored, n_match = [], collections.Counter()
-            for seed in seeds:
+            for seed in seeds[name]:
                 root = session_dir(name, seed)
                 sc, results, session = score_session(root, config, model, method_label=label)
                 scored += sc
@@ -301,7 +310,7 @@ def main(argv=None) -> int:
     for name in ("exp2", "exp4"):
         print_tables(name, fruit_errors(name, seeds[name], model, size_sigma=0.0), per_target=False)
     stereo_variants(model, {"exp2": seeds["exp2"], "exp4": seeds["exp4"], "canopy": [1] if args.quick else [1, 2]})
-    honesty(model, [1] if args.quick else [1, 2])
+    honesty(model, {k: v[:1] for k, v in HELD_OUT_SEEDS.items()} if args.quick else HELD_OUT_SEEDS)
     canopy_detection(model, [1] if args.quick else [1, 2])
     if not args.no_figures:
         figures(block_rows, fruit_rows, Path(args.figures_dir))
