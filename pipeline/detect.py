@@ -657,18 +657,19 @@ def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera,
                      boundary=ideal, camera=camera_name)
 
 
-def detection_boxes(detections: list[Detection], raw: bool = True) -> np.ndarray:
+def detection_boxes(detections: list[Detection], raw: bool = True, scale: float = 1.0) -> np.ndarray:
     """Axis-aligned boxes (N, 4) x0, y0, x1, y1 around each detection's ellipse.
 
     With ``raw`` the box is centred on the raw centroid (for scoring against boxes drawn on
-    recorded images); otherwise on the ideal centroid.
+    recorded images); otherwise on the ideal centroid.  ``scale`` grows each box about its
+    centre (hand-drawn boxes carry a margin around the fruit).
     """
     out = np.zeros((len(detections), 4))
     for i, d in enumerate(detections):
         a, b = d.semi_axes
         c, s = np.cos(d.angle), np.sin(d.angle)
-        hw = np.sqrt((a * c) ** 2 + (b * s) ** 2)
-        hh = np.sqrt((a * s) ** 2 + (b * c) ** 2)
+        hw = scale * np.sqrt((a * c) ** 2 + (b * s) ** 2)
+        hh = scale * np.sqrt((a * s) ** 2 + (b * c) ** 2)
         cx, cy = d.raw_centroid if raw else d.centroid
         out[i] = [cx - hw, cy - hh, cx + hw, cy + hh]
     return out

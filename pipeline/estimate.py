@@ -82,46 +82,54 @@ class FruitModel:
 class NoiseModel:
     """Pixel uncertainty (1-σ, pixels) of a detection's centre and size from what the detector reports.
 
-    ``σ_centre = √(base² + (residual_gain · fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power``
+    ``σ_centre = √(base² + (residual_gain · res)²) + occlusion_gain · semi_major · (1 − visible)^occlusion_power · (max(res, 0.25 px) / 0.5 px)^residual_power``
 
-    and the same form with the ``axis_*`` parameters for the size (the major half-angle, as
-    f·Δα pixels, which the statistical range uses).  The occlusion term covers fits of partly
-    hidden fruit, whose errors grow steeply as less of the outline is visible.  Defaults are
-    calibrated on simulated views by ``scripts/calibrate_noise.py`` against the detector
-    ``fit='arcs'``: quantile regression of |error| (cone axis vs the true centre's projection;
-    half-angle vs the true silhouette's) at τ = 0.683, so σ is the conditional 68th
-    percentile; held-out seeds give 71–76 % within 1σ and 92–95 % within 3σ per coordinate.
-    The remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel, not
+    with ``res`` the fit residual, and the same form with the ``axis_*`` parameters for the
+    size (the major half-angle as f·Δα pixels, which the statistical range uses).  Fits of
+    partly hidden fruit fail more often the less of the outline is visible *and* the worse
+    the outline fits, hence the occlusion term's two factors.  Defaults are calibrated on
+    simulated views by ``scripts/calibrate_noise.py`` against the detector ``fit='arcs'``:
+    quantile regression of |error| (cone axis vs the true centre's projection; half-angle vs
+    the true silhouette's) at τ = 0.683, so σ is the conditional 68th percentile.  The
+    remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel rather than
     folded into σ.  ``base_px`` is a floor (exact detections have no residual).
     """
 
     base_px: float = 0.05
-    residual_gain: float = 0.50
-    occlusion_gain: float = 0.68
-    occlusion_power: float = 2.5
+    residual_gain: float = 0.38
+    occlusion_gain: float = 0.52
+    occlusion_power: float = 2.1
+    residual_power: float = 0.95
     axis_base_px: float = 0.05
-    axis_residual_gain: float = 0.30
-    axis_occlusion_gain: float = 0.83
-    axis_occlusion_power: float = 2.4
+    axis_residual_gain: float = 0.24
+    axis_occlusion_gain: float = 0.60
+    axis_occlusion_power: float = 2.0
+    axis_residual_power: float = 0.65
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
+
+    RESIDUAL_REF_PX = 0.5
+    RESIDUAL_FLOOR_PX = 0.25  # the occlusion term never vanishes (an exact outline with half of it hidden)
 
     @staticmethod
     def _terms(det: Detection) -> tuple[float, float, float]:
         vis = float(det.visible_fraction)
         vis = min(1.0, max(0.0, vis)) if math.isfinite(vis) else 0.0
         res = float(det.fit_residual)
-        res = res if math.isfinite(res) else 1.0
+        res = max(0.0, res) if math.isfinite(res) else 1.0
         return 1.0 - vis, res, float(det.semi_axes[0])
 
-    def centroid_sigma(self, det: Detection) -> float:
+    def _sigma(self, det: Detection, base, gain, occ, power, rpower) -> float:
         hidden, res, major = self._terms(det)
-        return (math.sqrt(self.base_px ** 2 + (self.residual_gain * res) ** 2)
-                + self.occlusion_gain * major * hidden ** self.occlusion_power)
+        return (math.sqrt(base ** 2 + (gain * res) ** 2)
+                + occ * major * hidden ** power * (max(res, self.RESIDUAL_FLOOR_PX) / self.RESIDUAL_REF_PX) ** rpower)
+
+    def centroid_sigma(self, det: Detection) -> float:
+        return self._sigma(det, self.base_px, self.residual_gain, self.occlusion_gain, self.occlusion_power,
+                           self.residual_power)
 
     def axis_sigma(self, det: Detection) -> float:
-        hidden, res, major = self._terms(det)
-        return (math.sqrt(self.axis_base_px ** 2 + (self.axis_residual_gain * res) ** 2)
-                + self.axis_occlusion_gain * major * hidden ** self.axis_occlusion_power)
+        return self._sigma(det, self.axis_base_px, self.axis_residual_gain, self.axis_occlusion_gain,
+                           self.axis_occlusion_power, self.axis_residual_power)
 
 
 DEFAULT_FRUIT = FruitModel()

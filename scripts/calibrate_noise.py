@@ -38,8 +38,9 @@ from perception_eval import (assign_dets, detector_model, invert_transform, read
 TRAIN = {"exp2": [1, 2, 3, 4], "exp3": [1], "exp4": [1, 2, 3], "canopy": [1, 2]}
 TEST = {"exp2": [5, 6, 7, 8], "exp3": [2, 3], "exp4": [4, 5], "canopy": [3, 4]}
 # columns of the detection table
-DCOLS = ["split", "cam", "vis", "res", "major", "quality", "true_vis", "du", "dv", "dalpha_px", "dmajor_px"]
-SCOLS = ["split", "vis_l", "vis_r", "res_l", "res_r", "major_l", "major_r", "dul", "dur", "dv", "z"]
+SCENARIOS = ["exp2", "exp3", "exp4", "canopy"]
+DCOLS = ["split", "cam", "vis", "res", "major", "quality", "true_vis", "du", "dv", "dalpha_px", "dmajor_px", "scenario", "seed"]
+SCOLS = ["split", "vis_l", "vis_r", "res_l", "res_r", "major_l", "major_r", "dul", "dur", "dv", "z", "scenario", "seed"]
 
 
 def collect(sessions: dict[str, list[int]], split: int, model):
@@ -85,7 +86,7 @@ def collect(sessions: dict[str, list[int]], split: int, model):
                         dalpha = (cone.half_angles[0] - true_cone.half_angles[0]) * f
                         det_rows.append([split, 0 if cam_name == "left" else 1, d.visible_fraction, d.fit_residual,
                                          d.semi_axes[0], d.quality, vis.get((view.id, cam_name, fid), np.nan),
-                                         e[0], e[1], dalpha, d.semi_axes[0] - ax[0]])
+                                         e[0], e[1], dalpha, d.semi_axes[0] - ax[0], SCENARIOS.index(name), seed])
                 for o in res.observations:
                     j = next((j for i, j in res.matches if i == o.det_id), None)
                     fid = pairs["left"].get(o.det_id)
@@ -96,34 +97,41 @@ def collect(sessions: dict[str, list[int]], split: int, model):
                     sp = o.stereo_px
                     st_rows.append([split, o.left.visible_fraction, o.right.visible_fraction, o.left.fit_residual,
                                     o.right.fit_residual, o.left.semi_axes[0], o.right.semi_axes[0],
-                                    sp[0] - ul[0], sp[1] - ur[0], sp[2] - 0.5 * (ul[1] + ur[1]), tl[fid][2]])
+                                    sp[0] - ul[0], sp[1] - ur[0], sp[2] - 0.5 * (ul[1] + ur[1]), tl[fid][2],
+                                    SCENARIOS.index(name), seed])
             print(f"{name} seed {seed}: {len(det_rows)} detections, {len(st_rows)} stereo pairs so far", flush=True)
     return np.array(det_rows), np.array(st_rows)
 
 
 # --------------------------------------------------------------------------- fitting
+RES_REF_PX = 0.5  # fit residual the occlusion term is scaled to
+
+
 def sigma_model(theta, vis, res, major):
-    base, kres, kocc, power, ksize = theta
-    return np.sqrt(base ** 2 + (kres * res) ** 2 + (ksize * major) ** 2) + kocc * major * np.clip(1 - vis, 0, 1) ** power
+    """NoiseModel's σ (pixels) for parameters θ = (base, residual_gain, occlusion_gain, power, residual_power)."""
+    base, kres, kocc, power, qres = theta
+    return np.sqrt(base ** 2 + (kres * res) ** 2) \
+        + kocc * major * np.clip(1 - vis, 0, 1) ** power * (np.maximum(res, 0.25) / RES_REF_PX) ** qres
 
 
-def fit_quantile(abs_err, vis, res, major, tau=0.683, x0=(0.1, 0.2, 0.05, 1.0, 0.002)):
-    """θ = (base, residual_gain, occlusion_gain, power, size_gain) minimising the pinball loss at ``tau``."""
+def fit_quantile(abs_err, vis, res, major, tau=0.683, x0=(0.05, 0.3, 0.5, 1.0, 1.0)):
+    """θ = (base, residual_gain, occlusion_gain, power, residual_power) minimising the pinball loss at
+    ``tau`` (base is held at the NoiseModel's floor, 0.05 px)."""
+    def full(t):
+        t = np.abs(np.asarray(t, float))
+        return np.array([0.05, t[0], t[1], np.clip(t[2], 0.5, 3.0), min(t[3], 3.0)])
+
     def loss(t):
-        t = np.abs(t)
-        t[3] = np.clip(t[3], 0.5, 3.0)
-        r = abs_err - sigma_model(t, vis, res, major)
+        r = abs_err - sigma_model(full(t), vis, res, major)
         return np.mean(np.maximum(tau * r, (tau - 1) * r))
     best = None
-    for p0 in (0.7, 1.0, 1.5, 2.0):
-        x = np.array(x0, float)
-        x[3] = p0
+    for p0 in (1.0, 1.5, 2.5):
+        x = np.array(x0[1:], float)
+        x[2] = p0
         r = minimize(loss, x, method="Nelder-Mead", options={"xatol": 1e-5, "fatol": 1e-8, "maxiter": 8000})
         if best is None or r.fun < best.fun:
             best = r
-    t = np.abs(best.x)
-    t[3] = np.clip(t[3], 0.5, 3.0)
-    return t
+    return full(best.x)
 
 
 def shares(z):
@@ -155,13 +163,20 @@ def fit(path: Path, tau: float):
     th_c = fit_quantile(cen[ctr], cvis[ctr], cres[ctr], cmaj[ctr], tau)
     th_a = fit_quantile(np.abs(D[tr, 9]), vis[tr], res[tr], major[tr], tau)
     for name, t in (("centre", th_c), ("size (f·Δα)", th_a)):
-        print(f"{name} σ: base {t[0]:.3f} px, residual_gain {t[1]:.3f}, size_gain {t[4]:.4f}, "
-              f"occlusion_gain {t[2]:.4f}, power {t[3]:.2f}")
+        print(f"{name} σ: base {t[0]:.3f} px, residual_gain {t[1]:.3f}, occlusion_gain {t[2]:.4f}, "
+              f"power {t[3]:.2f}, residual_power {t[4]:.2f}")
     cte = np.concatenate([te, te])
     for split_name, m, cm in (("train", tr, ctr), ("held-out", te, cte)):
         print(f"-- {split_name} seeds")
         report("centre (du, dv)", cen[cm], sigma_model(th_c, cvis[cm], cres[cm], cmaj[cm]), cvis[cm])
         report("size f·Δα", np.abs(D[m, 9]), sigma_model(th_a, vis[m], res[m], major[m]), vis[m])
+        for k, scen in enumerate(SCENARIOS):
+            mk = m & (D[:, 11] == k)
+            if mk.any():
+                c = np.abs(D[mk, 7:9]) / sigma_model(th_c, vis[mk], res[mk], major[mk])[:, None]
+                a = np.abs(D[mk, 9]) / sigma_model(th_a, vis[mk], res[mk], major[mk])
+                print(f"    {scen:7s} n {mk.sum():4d}: centre within 1/3σ {100 * np.mean(c <= 1):.0f} / "
+                      f"{100 * np.mean(c <= 3):.0f} %, size {100 * np.mean(a <= 1):.0f} / {100 * np.mean(a <= 3):.0f} %")
     # stereo (held-out): u_left, u_right, disparity and row against the model's σ
     if len(S):
         m = S[:, 0] == 1

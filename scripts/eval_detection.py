@@ -76,8 +76,15 @@ def prf(tp: int, n_pred: int, n_truth: int) -> tuple[float, float, float]:
     return p, r, (2 * p * r / (p + r) if p + r else 0.0)
 
 
+# The hand-drawn boxes are loose (a margin around each fruit); growing detection boxes by this
+# factor was chosen on the two training photos only (0047, 0050: P/R 0.652/0.598 at 1.0,
+# 0.705/0.648 at 1.3, 0.710/0.652 at 1.4) and then applied to the held-out photos.
+BOX_SCALE = 1.3
+
+
 def evaluate(model, names=IMAGES, config: DetectorConfig | None = None, iou_min: float = 0.3,
-             overlays: Path | None = None, root: Path = SEVILLE, verbose: bool = True):
+             overlays: Path | None = None, root: Path = SEVILLE, verbose: bool = True,
+             box_scale: float = BOX_SCALE):
     """Per-image and overall scores; returns {name: (tp, n_pred, n_truth, seconds)}."""
     config = seville_config() if config is None else config
     out = {}
@@ -87,7 +94,7 @@ def evaluate(model, names=IMAGES, config: DetectorConfig | None = None, iou_min:
         t0 = time.perf_counter()
         dets = detect_fruits(img, None, model, config)
         dt = time.perf_counter() - t0
-        pred = detection_boxes(dets)
+        pred = detection_boxes(dets, scale=box_scale)
         out[name] = (*match_boxes(pred, truth, iou_min), dt)
         if overlays is not None:
             draw_overlay(img, dets, truth, Path(overlays) / f"{name}.png")
@@ -133,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", type=float, default=0.5, help="processing scale")
     ap.add_argument("--fit", default="robust", choices=["arcs", "robust", "thesis"])
     ap.add_argument("--iou", type=float, default=0.3)
+    ap.add_argument("--box-scale", type=float, default=BOX_SCALE,
+                    help="grow detection boxes by this factor before scoring (boxes are drawn loosely)")
     ap.add_argument("--overlays", type=Path, default=None, help="write overlay PNGs here")
     ap.add_argument("--root", type=Path, default=SEVILLE)
     args = ap.parse_args(argv)
@@ -140,7 +149,7 @@ def main(argv=None) -> int:
     print(f"model: {args.model or 'configs/detector-default.json'} ({model.feature_space}); "
           f"training images: {', '.join(model.training.get('images', [])) or 'unknown'}")
     evaluate(model, args.images.split(","), seville_config(args.scale, fit=args.fit), args.iou,
-             args.overlays, args.root)
+             args.overlays, args.root, box_scale=args.box_scale)
     return 0
 
 
