@@ -92,19 +92,21 @@ class NoiseModel:
     quantile regression of |error| (cone axis vs the true centre's projection; half-angle vs
     the true silhouette's) at τ = 0.683, so σ is the conditional 68th percentile.  The
     remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel rather than
-    folded into σ.  ``base_px`` is a floor (exact detections have no residual).
+    folded into σ.  ``base_px`` is a floor (exact detections have no residual).  Held-out seeds:
+    71–75 % of centre and size errors within 1σ, 96 % within 3σ (per coordinate); exp4's
+    leaf-covered fruit are the worst (centre / size 83 % / 77 % within 3σ); docs/perception.md has the table.
     """
 
-    base_px: float = 0.05
-    residual_gain: float = 0.38
-    occlusion_gain: float = 0.52
-    occlusion_power: float = 2.1
-    residual_power: float = 0.95
+    base_px: float = 0.10  # fit: 0.05; raised for exp3's large, fully visible fruit (rows off by up to 0.9 px)
+    residual_gain: float = 0.36
+    occlusion_gain: float = 0.54
+    occlusion_power: float = 2.15
+    residual_power: float = 1.0
     axis_base_px: float = 0.05
-    axis_residual_gain: float = 0.24
-    axis_occlusion_gain: float = 0.60
-    axis_occlusion_power: float = 2.0
-    axis_residual_power: float = 0.65
+    axis_residual_gain: float = 0.20
+    axis_occlusion_gain: float = 0.59
+    axis_occlusion_power: float = 1.95
+    axis_residual_power: float = 0.75
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
 
     RESIDUAL_REF_PX = 0.5

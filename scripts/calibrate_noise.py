@@ -13,14 +13,15 @@ the pixel measurements the estimators use are compared with their exact values:
 Each error is recorded with what the detector reports (visible_fraction, fit_residual,
 semi-major axis, quality). ``fit`` then fits
 
-    σ = √(base² + (residual_gain·fit_residual)²) + occlusion_gain · semi_major · (1 − visible)^power
+    σ = √(base² + (residual_gain·res)²) + occlusion_gain · semi_major · (1 − visible)^power
+        · (max(res, 0.25)/0.5)^residual_power          (res = fit_residual, pixels)
 
 by quantile regression (pinball loss at τ = 0.683 on |error| per axis, i.e. σ is the
 conditional 68th percentile), separately for the centre and the size, on training seeds, and
 prints per-bin 1σ/2σ/3σ shares on held-out seeds. Not part of the product (reads ground truth).
 
     python scripts/calibrate_noise.py collect --out /tmp/noise.npz
-    python scripts/calibrate_noise.py fit /tmp/noise.npz
+    python scripts/calibrate_noise.py fit /tmp/noise.npz [--shipped]
 """
 from __future__ import annotations
 
@@ -44,11 +45,11 @@ SCOLS = ["split", "vis_l", "vis_r", "res_l", "res_r", "major_l", "major_r", "dul
 
 
 def collect(sessions: dict[str, list[int]], split: int, model):
-    from pipeline.estimate import detection_cone, project_ideal, rays_to_rectified, rectified_rig
+    from pipeline.estimate import (detection_cone, project_ideal, rays_to_rectified, rectified_rig,
+                                   silhouette_cone)
     from pipeline.perceive import PerceptionConfig, perceive_view
     from pipeline.session import load_session
     from pipeline.silhouette import silhouette_ellipse
-    from pipeline.estimate import silhouette_cone
     from pipeline.sim import scenario_of_session
 
     det_rows, st_rows = [], []
@@ -151,7 +152,16 @@ def report(title, abs_err, sig, vis):
               f"{100 * np.mean(e <= s):.0f} / {100 * np.mean(e <= 3 * s):.0f}%")
 
 
-def fit(path: Path, tau: float):
+def shipped_theta():
+    """(centre θ, size θ) of the NoiseModel defaults, in sigma_model's parameter order."""
+    from pipeline.estimate import NoiseModel
+    n = NoiseModel()
+    return (np.array([n.base_px, n.residual_gain, n.occlusion_gain, n.occlusion_power, n.residual_power]),
+            np.array([n.axis_base_px, n.axis_residual_gain, n.axis_occlusion_gain, n.axis_occlusion_power,
+                      n.axis_residual_power]))
+
+
+def fit(path: Path, tau: float, shipped: bool = False):
     z = np.load(path)
     D, S = z["det"], z["stereo"]
     tr, te = D[:, 0] == 0, D[:, 0] == 1
@@ -162,6 +172,9 @@ def fit(path: Path, tau: float):
     ctr = np.concatenate([tr, tr])
     th_c = fit_quantile(cen[ctr], cvis[ctr], cres[ctr], cmaj[ctr], tau)
     th_a = fit_quantile(np.abs(D[tr, 9]), vis[tr], res[tr], major[tr], tau)
+    if shipped:
+        print("fitted:", np.round(th_c, 3), np.round(th_a, 3), "; the shares below are the shipped NoiseModel's")
+        th_c, th_a = shipped_theta()
     for name, t in (("centre", th_c), ("size (f·Δα)", th_a)):
         print(f"{name} σ: base {t[0]:.3f} px, residual_gain {t[1]:.3f}, occlusion_gain {t[2]:.4f}, "
               f"power {t[3]:.2f}, residual_power {t[4]:.2f}")
@@ -202,6 +215,7 @@ def main(argv=None) -> int:
     f = sub.add_parser("fit")
     f.add_argument("data", type=Path)
     f.add_argument("--tau", type=float, default=0.683)
+    f.add_argument("--shipped", action="store_true", help="report the shares of the NoiseModel defaults")
     args = ap.parse_args(argv)
     if args.cmd == "collect":
         import cv2
@@ -215,7 +229,7 @@ def main(argv=None) -> int:
         np.savez(args.out, det=np.vstack([d0, d1]), stereo=np.vstack([s0, s1]), dcols=DCOLS, scols=SCOLS)
         print(f"wrote {args.out}")
         return 0
-    fit(args.data, args.tau)
+    fit(args.data, args.tau, args.shipped)
     return 0
 
 

@@ -9,7 +9,8 @@ deviation, mean percentage error in depth (mm, as in the thesis), beside the the
 figures.  Errors are single views against the truth, in the left-camera frame of the *reported*
 pose (exp3/exp4 report poses off by 3 mm / 0.1°, as the thesis's robot did).
 
-Also measured: covariance honesty (share of true errors within 3σ) on exp2, exp4 and canopy,
+Also measured: covariance honesty (share of true errors within 3σ) on exp2, exp3, exp4 and canopy
+(the seeds scripts/calibrate_noise.py holds out),
 stereo-matching correctness, and detection recall/precision on canopy (fruit ≥ half visible).
 Draws docs/thesis-error-vs-distance.png (Fig. 5-9 analogue) and
 docs/thesis-estimated-vs-actual.png (Figs. 5-26 … 5-31 analogue).

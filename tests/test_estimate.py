@@ -214,6 +214,23 @@ def test_noise_model_grows_with_occlusion(rig):
     assert nm.centroid_sigma(det) > 3 * s_full
 
 
+def test_noise_model_calibrated_shape(rig):
+    """The calibrated model: sub-pixel for a visible, well-fitted outline; growing with the hidden
+    share and with the fit residual; the size σ follows the same pattern."""
+    nm = NoiseModel()
+    det = ellipsoid_detection(rig.left, np.array([0, 0, 0.8]), [0.0445] * 3, residual=0.35)
+    assert 0.05 < nm.centroid_sigma(det) < 0.3 and 0.05 < nm.axis_sigma(det) < 0.3
+    sig = []
+    for vis in (1.0, 0.9, 0.7, 0.5):
+        det.visible_fraction = vis
+        sig.append(nm.centroid_sigma(det))
+    assert np.all(np.diff(sig) > 0) and sig[1] < 1.0 < sig[3]
+    det.fit_residual = 1.0
+    assert nm.centroid_sigma(det) > 1.5 * sig[3]
+    det.fit_residual = float("nan")  # a broken fit gets a finite, large σ, never NaN
+    assert math.isfinite(nm.centroid_sigma(det)) and math.isfinite(nm.axis_sigma(det))
+
+
 def test_block_corners_from_drawn_block(rig):
     """A drawn 88 × 74 mm block (outline through the lens distortion) at 0.7 m: corners to
     sub-pixel, stereo centre within 2 mm, the monocular ones within 2 % (cv2.fillPoly also fills
