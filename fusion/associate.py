@@ -25,6 +25,8 @@ from scipy.stats import chi2
 
 from pipeline.frames import invert_transform, transform_points
 
+from .model import CENTRE_BIAS_SIGMA_M
+
 _FORBIDDEN = 1e12
 
 
@@ -33,7 +35,7 @@ class AssociationConfig:
     """Gates and radii (metres)."""
 
     gate_probability: float = 0.99
-    model_sigma_m: float = 0.004
+    model_sigma_m: float = CENTRE_BIAS_SIGMA_M
     move_radius_m: float = 0.06
     absorb_radius_m: float = 0.04
     image_margin_px: float = 0.0

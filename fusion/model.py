@@ -7,6 +7,13 @@ import numpy as np
 
 STATUSES = ("tentative", "confirmed", "picked", "lost")
 
+# 1-σ per axis of the part of a fruit's centre error that views do not average out: the same
+# leaf hides the same side of a fruit from neighbouring viewpoints, so its per-view errors are
+# correlated, which the factor graph (independent measurements) does not know.  Association adds
+# it to the innovation covariance; the map adds it to the marginal it reports.  Measured on the
+# simulated canopy: with it 0.96–0.99 of fused errors lie within 3σ, without it 0.84–0.86.
+CENTRE_BIAS_SIGMA_M = 0.004
+
 
 @dataclass
 class MapFruit:

@@ -31,7 +31,7 @@ import numpy as np
 from pipeline.errors import CitrusmapError
 from pipeline.rig import Camera, StereoRig
 
-from .model import STATUSES, MapFruit
+from .model import CENTRE_BIAS_SIGMA_M, STATUSES, MapFruit
 
 SCHEMA_VERSION = 1
 
@@ -232,9 +232,14 @@ class MapStore:
 
     # -- fruits ---------------------------------------------------------------------------
     def fruits(self, include_picked: bool = True, include_lost: bool = False,
-               include_tentative: bool = True) -> list[MapFruit]:
+               include_tentative: bool = True, bias_sigma_m: float = CENTRE_BIAS_SIGMA_M) -> list[MapFruit]:
         """Map fruits sorted by id.  ``seen_from`` holds the fused left optical centres of the
-        views with a measurement of the fruit."""
+        views with a measurement of the fruit.
+
+        ``covariance`` is the graph's marginal plus ``bias_sigma_m``² per axis (see
+        :data:`~fusion.model.CENTRE_BIAS_SIGMA_M`); the store itself keeps the plain marginal.
+        """
+        floor = bias_sigma_m ** 2 * np.eye(3)
         statuses = ["confirmed"] + (["tentative"] if include_tentative else []) + \
             (["picked"] if include_picked else []) + (["lost"] if include_lost else [])
         marks = ",".join("?" * len(statuses))
@@ -247,7 +252,8 @@ class MapStore:
                 "JOIN landmarks l ON o.landmark = l.idx JOIN views v ON v.idx = o.view_idx ORDER BY v.idx"):
             T = pose_from_json(fused if fused is not None else reported)
             centres.setdefault(fid, []).append(T[:3, 3])
-        return [MapFruit(id=r[0], position=np.array(r[1:4], float), covariance=cov_from_json(r[4]), status=r[5],
+        return [MapFruit(id=r[0], position=np.array(r[1:4], float), covariance=cov_from_json(r[4]) + floor,
+                         status=r[5],
                          n_views=int(r[6]), first_seen=r[7], last_seen=r[8],
                          seen_from=np.array(centres.get(r[0], np.zeros((0, 3)))).reshape(-1, 3), radius=float(r[9]))
                 for r in rows]

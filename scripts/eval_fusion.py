@@ -110,17 +110,16 @@ def evaluate(root: Path, method: str) -> dict:
             r = mapper.ingest(v, select(obs_by_view[v.id], method))
             update.append(r.update_seconds)
         fruits = store.fruits(include_picked=True, include_lost=False)
+        # the map reports its marginals plus the view-correlated centre bias floor
+        # (fusion.model.CENTRE_BIAS_SIGMA_M); the plain marginals, for comparison:
+        plain = store.fruits(include_picked=True, include_lost=False, bias_sigma_m=0.0)
         lost = [f for f in store.fruits(include_lost=True) if f.status == "lost"]
         views = store.views()
         elapsed = time.perf_counter() - t0
         mapper.optimize_batch()  # the offline optimum, for comparison
         batch = score_map(store.fruits(include_picked=True, include_lost=False), centres)
     score = score_map(fruits, centres)
-    # the same with association's model σ (unmodelled, view-correlated centre bias) added to each
-    # fused covariance: what a bias floor in fusion would give
-    import dataclasses
-    floor = (mapper.config.association.model_sigma_m ** 2) * np.eye(3)
-    score_floor = score_map([dataclasses.replace(f, covariance=f.covariance + floor) for f in fruits], centres)
+    score_plain = score_map(plain, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
     depth = []
     for r, c in score["matched"]:
@@ -145,7 +144,7 @@ def evaluate(root: Path, method: str) -> dict:
         "best_view_rms_mm": 1000 * min(per_view_rms) if per_view_rms else float("nan"),
         "single_depth_pct": 100 * float(np.mean(single_depth)) if single_depth else float("nan"),
         "fused_depth_pct": 100 * float(np.mean(depth)) if depth else float("nan"),
-        "within_3sigma": score["within_3sigma"], "within_3sigma_bias_floor": score_floor["within_3sigma"],
+        "within_3sigma": score["within_3sigma"], "within_3sigma_plain_marginal": score_plain["within_3sigma"],
         "pose_t_reported_mm": 1000 * float(np.mean(rep_t)), "pose_t_fused_mm": 1000 * float(np.mean(fus_t)),
         "pose_r_reported_deg": float(np.mean(rep_r)), "pose_r_fused_deg": float(np.mean(fus_r)),
         "mean_update_ms": 1000 * float(np.mean(update)), "map_seconds": elapsed,
