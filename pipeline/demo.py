@@ -78,7 +78,7 @@ class DemoConfig:
     n_fruits: int | None = None
     n_views: int | None = None
     scale: float = 1.0
-    method: str = "both"
+    method: str = "best"  # stereo where a fruit is matched in both images, else statistical (as `citrusmap map`)
     neighbour_radius_m: float = 0.15
     displacement_m: tuple[float, float] = (0.01, 0.03)
     view_distance_m: float | None = None
