@@ -370,8 +370,8 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     for msg in log.messages:
         echo(msg)
     pconf = PerceptionConfig(method=config.method, keep_masks=True)
-    from .segment import load_model
-    model = load_model(config.detector)
+    from .segment import model_for_session
+    model = model_for_session(session_dir, config.detector)
     result = DemoResult(out, 0.0, len(truth0))
     result.skipped_views = list(manifest.get("skipped_views", []))
     detections_by_view: dict[str, np.ndarray] = {}
@@ -436,10 +436,19 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                                   [r for r in truth_views if r["view"] in {v.id for v in scan_views}],
                                   statuses=("confirmed", "tentative", "picked"),
                                   detections_by_view={v.id: detections_by_view[v.id] for v in scan_views})
+                # the fused part of the map alone: tentative fruit are single-view estimates
+                ev_confirmed = evaluate_map(scan_fruits, truth0, scan_views, session.rig, None,
+                                            statuses=("confirmed", "picked"))
+            sc = ev_confirmed.summary()
+            ev.extra["mean depth error, confirmed fruit only"] = (
+                f"{sc.get('depth_error_pct', float('nan')):.3f} % over {sc['n_matched']} fruit "
+                f"(max {sc.get('depth_error_pct_max', float('nan')):.2f} %)")
             result.summary = ev.summary()
+            result.summary["depth_error_pct_confirmed"] = sc.get("depth_error_pct", float("nan"))
             s = result.summary
             echo(f"scan mapped: {s['n_map']} fruit in the map for {s['n_truth']} true fruit; mean depth error "
-                 f"{s.get('depth_error_pct', float('nan')):.3f} %")
+                 f"{s.get('depth_error_pct', float('nan')):.3f} % ({s['depth_error_pct_confirmed']:.3f} % over "
+                 f"confirmed fruit)")
             manifest["stage"] = "mapped"
             _write_manifest(out, manifest)
 

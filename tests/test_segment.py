@@ -116,3 +116,17 @@ def test_default_model_ships_and_segments_edge_cases():
     assert isinstance(model, LDAModel) and model.training.get("images")
     for img in (np.zeros((0, 0, 3), np.uint8), np.zeros((1, 1, 3), np.uint8), np.full((5, 7), 255, np.uint8)):
         assert segment(img, model).shape == img.shape[:2]
+
+
+def test_model_for_session_picks_the_simulator_model_for_simulated_sessions(tmp_path):
+    from pipeline.segment import load_model, model_for_session
+
+    real = tmp_path / "real"
+    real.mkdir()
+    sim = tmp_path / "sim"
+    sim.mkdir()
+    (sim / "simulation.yaml").write_text("scenario: canopy\n")
+    assert model_for_session(real) is load_model(None)  # models are cached per file
+    assert model_for_session(sim) is load_model("sim")
+    assert model_for_session(sim) is not load_model(None)
+    assert model_for_session(sim, "default") is load_model("default")
