@@ -1,6 +1,6 @@
 """Draw what a citrusmap ``.rrd`` recording holds, as PNGs (for docs, and where no viewer runs).
 
-The figures are made from the recording itself (read back with ``rerun.chunk.RrdReader``),
+The figures are made from the recording itself (read back by :func:`pipeline.rerun_log.read_rows`, Rerun's own reader),
 so they show exactly what the viewer shows: a camera image with its segmentation mask and
 fitted ellipses, and the map (3σ ellipsoids coloured by status, fruit outlines, ids), the
 truth, the canopy cloud, the camera poses and the plan with its order, in 3D and from above.
@@ -13,33 +13,7 @@ import cv2
 import numpy as np
 
 from .frames import quaternion_to_matrix
-
-_TIMELESS = ("rerun.controls.RowId", "log_time", "log_tick", "view", "pick")
-
-
-def read_rows(path: str | Path, prefix: str = "/world") -> dict[str, list[tuple]]:
-    """All rows of entities under ``prefix``: {entity: [(view, pick, row id, {component: value})]}."""
-    from rerun.chunk import RrdReader
-
-    out: dict[str, list[tuple]] = {}
-    for chunk in RrdReader(str(path)).stream():
-        e = chunk.entity_path
-        if not e.startswith(prefix):
-            continue
-        b = chunk.to_record_batch()
-        names = [n for n in b.schema.names if n not in _TIMELESS]
-        views = b.column("view").to_pylist() if "view" in b.schema.names else [-1] * b.num_rows
-        picks = b.column("pick").to_pylist() if "pick" in b.schema.names else [-1] * b.num_rows
-        rids = b.column("rerun.controls.RowId").to_pylist()
-        cols = {n: b.column(n).to_pylist() for n in names}
-        for k in range(b.num_rows):
-            comps = {n: cols[n][k] for n in names if cols[n][k] is not None}
-            out.setdefault(e, []).append((views[k] if views[k] is not None else -1,
-                                          picks[k] if picks[k] is not None else -1, rids[k], comps))
-    for rows in out.values():
-        rows.sort(key=lambda r: (r[0], r[1], r[2]))
-    return out
-
+from .rerun_log import read_rows
 
 def latest_at(rows: list[tuple], view: int | None = None) -> dict:
     """Latest value of each component at ``view`` on the view timeline (None: the end); a Clear

@@ -367,8 +367,42 @@ class RerunLog:
         self.close()
 
 
-def read_recording_summary(path: str | Path) -> dict:
+_INDEX_COLUMNS = ("rerun.controls.RowId", "log_time", "log_tick", "view", "pick")
+
+
+def read_rows(path: str | Path, prefix: str = "/world") -> dict[str, list[tuple]]:
     """Read an ``.rrd`` back with Rerun's own reader (``rerun.chunk.RrdReader``).
+
+    Returns
+    -------
+    {entity: [(view, pick, row id, {component: value})]} for the entities under ``prefix``,
+    each list in timeline order (``view``, then ``pick``, then logging order; -1 where a row
+    has no time on that timeline).
+    """
+    from rerun.chunk import RrdReader
+
+    out: dict[str, list[tuple]] = {}
+    for chunk in RrdReader(str(path)).stream():
+        e = chunk.entity_path
+        if not e.startswith(prefix):
+            continue
+        b = chunk.to_record_batch()
+        names = [n for n in b.schema.names if n not in _INDEX_COLUMNS and not n.startswith("rerun.controls")]
+        views = b.column("view").to_pylist() if "view" in b.schema.names else [-1] * b.num_rows
+        picks = b.column("pick").to_pylist() if "pick" in b.schema.names else [-1] * b.num_rows
+        rids = b.column("rerun.controls.RowId").to_pylist()  # time-ordered, breaks ties
+        cols = {n: b.column(n).to_pylist() for n in names}
+        for k in range(b.num_rows):
+            comps = {n: cols[n][k] for n in names if cols[n][k] is not None}
+            out.setdefault(e, []).append((views[k] if views[k] is not None else -1,
+                                          picks[k] if picks[k] is not None else -1, rids[k], comps))
+    for rows in out.values():
+        rows.sort(key=lambda r: (r[0], r[1], r[2]))
+    return out
+
+
+def read_recording_summary(path: str | Path) -> dict:
+    """What an ``.rrd`` holds, from :func:`read_rows`.
 
     Returns
     -------
@@ -376,29 +410,13 @@ def read_recording_summary(path: str | Path) -> dict:
     value}}), and ``last`` ({entity: {component: value of the latest row: highest ``view``,
     then ``pick``, then logging order}}).  Used by tests and by the demo's report.
     """
-    from rerun.chunk import RrdReader
-
     rows: dict[str, dict[str, int]] = {}
-    last: dict[str, dict[str, tuple]] = {}
-    for chunk in RrdReader(str(path)).stream():
-        batch = chunk.to_record_batch()
-        entity = chunk.entity_path
-        names = batch.schema.names
-        views = batch.column("view").to_pylist() if "view" in names else [None] * batch.num_rows
-        picks = batch.column("pick").to_pylist() if "pick" in names else [None] * batch.num_rows
-        row_ids = batch.column("rerun.controls.RowId").to_pylist()  # time-ordered, breaks ties
-        for name in names:
-            if name.startswith("rerun.controls") or name in ("log_time", "log_tick", "view", "pick"):
-                continue
-            values = batch.column(name).to_pylist()
-            ent_rows = rows.setdefault(entity, {})
-            ent_last = last.setdefault(entity, {})
-            for v, p, rid, value in zip(views, picks, row_ids, values):
-                if value is None:
-                    continue
-                ent_rows[name] = ent_rows.get(name, 0) + 1
-                key = (v if v is not None else -1, p if p is not None else -1, rid)
-                if name not in ent_last or key >= ent_last[name][0]:
-                    ent_last[name] = (key, value)
-    return {"entities": set(rows), "rows": rows,
-            "last": {e: {c: kv[1] for c, kv in comps.items()} for e, comps in last.items()}}
+    last: dict[str, dict] = {}
+    for entity, entity_rows in read_rows(path, prefix="").items():
+        counts = rows.setdefault(entity, {})
+        latest = last.setdefault(entity, {})
+        for _view, _pick, _rid, comps in entity_rows:  # already in timeline order
+            for name, value in comps.items():
+                counts[name] = counts.get(name, 0) + 1
+                latest[name] = value
+    return {"entities": {e for e, c in rows.items() if c}, "rows": rows, "last": last}
