@@ -41,7 +41,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .observation import Detection
-from .rig import Camera, StereoRig
+from .rig import Camera, Rectification, StereoRig, rectify
 
 
 # --------------------------------------------------------------------------- fruit model
@@ -360,51 +360,17 @@ def statistical_estimate(det: Detection, camera: Camera, fruit: FruitModel = DEF
 
 
 # --------------------------------------------------------------------------- rectification
-@dataclass
-class RectifiedRig:
-    """The rectification this module needs: ``R1, R2`` (3×3), ``P1, P2`` (3×4), ``Q`` (4×4).
-
-    Built from H1's :func:`pipeline.rig.rectify` when available, else from
-    ``cv2.stereoRectify`` with the same defaults (zero disparity at infinity, alpha 0).
-    """
-
-    R1: np.ndarray
-    R2: np.ndarray
-    P1: np.ndarray
-    P2: np.ndarray
-    Q: np.ndarray
-
-    @property
-    def f(self) -> float:
-        return float(self.P1[0, 0])
-
-    @property
-    def baseline(self) -> float:
-        return float(-self.P2[0, 3] / self.P2[0, 0])
+_RECT_CACHE: dict[int, tuple[StereoRig, Rectification]] = {}
 
 
-_RECT_CACHE: dict[int, tuple[StereoRig, RectifiedRig]] = {}
-
-
-def rectified_rig(rig: StereoRig) -> RectifiedRig:
-    """Rectification of ``rig`` (cached per rig object)."""
+def rectified_rig(rig: StereoRig) -> Rectification:
+    """:func:`pipeline.rig.rectify` of ``rig``, cached per rig object (views share one rig)."""
     hit = _RECT_CACHE.get(id(rig))
     if hit is not None and hit[0] is rig:
         return hit[1]
     if rig.right is None:
         raise ValueError("stereo needs a rig with a right camera")
-    rect = None
-    try:
-        from .rig import rectify  # H1's rectification, when it exists
-        r = rectify(rig)
-        rect = RectifiedRig(*(np.asarray(getattr(r, k), float) for k in ("R1", "R2", "P1", "P2", "Q")))
-    except (ImportError, AttributeError):
-        rect = None
-    if rect is None:
-        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-            rig.left.K, rig.left.D, rig.right.K, rig.right.D, rig.image_size, rig.R,
-            np.asarray(rig.T, float).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
-        rect = RectifiedRig(R1, R2, P1, P2, Q)
+    rect = rectify(rig)
     _RECT_CACHE[id(rig)] = (rig, rect)
     return rect
 
@@ -449,7 +415,7 @@ class MatchGates:
 
 
 def match_costs(left_rect: np.ndarray, right_rect: np.ndarray, left_major: np.ndarray,
-                right_major: np.ndarray, rect: RectifiedRig, gates: MatchGates = MatchGates(),
+                right_major: np.ndarray, rect: Rectification, gates: MatchGates = MatchGates(),
                 left_sigma=None, right_sigma=None, row_base_px: float = 0.2,
                 expected_disparity=None, expected_disparity_sigma=None) -> np.ndarray:
     """Cost matrix (N_left, N_right): the sum of squared normalised residuals; ``inf`` where a
@@ -468,7 +434,7 @@ def match_costs(left_rect: np.ndarray, right_rect: np.ndarray, left_major: np.nd
     rm = np.maximum(np.asarray(right_major, float), 1e-6)
     max_d = gates.max_disparity_px
     if max_d is None:
-        max_d = rect.f * rect.baseline / gates.min_range_m
+        max_d = rect.fx * rect.baseline / gates.min_range_m
     # the two rectified principal points may differ (cx1 − cx2 offset of P2)
     offset = float(rect.P1[0, 2] - rect.P2[0, 2])
     disparity = L[:, None, 0] - R[None, :, 0] - offset
@@ -524,12 +490,12 @@ def match_greedy(cost: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-def expected_disparity(det: Detection, camera: Camera, rect: RectifiedRig, fruit: FruitModel,
+def expected_disparity(det: Detection, camera: Camera, rect: Rectification, fruit: FruitModel,
                        noise: NoiseModel) -> tuple[float, float]:
     """Disparity (rectified px) and its σ predicted by a left detection's statistical range."""
     est = statistical_estimate(det, camera, fruit, "cone", noise)
     z = float((rect.R1 @ est.p)[2])
-    d = rect.f * rect.baseline / z
+    d = rect.fx * rect.baseline / z
     rel = est.range_sigma_m / est.range_m
     return d, d * rel + 0.5
 
@@ -549,8 +515,8 @@ def match_detections(left: list[Detection], right: list[Detection], rig: StereoR
     Lr = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)
     Rr = ideal_to_rectified(np.array([d.centroid for d in right]), rig.right.K, rect.R2, rect.P2)
     # compare sizes in rectified pixels (focal lengths may differ between the cameras)
-    kl = rect.f / (0.5 * (rig.left.fx + rig.left.fy))
-    kr = rect.f / (0.5 * (rig.right.fx + rig.right.fy))
+    kl = rect.fx / (0.5 * (rig.left.fx + rig.left.fy))
+    kr = rect.fx / (0.5 * (rig.right.fx + rig.right.fy))
     lm = np.array([d.semi_axes[0] for d in left]) * kl
     rm = np.array([d.semi_axes[0] for d in right]) * kr
     if noise is None:
@@ -607,14 +573,14 @@ def triangulate_opencv(uv_left_ideal, uv_right_ideal, rig: StereoRig) -> np.ndar
     return (X[:3] / X[3]).ravel()
 
 
-def rectified_point(stereo_px, rect: RectifiedRig) -> np.ndarray:
+def rectified_point(stereo_px, rect: Rectification) -> np.ndarray:
     """3D point (3,) in the rectified left frame from rectified (u_left, u_right, v) via Q."""
     uL, uR, v = (float(x) for x in stereo_px)
     X = rect.Q @ np.array([uL, v, uL - uR, 1.0])
     return X[:3] / X[3]
 
 
-def rectified_covariance(stereo_px, stereo_sigma_px, rect: RectifiedRig) -> np.ndarray:
+def rectified_covariance(stereo_px, stereo_sigma_px, rect: Rectification) -> np.ndarray:
     """First-order covariance (3×3, rectified left frame) of the point from (u_left, u_right, v).
 
     ``X_h = Q [u, v, d, 1]ᵀ``, ``p = X_h[:3] / X_h[3]``, ``d = u_left − u_right``.
