@@ -90,8 +90,8 @@ class DemoConfig:
     replan_move_m: float = 0.005  # a fruit moving less than this keeps its planned approach
     plan_statuses: tuple[str, ...] = ("confirmed",)  # which map fruit the robot reaches for
     max_sweeps: int = 2  # whole-tree sweeps when the plan is done (fruit hidden before come into view)
-    sweep_views: int = 4  # views per sweep, spread over the scan
-    sweep_shift_m: float = 0.05  # sweep viewpoints sit this far beside the scan's (alternating sides)
+    sweep_views: int = 6  # views per sweep, spread over the scan
+    sweep_shift_m: float = 0.12  # sweep viewpoints sit this far beside the scan's (alternating sides)
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:
