@@ -151,8 +151,12 @@ class PathPlanner:
     def _to_array(self, path) -> np.ndarray:
         return np.array([[path.getState(i)[j] for j in range(3)] for i in range(path.getStateCount())])
 
-    def simplify(self, waypoints: np.ndarray, time_limit: float = 0.05) -> np.ndarray:
-        """Shorten a free polyline with OMPL's PathSimplifier (result re-validated by the caller)."""
+    def simplify(self, waypoints: np.ndarray) -> np.ndarray:
+        """Shorten a free polyline with OMPL's PathSimplifier (result re-validated by the caller).
+
+        ``simplifyMax`` runs until the path stops improving rather than for a time budget, so a
+        seeded run gives the same legs however loaded the machine is.
+        """
         from ompl import geometric as og
 
         w = np.asarray(waypoints, float)
@@ -161,7 +165,7 @@ class PathPlanner:
         path = og.PathGeometric(self.si)
         for p in w:
             path.append(self._state(p))
-        og.PathSimplifier(self.si).simplify(path, float(time_limit))
+        og.PathSimplifier(self.si).simplifyMax(path)
         out = self._to_array(path)
         out[0], out[-1] = w[0], w[-1]
         return out
