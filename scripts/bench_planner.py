@@ -3,7 +3,7 @@
 
     .venv/bin/python scripts/bench_planner.py --tsplib ../shared/data/tsplib
     .venv/bin/python scripts/bench_planner.py --canopy 25,50,100
-    .venv/bin/python scripts/bench_planner.py --canopy 50 --sim      # H2's 'canopy' scenario + SGBM cloud
+    .venv/bin/python scripts/bench_planner.py --canopy 50 --sim      # the simulator's 'canopy' scenario + SGBM cloud
     .venv/bin/python scripts/bench_planner.py --chain 25,50,100 --reuse  # simulate → citrusmap map → plan
     .venv/bin/python scripts/bench_planner.py --backends
 
@@ -147,7 +147,7 @@ def _simulated(n: int, seed: int, workdir: Path, reuse: bool) -> Path:
 
 
 def sim_inputs(n: int, seed: int, workdir: Path, reuse: bool = False, carve: bool = True):
-    """H2's 'canopy' scenario: ground-truth fruit as MapFruits + the SGBM canopy cloud."""
+    """The simulator's 'canopy' scenario: ground-truth fruit as MapFruits + the SGBM canopy cloud."""
     from fusion.model import MapFruit
     from pipeline.session import load_session, read_ground_truth
     from planning.cloud import canopy_cloud_from_session, remove_fruit_points
