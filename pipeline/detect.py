@@ -104,23 +104,37 @@ def ramanujan_perimeter(a: float, b: float) -> float:
     return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
 
 
-def conic_to_ellipse(conic: np.ndarray):
-    """(a, b, c, d, f, g) of ax²+bxy+cy²+2dx+2fy+g=0 → (centre (2,), semi-axes (2,) major first,
-    angle of the major axis, radians) or None when the conic is not a real ellipse."""
-    a, b, c, d, f, g = [float(v) for v in conic]
-    M = np.array([[a, b / 2], [b / 2, c]])
-    det = np.linalg.det(M)
+def conic_to_ellipse(conic):
+    """Centre, semi-axes and angle of the ellipse ``ax² + bxy + cy² + 2dx + 2fy + g = 0``.
+
+    Parameters
+    ----------
+    conic : (6,) coefficients ``(a, b, c, d, f, g)``, or the symmetric (3, 3) conic matrix
+        ``[[a, b/2, d], [b/2, c, f], [d, f, g]]`` (any scale, either sign).
+
+    Returns
+    -------
+    (centre (2,), semi-axes (2,) major first, angle of the major axis in [−π/2, π/2)), or None
+    when the conic is not a real ellipse.
+    """
+    C = np.asarray(conic, float)
+    if C.shape != (3, 3):
+        a, b, c, d, f, g = C.ravel()
+        C = np.array([[a, b / 2, d], [b / 2, c, f], [d, f, g]])
+    C = (C + C.T) / 2
+    A2, v = C[:2, :2], C[:2, 2]
+    det = np.linalg.det(A2)
     if not np.isfinite(det) or det <= 0:
         return None
-    centre = np.linalg.solve(M, [-d, -f])
-    k = -(g + d * centre[0] + f * centre[1])  # value of the form at the centre, negated
-    evals, evecs = np.linalg.eigh(M / k) if k != 0 else (None, None)
-    if evals is None or np.any(evals <= 0):
+    centre = -np.linalg.solve(A2, v)
+    f0 = C[2, 2] + v @ centre  # value of the form at the centre
+    if f0 == 0:
+        return None
+    evals, evecs = np.linalg.eigh(A2 / -f0)
+    if np.any(evals <= 0):
         return None
     axes = 1.0 / np.sqrt(evals)  # ascending eigenvalues → descending axes
-    major = evecs[:, 0]
-    angle = float(np.arctan2(major[1], major[0]))
-    return centre, axes, _wrap_angle(angle)
+    return centre, axes, _wrap_angle(float(np.arctan2(evecs[1, 0], evecs[0, 0])))
 
 
 def fit_conic_thesis(points: np.ndarray):

@@ -41,16 +41,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .observation import Detection
-from .rig import Camera, Rectification, StereoRig, rectify
+from .detect import ramanujan_perimeter
+from .rig import Camera, Rectification, StereoRig, ideal_to_rectified, rectify
 
 
 # --------------------------------------------------------------------------- fruit model
-def ramanujan_perimeter(a: float, b: float) -> float:
-    """Ramanujan's second approximation of an ellipse's perimeter (same unit as a, b)."""
-    h = ((a - b) / (a + b)) ** 2
-    return math.pi * (a + b) * (1 + 3 * h / (10 + math.sqrt(4 - 3 * h)))
-
-
 @dataclass
 class FruitModel:
     """What is known about the fruit's size (metres).
@@ -152,29 +147,6 @@ def ellipse_to_conic(centroid, semi_axes, angle) -> np.ndarray:
     C[:2, 2] = C[2, :2] = -A2 @ t
     C[2, 2] = t @ A2 @ t - 1.0
     return C
-
-
-def conic_to_ellipse(C: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centre (2,), semi-axes (major, minor) (2,) and major-axis angle (rad) of an ellipse conic.
-
-    Raises ValueError if C is not a real ellipse.
-    """
-    C = np.asarray(C, float)
-    C = (C + C.T) / 2
-    A2, b = C[:2, :2], C[:2, 2]
-    if np.linalg.det(A2) <= 0:
-        raise ValueError("conic is not an ellipse")
-    centre = -np.linalg.solve(A2, b)
-    f0 = C[2, 2] + b @ centre
-    w, V = np.linalg.eigh(A2 / -f0)
-    if np.any(w <= 0):
-        raise ValueError("conic is an imaginary ellipse")
-    # smallest eigenvalue ↔ largest semi-axis
-    axes = 1.0 / np.sqrt(w)
-    major_dir = V[:, 0]
-    angle = math.atan2(major_dir[1], major_dir[0])
-    angle = (angle + math.pi / 2) % math.pi - math.pi / 2
-    return centre, np.array([axes[0], axes[1]]), angle
 
 
 @dataclass
@@ -375,14 +347,6 @@ def rectified_rig(rig: StereoRig) -> Rectification:
     return rect
 
 
-def ideal_to_rectified(uv_ideal, K: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Map (N,2) ideal pixels of camera K to rectified pixels (rotation R, projection P)."""
-    uv = np.asarray(uv_ideal, float).reshape(-1, 1, 2)
-    if uv.shape[0] == 0:
-        return np.zeros((0, 2))
-    return cv2.undistortPoints(uv, K, None, R=R, P=P).reshape(-1, 2)
-
-
 def rays_to_rectified(rays: np.ndarray, R: np.ndarray, P: np.ndarray) -> np.ndarray:
     """Rectified pixels (N,2) of camera-frame ray directions (N,3)."""
     d = np.asarray(rays, float).reshape(-1, 3) @ R.T
@@ -512,8 +476,8 @@ def match_detections(left: list[Detection], right: list[Detection], rig: StereoR
     if not left or not right:
         return []
     rect = rectified_rig(rig)
-    Lr = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)
-    Rr = ideal_to_rectified(np.array([d.centroid for d in right]), rig.right.K, rect.R2, rect.P2)
+    Lr = ideal_to_rectified(rect, np.array([d.centroid for d in left]).reshape(-1, 2), "left")
+    Rr = ideal_to_rectified(rect, np.array([d.centroid for d in right]).reshape(-1, 2), "right")
     # compare sizes in rectified pixels (focal lengths may differ between the cameras)
     kl = rect.fx / (0.5 * (rig.left.fx + rig.left.fy))
     kr = rect.fx / (0.5 * (rig.right.fx + rig.right.fy))

@@ -390,6 +390,8 @@ def ideal_to_rectified(rect: Rectification, uv_ideal: np.ndarray, camera: str = 
     cam = rect.rig.camera(camera)
     R, P = (rect.R1, rect.P1) if camera == "left" else (rect.R2, rect.P2)
     uv = np.asarray(uv_ideal, float).reshape(-1, 1, 2)
+    if len(uv) == 0:
+        return np.zeros((0, 2))
     return cv2.undistortPoints(uv, cam.K, None, R=R, P=P).reshape(-1, 2)
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .estimate import conic_to_ellipse, ramanujan_perimeter
+from .detect import conic_to_ellipse, ramanujan_perimeter
 from .observation import Detection
 
 
@@ -28,7 +28,10 @@ def silhouette_ellipse(K, centre_cam, semi_axes, rotation=None):
     """
     P = np.asarray(K, float) @ np.hstack([np.eye(3), np.zeros((3, 1))])
     Cstar = P @ ellipsoid_dual_quadric(centre_cam, semi_axes, rotation) @ P.T
-    return conic_to_ellipse(np.linalg.inv(Cstar))
+    ellipse = conic_to_ellipse(np.linalg.inv(Cstar))
+    if ellipse is None:
+        raise ValueError("the ellipsoid's outline is not an ellipse (is it in front of the camera?)")
+    return ellipse
 
 
 def ellipsoid_detection(camera, centre_cam, semi_axes, rotation=None, name: str = "left",

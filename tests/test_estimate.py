@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, conic_to_ellipse, detection_cone,
+from pipeline.detect import conic_to_ellipse
+from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, detection_cone,
                                ellipse_to_conic, match_costs, match_detections, match_greedy, match_hungarian,
-                               ideal_to_rectified, order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
+                               order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
                                rectified_rig, statistical_estimate, stereo_estimate, triangulate_pixels)
-from pipeline.rig import thesis_rig
+from pipeline.rig import ideal_to_rectified, thesis_rig
 from pipeline.silhouette import ellipsoid_detection
 
 SPHERE = FruitModel(semi_axes=(0.0445, 0.0445, 0.0445))
@@ -171,7 +172,7 @@ def test_size_prior_keeps_same_row_fruit_apart(rig):
         d.visible_fraction = 0.8
     # the two fruit's rows differ by ~1.6 px after rectification: swap the left rows
     rect = rectified_rig(rig)
-    rows = ideal_to_rectified(np.array([d.centroid for d in left]), rig.left.K, rect.R1, rect.P1)[:, 1]
+    rows = ideal_to_rectified(rect, np.array([d.centroid for d in left]), "left")[:, 1]
     dv = rows[1] - rows[0]
     left[0].centroid = left[0].centroid + [0, dv]
     left[1].centroid = left[1].centroid - [0, dv]
