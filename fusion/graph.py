@@ -29,12 +29,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from pipeline.rig import StereoRig
+from pipeline.rig import StereoRig, rectify
 
 EXACT_POSE_SIGMA = (1e-6, 1e-6)  # (metres, radians) for views reported without pose_sigma
 LANDMARK_PRIOR_SIGMA = 1.0  # metres: weak prior of a new landmark at its initial estimate
@@ -67,47 +66,15 @@ class RigModel:
         return gtsam.Pose3(self.left_T_rect)
 
 
-def rectification(rig: StereoRig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(R1, P1, P2)`` of the rectified pair, the same rectification perception uses.
-
-    Prefers ``pipeline.rig.rectify`` when that exists, else ``cv2.stereoRectify`` with zero
-    disparity at infinity and alpha 0.
-    """
-    try:
-        from pipeline.rig import rectify  # type: ignore[attr-defined]
-    except ImportError:
-        rectify = None
-    if rectify is not None:
-        r = rectify(rig)
-        return (np.asarray(_field(r, "R1", 0)), np.asarray(_field(r, "P1", 2)),
-                np.asarray(_field(r, "P2", 3)))
-    R1, _R2, P1, P2, *_ = cv2.stereoRectify(
-        rig.left.K, rig.left.D, rig.right.K, rig.right.D, rig.image_size, rig.R,
-        np.asarray(rig.T, float).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
-    return R1, P1, P2
-
-
-def _field(obj, name, index):
-    if hasattr(obj, name):
-        return getattr(obj, name)
-    if isinstance(obj, dict):
-        return obj[name]
-    return obj[index]
-
-
 def rig_model(rig: StereoRig) -> RigModel:
     """Build the :class:`RigModel` of ``rig`` (rectifying it when it has a right camera)."""
     K = rig.left.K
     K_left = gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
     if rig.right is None:
         return RigModel(K_left, None, np.eye(4), rig.left.width, rig.left.height)
-    R1, P1, P2 = rectification(rig)
-    fx, fy, cx, cy = P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2]
-    baseline = -P2[0, 3] / P2[0, 0]
-    left_T_rect = np.eye(4)
-    left_T_rect[:3, :3] = np.asarray(R1).T  # X_rect = R1 · X_left
-    return RigModel(K_left, gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, baseline), left_T_rect,
-                    rig.left.width, rig.left.height)
+    rect = rectify(rig)  # the same rectification perception measures stereo_px in
+    return RigModel(K_left, gtsam.Cal3_S2Stereo(rect.fx, rect.fy, 0.0, rect.cx_left, rect.cy, rect.baseline),
+                    rect.left_T_rect, rig.left.width, rig.left.height)
 
 
 @dataclass

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.frames import invert_transform, look_at, make_transform, transform_points
+from pipeline.frames import invert_transform, look_at, transform_points
 from pipeline.observation import Detection, Observation
-from pipeline.rig import StereoRig
+from pipeline.rig import StereoRig, rectify
 from pipeline.session import PoseSigma, View
+from pipeline.sim.scenarios import perturb_pose  # noqa: F401  (how a robot reports a pose: the simulator's model)
 
-from .graph import rectification
 
 
 def _numeric_jacobian(f, x: np.ndarray, h: float = 1e-4) -> np.ndarray:
@@ -25,14 +25,6 @@ def _numeric_jacobian(f, x: np.ndarray, h: float = 1e-4) -> np.ndarray:
         d[k] = h
         J[:, k] = (f(x + d) - f(x - d)) / (2 * h)
     return J
-
-
-def perturb_pose(world_T_left: np.ndarray, sigma: PoseSigma, rng: np.random.Generator) -> np.ndarray:
-    """A reported pose: the true one times a random right perturbation of 1-σ ``sigma``."""
-    import cv2
-
-    dR, _ = cv2.Rodrigues(rng.normal(0.0, sigma.r, 3))
-    return world_T_left @ make_transform(dR, rng.normal(0.0, sigma.t, 3))
 
 
 def orbit_views(n: int, target: np.ndarray, distance: float, spread_rad: float, rng: np.random.Generator,
@@ -69,9 +61,9 @@ def synthetic_observations(view: View, true_world_T_left: np.ndarray, centers_wo
     p_left_all = transform_points(invert_transform(true_world_T_left), centers_world)
     stereo = method == "stereo" and rig.right is not None
     if stereo:
-        R1, P1, P2 = rectification(rig)
-        sfx, sfy, scx, scy = P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2]
-        b = -P2[0, 3] / P2[0, 0]
+        rect = rectify(rig)
+        R1 = rect.R1
+        sfx, sfy, scx, scy, b = rect.fx, rect.fy, rect.cx_left, rect.cy, rect.baseline
     obs, truth = [], []
     for n, p in enumerate(p_left_all):
         if p[2] < min_depth:
