@@ -529,7 +529,7 @@ def _merge_elongated(arcs, pts, max_aspect: float):
 
 def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
     """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc."""
-    from .arcs import CONTOUR_SPACING_PX, extract_arcs, refine_circles
+    from .arcs import extract_arcs, refine_circles
 
     sx, sy = px_scale
     k = 0.5 * (sx + sy)

@@ -34,7 +34,7 @@ through the rectified model ``Z = f·B/d``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np

@@ -43,7 +43,6 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from .frames import invert_transform
 
 #: RGBA colours by fruit status.
 STATUS_COLORS = {

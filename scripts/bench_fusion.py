@@ -95,7 +95,6 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    import gtsam  # noqa: F401
     return (f"{cpu}, {os.cpu_count()} logical cores (shared with other jobs), Python {platform.python_version()}, "
             f"{platform.system()} {platform.release()}")
 

@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "scripts"))
 
 from pipeline.perceive import PerceptionConfig, perceive_images  # noqa: E402
-from pipeline.rig import rectify, rectify_images, thesis_rig  # noqa: E402
+from pipeline.rig import rectify, rectify_images  # noqa: E402
 
 
 def cpu_model() -> str:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fusion.model import MapFruit
-from pipeline.evaluate import (CHI2_3DOF_3SIGMA, detection_scores, evaluate_map, match_points,
+from pipeline.evaluate import (detection_scores, evaluate_map, match_points,
                                read_truth_views, reference_view, report_markdown, write_plots)
 from pipeline.frames import look_at
 from pipeline.session import GroundTruthFruit, View

@@ -7,8 +7,7 @@ import pytest
 from fusion.associate import AssociationConfig
 from fusion.mapper import Mapper, MapperConfig
 from fusion.store import MapStore, MapStoreError
-from fusion.synthetic import orbit_views, perturb_pose, score_map, synthetic_observations, synthetic_scenario
-from pipeline.frames import transform_points
+from fusion.synthetic import orbit_views, score_map, synthetic_observations, synthetic_scenario
 from pipeline.rig import thesis_rig
 from pipeline.session import PoseSigma
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from fusion.export import CSV_HEADER, read_fruits_csv, write_json, write_ply
+from fusion.export import CSV_HEADER, read_fruits_csv
 from fusion.mapper import Mapper
 from fusion.store import MapStore, MapStoreError
 from fusion.synthetic import synthetic_scenario

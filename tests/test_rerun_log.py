@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from fusion.model import MapFruit
 from pipeline.frames import look_at, make_transform
