@@ -251,7 +251,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
     if not meta_path.is_file():
         raise SessionError(f"{meta_path}: session.yaml not found (is {root} a session folder?)")
     try:
-        meta = yaml.load(meta_path.read_text(), Loader=_YAML_LOADER)
+        meta = read_session_yaml(meta_path)
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise SessionError(f"{meta_path}: not valid YAML ({exc})") from None
     if not isinstance(meta, dict):
@@ -335,7 +335,7 @@ def validate_images(session: Session, show_progress: bool = True) -> None:
         view.load_right()
 
 
-class _SessionDumper(yaml.SafeDumper):
+class _SessionDumper(getattr(yaml, "CSafeDumper", yaml.SafeDumper)):  # libyaml when available
     """Writes short number lists in flow style (``t: [0.1, 0.0, 0.5]``), like the spec."""
 
 
@@ -352,32 +352,46 @@ def pose_to_yaml(world_T_left: np.ndarray) -> dict:
             "q": [float(x) for x in matrix_to_quaternion(world_T_left[:3, :3])]}
 
 
+def view_entry(view: dict) -> dict:
+    """One ``views`` entry of ``session.yaml`` from a dict with keys ``id``, ``left``, optional
+    ``right`` (paths relative to the session folder), ``world_T_left`` (4×4), optional
+    ``pose_sigma`` (:class:`PoseSigma`) and ``stamp``."""
+    entry = {"id": view["id"], "left": Path(view["left"]).as_posix()}
+    if view.get("right") is not None:
+        entry["right"] = Path(view["right"]).as_posix()
+    if view.get("stamp") is not None:
+        entry["stamp"] = float(view["stamp"])
+    entry["pose"] = pose_to_yaml(view["world_T_left"])
+    if view.get("pose_sigma") is not None:
+        entry["pose_sigma"] = {"t": float(view["pose_sigma"].t), "r": float(view["pose_sigma"].r)}
+    return entry
+
+
+def write_session_yaml(path: str | Path, meta: dict) -> None:
+    """Write a ``session.yaml`` mapping atomically: a reader sees the old file or the new one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(yaml.dump(meta, Dumper=_SessionDumper, sort_keys=False, allow_unicode=True))
+    tmp.replace(path)
+
+
+def read_session_yaml(path: str | Path):
+    """The raw mapping of a ``session.yaml`` (no validation; :func:`load_session` validates)."""
+    return yaml.load(Path(path).read_text(), Loader=_YAML_LOADER)
+
+
 def write_session(root: str | Path, rig: StereoRig, views: list[dict],
                   ground_truth: list[GroundTruthFruit] | None = None) -> Path:
     """Write ``session.yaml``, ``calibration.yaml`` and (optionally) ``ground_truth.csv``.
 
-    ``views`` are dicts with keys ``id``, ``left``, optional ``right`` (paths relative to
-    ``root``; the images must be written by the caller), ``world_T_left`` (4×4), optional
-    ``pose_sigma`` (:class:`PoseSigma`) and ``stamp``.
+    ``views`` are dicts as :func:`view_entry` takes them; the images must be written by the
+    caller.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     save_calibration(rig, root / "calibration.yaml")
-    out_views = []
-    for v in views:
-        entry = {"id": v["id"], "left": str(v["left"])}
-        if v.get("right") is not None:
-            entry["right"] = str(v["right"])
-        if v.get("stamp") is not None:
-            entry["stamp"] = float(v["stamp"])
-        entry["pose"] = pose_to_yaml(v["world_T_left"])
-        if v.get("pose_sigma") is not None:
-            entry["pose_sigma"] = {"t": float(v["pose_sigma"].t), "r": float(v["pose_sigma"].r)}
-        out_views.append(entry)
-    meta = {"format": FORMAT, "calibration": "calibration.yaml", "views": out_views}
-    tmp = root / "session.yaml.tmp"
-    tmp.write_text(yaml.dump(meta, Dumper=_SessionDumper, sort_keys=False, allow_unicode=True))
-    tmp.replace(root / "session.yaml")  # a reader never sees a half-written file
+    meta = {"format": FORMAT, "calibration": "calibration.yaml", "views": [view_entry(v) for v in views]}
+    write_session_yaml(root / "session.yaml", meta)
     if ground_truth is not None:
         write_ground_truth(root / "ground_truth.csv", ground_truth)
     return root

@@ -14,7 +14,6 @@ format ignore them; see ``docs/session-format.md``, "Extensions"):
 from __future__ import annotations
 
 import csv
-import os
 import shutil
 from pathlib import Path
 
@@ -25,7 +24,8 @@ import yaml
 from ..frames import make_transform, matrix_to_quaternion, quaternion_to_matrix
 from ..progress import progress
 from ..rig import StereoRig, load_calibration
-from ..session import FORMAT, PoseSigma, pose_to_yaml, write_ground_truth, write_session, GroundTruthFruit
+from ..session import (FORMAT, GroundTruthFruit, PoseSigma, read_session_yaml, view_entry, write_ground_truth,
+                       write_session, write_session_yaml)
 from .render import RenderedView, fruit_visibility, render_view
 from .scenarios import ScenarioSpec, SimulationError, build_scenario, describe
 from .scene import Scene
@@ -33,8 +33,6 @@ from .scene import Scene
 POSES_FILE = "ground_truth_poses.csv"
 VIEWS_FILE = "ground_truth_views.csv"
 SIM_FILE = "simulation.yaml"
-_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml when available
-_YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 POSE_HEADER = ["view", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
 VIEW_HEADER = ["view", "camera", "fruit", "visible_fraction", "visible_px", "full_px", "u", "v"]
 OUTPUTS = ("session.yaml", "calibration.yaml", "ground_truth.csv", POSES_FILE, VIEWS_FILE, SIM_FILE)
@@ -192,7 +190,7 @@ def append_view(session_dir, scene: Scene, world_T_left: np.ndarray, *, view_id:
     meta_path = root / "session.yaml"
     if not meta_path.is_file():
         raise SimulationError(f"{meta_path}: session.yaml not found")
-    meta = yaml.load(meta_path.read_text(), Loader=_YAML_LOADER)  # C loader: a long session loads fast
+    meta = read_session_yaml(meta_path)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise SimulationError(f"{meta_path}: key 'format': not a {FORMAT} session")
     views = meta.get("views") or []
@@ -215,17 +213,10 @@ def append_view(session_dir, scene: Scene, world_T_left: np.ndarray, *, view_id:
     rv, left_rel, right_rel, rows = _render_and_write(root, scene, rig, view_id, world_T_left, seed, image_format)
     _append_csv(root / POSES_FILE, POSE_HEADER, [_pose_row(view_id, world_T_left)])
     _append_csv(root / VIEWS_FILE, VIEW_HEADER, [_view_row(r) for r in rows])
-    entry = {"id": view_id, "left": left_rel.as_posix()}
-    if right_rel is not None:
-        entry["right"] = right_rel.as_posix()
-    entry["stamp"] = float(stamp)
-    entry["pose"] = pose_to_yaml(world_T_left if reported_pose is None else np.asarray(reported_pose, float))
-    if pose_sigma is not None:
-        entry["pose_sigma"] = {"t": float(pose_sigma.t), "r": float(pose_sigma.r)}
+    entry = view_entry({"id": view_id, "left": left_rel, "right": right_rel, "stamp": stamp, "pose_sigma": pose_sigma,
+                        "world_T_left": world_T_left if reported_pose is None else np.asarray(reported_pose, float)})
     meta["views"] = views + [entry]
-    tmp = meta_path.with_suffix(".yaml.tmp")
-    tmp.write_text(yaml.dump(meta, Dumper=_YAML_DUMPER, sort_keys=False))
-    os.replace(tmp, meta_path)  # atomic: a crash leaves the old or the new session.yaml, never half
+    write_session_yaml(meta_path, meta)  # atomic: a crash leaves the old or the new session.yaml
     return view_id, rv
 
 
