@@ -53,8 +53,7 @@ def perceive_all(session, root: Path):
 
 
 def detector_model():
-    """Perception's shipped model, else the fallback of scripts/perception_eval.py (trained on a
-    rendered canopy view), said on stderr."""
+    """The shipped simulator model (scripts/perception_eval.py), named on stderr."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from perception_eval import detector_model as pick_model
 

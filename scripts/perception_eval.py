@@ -4,7 +4,6 @@ sessions, a detector model for them, and per-view estimates scored against the s
 Not part of the product (it reads the simulator's ground-truth files)."""
 from __future__ import annotations
 
-import csv
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +11,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from pipeline.frames import invert_transform, make_transform, quaternion_to_matrix, transform_points
+from pipeline.frames import invert_transform, transform_points
+from pipeline.sim import read_true_poses, read_view_visibility  # noqa: F401  (read_true_poses: for the scripts)
 
 REPO = Path(__file__).resolve().parents[1]
 # regenerate (point elsewhere, or delete) after the renderer or a scenario changes
@@ -30,43 +30,16 @@ def session_dir(name: str, seed: int, **overrides) -> Path:
 
 
 def detector_model():
-    """The shipped simulator model if present, else the default one, else an LDA trained here on
-    a rendered canopy view's id buffer (and say so)."""
-    from pipeline.segment import DetectorModelError, load_model
-    for name in ("sim", None):
-        try:
-            return load_model(name), f"configs/detector-{name or 'default'}.json"
-        except DetectorModelError:
-            continue
-    from pipeline.segment import pixels_from_mask, train_lda
-    from pipeline.sim import build_scenario, render_view
-    spec = build_scenario("canopy", 101, n_views=2)
-    fg, bg = [], []
-    for k, pose in enumerate(spec.true_poses):
-        rv = render_view(spec.scene, spec.rig, pose, k)
-        f, b = pixels_from_mask(rv.left, rv.fruit_ids_left >= 0, max_per_class=50_000)
-        fg.append(f)
-        bg.append(b)
-    return train_lda(np.vstack(fg), np.vstack(bg), "rgb"), "LDA trained on simulated canopy seed 101 (fallback)"
-
-
-def read_true_poses(root: Path) -> dict[str, np.ndarray]:
-    out = {}
-    with open(root / "ground_truth_poses.csv", newline="") as f:
-        for r in csv.DictReader(f):
-            R = quaternion_to_matrix([float(r[k]) for k in ("qw", "qx", "qy", "qz")])
-            out[r["view"]] = make_transform(R, [float(r[k]) for k in ("tx", "ty", "tz")])
-    return out
+    """The shipped simulator model and its file name (simulated sessions are what this scores)."""
+    from pipeline.segment import load_model
+    return load_model("sim"), "configs/detector-sim.json"
 
 
 def read_visibility(root: Path) -> dict[tuple[str, str, str], float]:
-    out = {}
-    p = root / "ground_truth_views.csv"
-    if p.is_file():
-        with open(p, newline="") as f:
-            for r in csv.DictReader(f):
-                out[(r["view"], r["camera"], r["fruit"])] = float(r["visible_fraction"])
-    return out
+    """{(view, camera, fruit): visible fraction} from ``ground_truth_views.csv`` ({} if absent)."""
+    if not (root / "ground_truth_views.csv").is_file():
+        return {}
+    return {(r["view"], r["camera"], r["fruit"]): r["visible_fraction"] for r in read_view_visibility(root)}
 
 
 @dataclass
