@@ -184,12 +184,35 @@ def sim_inputs(n: int, seed: int, workdir: Path, reuse: bool = False, carve: boo
                                   f"in {t_cloud:.1f} s, carve={carve}; {len(cloud)} after removing fruit points)")
 
 
-def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = False,
-                 carve: bool = True) -> list[dict]:
+def plan_and_replan(ws, fruits, start):
+    """Plan, then replan after picking the first fruit (as a picking robot would).
+
+    Returns (plan, replan or None, plan seconds, replan seconds or NaN, every leg of both valid
+    under dense 5 mm checks).
+    """
     import dataclasses
 
-    from planning.obstacles import Workspace
     from planning.planner import PickingPlanner, PlannerConfig
+
+    planner = PickingPlanner(ws, PlannerConfig())
+    t0 = time.perf_counter()
+    plan = planner.plan(fruits, start, compare=True)
+    t_plan = time.perf_counter() - t0
+    valid = all(ws.path_free(leg.waypoints, 0.005) for leg in plan.legs)
+    replan, t_replan = None, float("nan")
+    if plan.order:
+        picked = plan.order[0]
+        rest = [dataclasses.replace(f, status="picked") if f.id == picked else f for f in fruits]
+        t0 = time.perf_counter()
+        replan = planner.replan_after_pick(plan, picked, rest)
+        t_replan = time.perf_counter() - t0
+        valid &= all(ws.path_free(leg.waypoints, 0.005) for leg in replan.legs)
+    return plan, replan, t_plan, t_replan, valid
+
+
+def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = False,
+                 carve: bool = True) -> list[dict]:
+    from planning.obstacles import Workspace
 
     rows = []
     print("# canopy plans: lengths over the path-cost matrix incl. approaches (m); times in s")
@@ -198,17 +221,7 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = F
     for n in sizes:
         fruits, cloud, start, source = (sim_inputs(n, seed, workdir, reuse, carve) if use_sim else synthetic_inputs(n, seed))
         ws = Workspace(canopy=cloud, ee_radius=0.03)
-        planner = PickingPlanner(ws, PlannerConfig())
-        t0 = time.perf_counter()
-        plan = planner.plan(fruits, start, compare=True)
-        t_plan = time.perf_counter() - t0
-        valid = all(ws.path_free(l.waypoints, 0.005) for l in plan.legs)
-        picked = plan.order[0]
-        fr2 = [dataclasses.replace(f, status="picked") if f.id == picked else f for f in fruits]
-        t0 = time.perf_counter()
-        p2 = planner.replan_after_pick(plan, picked, fr2)
-        t_replan = time.perf_counter() - t0
-        valid &= all(ws.path_free(l.waypoints, 0.005) for l in p2.legs)
+        plan, p2, t_plan, t_replan, valid = plan_and_replan(ws, fruits, start)
         c = plan.comparison
         row = dict(source=source, n=n, planned=c["planned"], greedy=c["greedy"], scan=c["scan_order"],
                    final=plan.total_length, skipped=len(plan.skipped),
@@ -223,7 +236,8 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = F
         print(f"#   source: {source}; timings {({k: round(v, 3) for k, v in plan.timings.items()})}")
         for fid, reason in plan.skipped:
             print(f"#   skipped {fid}: {reason}")
-        print(f"#   replan timings {({k: round(v, 3) for k, v in p2.timings.items()})}")
+        if p2 is not None:
+            print(f"#   replan timings {({k: round(v, 3) for k, v in p2.timings.items()})}")
     return rows
 
 
@@ -231,14 +245,13 @@ def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
     """The real chain: simulate → ``citrusmap map`` (perception, fusion, canopy cloud) → plan from the map."""
     import argparse
     import contextlib
-    import dataclasses
     import io
     import re
 
     import pipeline.commands.map as map_cmd
     from fusion.store import MapStore
     from planning.obstacles import load_workspace_from_store
-    from planning.planner import ACTIVE_STATUSES, PickingPlanner, PlannerConfig
+    from planning.planner import ACTIVE_STATUSES
 
     print("# real chain: simulate -> citrusmap map -> plan from the map (lengths over the cost matrix incl. approaches)")
     print("n,true_fruit,mapped_active,map_s,cloud_s,cloud_pts,planned,skipped,planned_m,greedy_m,scan_m,"
@@ -263,19 +276,7 @@ def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
             fruits = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
             ws = load_workspace_from_store(store, fruits)
         start = np.vstack([f.seen_from for f in fruits if len(f.seen_from)]).mean(0)
-        planner = PickingPlanner(ws, PlannerConfig())
-        t0 = time.perf_counter()
-        plan = planner.plan(fruits, start, compare=True)
-        t_plan = time.perf_counter() - t0
-        valid = all(ws.path_free(l.waypoints, 0.005) for l in plan.legs)
-        t_replan = float("nan")
-        if plan.order:
-            picked = plan.order[0]
-            rest = [dataclasses.replace(f, status="picked") if f.id == picked else f for f in fruits]
-            t0 = time.perf_counter()
-            p2 = planner.replan_after_pick(plan, picked, rest)
-            t_replan = time.perf_counter() - t0
-            valid &= all(ws.path_free(l.waypoints, 0.005) for l in p2.legs)
+        plan, _, t_plan, t_replan, valid = plan_and_replan(ws, fruits, start)
         c = plan.comparison or {"planned": 0.0, "greedy": 0.0, "scan_order": 0.0}
         gain = lambda a, b: 100 * (1 - a / b) if b else float("nan")  # noqa: E731
         print(f"{n},{n},{len(fruits)},{t_map:.1f},{m.group(2) if m else ''},{m.group(1) if m else ''},"
