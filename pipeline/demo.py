@@ -9,9 +9,10 @@
 4. picking loop: take the plan's next fruit, mark it picked in the map, remove it from the
    simulated scene and move its neighbours 1–3 cm (branches spring back), render a view of
    the spot from the side the rig saw it from, append that view to the session, perceive and
-   ingest it, replan — until no planned fruit is left; then a sweep of a few views over the
-   whole tree (fruit hidden behind picked ones come into sight) and picking goes on while a
-   sweep brings new fruit (at most ``max_sweeps``);
+   ingest it, replan — until no planned fruit is left; then one close view centred on each
+   tentative fruit (seen in one view only: confirmed if it is really there, then picked), and
+   a sweep of a few views over the whole tree (fruit hidden behind picked ones come into
+   sight); picking goes on while a sweep brings new fruit (at most ``max_sweeps``);
 5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
    loop's record (true fruit left on the tree that were never confirmed are reported as
    failures), the recording's size and the wall time per phase.
@@ -66,6 +67,8 @@ class DemoConfig:
     max_sweeps, sweep_views, sweep_shift_m : when no planned fruit is left, up to ``max_sweeps``
         sweeps of ``sweep_views`` views each (scan viewpoints moved ``sweep_shift_m`` sideways)
         look at the whole tree again; picking goes on while a sweep brings new fruit.
+    verify_tentative : when the plan is done, look at each tentative map fruit (seen in one view
+        only) once from close by, centred on it, so a real fruit gets confirmed and picked.
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
@@ -92,6 +95,7 @@ class DemoConfig:
     max_sweeps: int = 2  # whole-tree sweeps when the plan is done (fruit hidden before come into view)
     sweep_views: int = 6  # views per sweep, spread over the scan
     sweep_shift_m: float = 0.12  # sweep viewpoints sit this far beside the scan's (alternating sides)
+    verify_tentative: bool = True  # one close view of each tentative fruit when the plan is done
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:
@@ -523,7 +527,33 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             picked_places: list[np.ndarray] = [np.array(st["position"]) for st in manifest["steps"]
                                                if st.get("truth_id")]
             bar = progress(total=len(order), desc="picking")
+            verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
+
+            def unverified_tentative():
+                return [f for f in store.fruits(include_picked=False)
+                        if f.status == "tentative" and f.id not in verified] if config.verify_tentative else []
+
             while step_no < max_steps:
+                if not order and unverified_tentative():
+                    # a fruit seen in one view only is not reached for; a close view centred on it
+                    # confirms it (a second view) if it is there
+                    step_no += 1
+                    pending = unverified_tentative()
+                    vids = [f"v{step_no:03d}{k:02d}" for k in range(len(pending))]
+                    for k, (f, vid) in enumerate(zip(pending, vids)):
+                        T_true = verification_pose(f.position, scan_poses, config.view_distance_m)
+                        render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k]),
+                                       np.random.default_rng([seed, 8, step_no, k]), step_no)
+                        verified.add(f.id)
+                    record = {"step": step_no, "action": "verify", "map_id": None, "truth_id": None,
+                              "position": None, "moved": {}, "views": vids, "verified": [f.id for f in pending]}
+                    manifest["steps"].append(record)
+                    _write_manifest(out, manifest)
+                    order, skipped = plan_now()
+                    log.text(f"step {step_no}: {len(vids)} verification view(s) of tentative fruit; "
+                             f"{len(order)} fruit to pick")
+                    bar.total = max(bar.total or 0, bar.n + len(order))
+                    continue
                 if not order:
                     if sweeps >= config.max_sweeps:
                         break
@@ -544,8 +574,8 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     order, skipped = plan_now()
                     new = [i for i in order if i not in before]
                     log.text(f"step {step_no}: sweep of {len(vids)} views; {len(new)} new fruit to pick")
-                    if not new:
-                        break  # the sweep found nothing more to pick
+                    if not new and not unverified_tentative():
+                        break  # the sweep found nothing more to pick or to look at
                     bar.total = (bar.total or 0) + len(order)
                     continue
                 step_no += 1
@@ -629,6 +659,7 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
     plots = write_plots(ev, out, prefix="report-", truth=truth0,
                         fruits=[f for f in scan_fruits if f.status in ("confirmed", "tentative", "picked")])
     n_sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
+    n_verify = sum(st.get("action") == "verify" for st in manifest["steps"])
     lines = [f"# citrusmap demo report (seed {seed})", "",
              f"Scenario `{config.scenario}`; wall time **{result.seconds:.0f} s**"
              + (" (this invocation; the run was continued)" if continuing else "")
@@ -636,11 +667,13 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
              "## Picking loop", "",
              "| quantity | value |", "|---|---|",
              f"| true fruit on the tree | {result.n_true} |",
-             f"| steps | {len(manifest['steps'])} (of which {n_sweeps} whole-tree sweeps) |",
+             f"| steps | {len(manifest['steps'])} (of which {n_sweeps} whole-tree sweeps, {n_verify} "
+             f"verification steps of tentative fruit) |",
              f"| picked (a real fruit was there) | {len(result.picked)} |",
              f"| map fruit with no fruit there (marked lost) | {len(result.lost)} |",
              f"| reported unreachable (map fruit) | {len(result.unreachable)} |",
-             f"| tentative map fruit not reached for (seen in one view only) | {len(result.unconfirmed)} |",
+             f"| tentative map fruit left (seen in one view only, not confirmed by a close view) | "
+             f"{len(result.unconfirmed)} |",
              f"| true fruit left on the tree | {len(result.left_on_tree)} |",
              f"| … of which reported unreachable | {len(result.left_on_tree) - len(result.missed)} |",
              f"| … **never confirmed in the map (failures)** | {len(result.missed)} |",
@@ -662,6 +695,10 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
     for st in manifest["steps"]:
         if st.get("action") == "sweep":
             lines.append(f"| {st['step']} | sweep | {len(st.get('views') or [])} views | | |")
+            continue
+        if st.get("action") == "verify":
+            lines.append(f"| {st['step']} | verify | {', '.join(st.get('verified') or [])} "
+                         f"({len(st.get('views') or [])} close views) | | |")
             continue
         lines.append(f"| {st['step']} | {st.get('action', 'pick')} | {st['map_id']} | "
                      f"{st['truth_id'] or '— (nothing there: marked lost)'} | "
