@@ -45,6 +45,7 @@ MANIFEST_VERSION = 1
 OUTPUTS = ("session", "map.sqlite", "map.sqlite-wal", "map.sqlite-shm", "plan.json", "demo.rrd", "report.md",
            MANIFEST, "report-error-vs-distance.png", "report-estimated-vs-actual.png", "report-top-view.png")
 DEFAULT_SEED = 7
+VERIFY_PREFIX = "c"  # view ids of the close views that verify tentative fruit (scan: v…, picks: p…, sweeps: s…)
 
 
 class DemoError(CitrusmapError):
@@ -530,8 +531,11 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
 
             def unverified_tentative():
+                # a fruit first seen in a verification view is not looked at again: close views
+                # of one fruit would otherwise chase each other's single-view phantoms
                 return [f for f in store.fruits(include_picked=False)
-                        if f.status == "tentative" and f.id not in verified] if config.verify_tentative else []
+                        if f.status == "tentative" and f.id not in verified
+                        and not f.first_seen.startswith(VERIFY_PREFIX)] if config.verify_tentative else []
 
             while step_no < max_steps:
                 if not order and unverified_tentative():
@@ -539,7 +543,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     # confirms it (a second view) if it is there
                     step_no += 1
                     pending = unverified_tentative()
-                    vids = [f"v{step_no:03d}{k:02d}" for k in range(len(pending))]
+                    vids = [f"{VERIFY_PREFIX}{step_no:03d}{k:02d}" for k in range(len(pending))]
                     for k, (f, vid) in enumerate(zip(pending, vids)):
                         T_true = verification_pose(f.position, scan_poses, config.view_distance_m)
                         render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k]),

@@ -119,6 +119,11 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     assert result.reappeared == []
     assert set(result.missed) <= set(result.left_on_tree)
     assert any(st["action"] == "sweep" for st in manifest["steps"])
+    # a fruit seen in one view only was looked at once more, from close by, before the run ended
+    verified = {i for st in manifest["steps"] if st["action"] == "verify" for i in st["verified"]}
+    assert {f.id for f in final if f.status == "tentative"} <= verified
+    session_views = {v.id for v in load_session(out / "session").views}
+    assert all(set(st["views"]) <= session_views for st in manifest["steps"] if st["action"] == "verify")
     s = result.summary
     assert s["n_matched"] >= 1 and np.isfinite(s["depth_error_pct"])
     report = (out / "report.md").read_text()
