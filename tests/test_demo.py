@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.demo import DemoConfig, DemoError, neighbour_displacements, prepare_output, run_demo, \
-    sweep_poses, verification_pose
+from pipeline.demo import VERIFY_PREFIX, DemoConfig, DemoError, neighbour_displacements, prepare_output, \
+    run_demo, sweep_poses, verification_pose
 from pipeline.frames import look_at
 
 SMALL = dict(n_fruits=5, n_views=3)
@@ -120,8 +120,10 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     assert set(result.missed) <= set(result.left_on_tree)
     assert any(st["action"] == "sweep" for st in manifest["steps"])
     # a fruit seen in one view only was looked at once more, from close by, before the run ended
+    # (unless it was first seen in such a close view)
     verified = {i for st in manifest["steps"] if st["action"] == "verify" for i in st["verified"]}
-    assert {f.id for f in final if f.status == "tentative"} <= verified
+    assert verified
+    assert {f.id for f in final if f.status == "tentative" and not f.first_seen.startswith(VERIFY_PREFIX)} <= verified
     session_views = {v.id for v in load_session(out / "session").views}
     assert all(set(st["views"]) <= session_views for st in manifest["steps"] if st["action"] == "verify")
     s = result.summary
