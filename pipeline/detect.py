@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .observation import Detection
-from .segment import LDAModel, load_model, segment
+from .segment import LDAModel, load_model, pixel_scores, segment
 
 # Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
 # measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
@@ -68,6 +68,14 @@ class DetectorConfig:
     seed : RANSAC random seed (results are deterministic).
     arc_min_coverage : 'arcs': least share of a fruit's outline that must be visible silhouette.
     arc_min_fill : 'arcs': least share of a fruit's disc covered by fruit pixels.
+    region_min_z : 'arcs': a detection whose fruit pixels' median discriminant projection is more
+        than this many training-fruit σ below the fruit mean is dropped (orange-ish leaves);
+        None: no colour test.
+    residual_pass : 'arcs': search the fruit pixels no detection explains once more (fruit
+        inside clusters).
+    residual_open_frac, residual_min_area_frac : that pass opens the left-over pixels with a disc
+        of this fraction of the minimum radius and keeps regions of at least this fraction of the
+        smallest fruit's area.
     """
 
     fit: str = "arcs"
@@ -92,6 +100,13 @@ class DetectorConfig:
     seed: int = 0
     arc_min_coverage: float = 0.3
     arc_min_fill: float = 0.55
+    residual_pass: bool = True
+    region_min_z: float | None = -2.0
+    residual_open_frac: float = 0.35
+    residual_min_area_frac: float = 0.35
+    residual_min_coverage: float = 0.25
+    residual_min_own: float = 0.45
+    residual_min_quality: float = 0.35
 
 
 # --------------------------------------------------------------------------------------------
@@ -440,6 +455,9 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     mask = clean_mask(segment(work, model), r_min, config)
     if config.fit == "arcs":
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
+        if config.region_min_z is not None:
+            detections = [d for d in detections
+                          if region_colour_z(work, mask, d, (sx, sy), model) >= config.region_min_z]
         if return_mask:
             full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
             return detections, full
@@ -471,6 +489,30 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
         full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
         return detections, full
     return detections
+
+
+def region_colour_z(image, mask, det: Detection, px_scale, model: LDAModel) -> float:
+    """Median discriminant projection of a detection's fruit pixels (inside its ellipse), as a
+    standard score of the training fruit class (:meth:`LDAModel.fruit_z`).
+
+    Pixel by pixel an orange-ish leaf passes the threshold as well as a fruit does, but its
+    pixels sit just above it while a fruit's spread around the fruit class mean: the median over
+    the region tells them apart (simulated canopy: fruit ≥ −1.3, old leaves ≤ −2.8).
+    """
+    sx, sy = px_scale
+    k = 0.5 * (sx + sy)
+    c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
+    if not np.all(np.isfinite(c)):
+        return -np.inf
+    disc = np.zeros(mask.shape, np.uint8)
+    cv2.ellipse(disc, (int(round(c[0])), int(round(c[1]))),
+                (max(1, int(round(det.semi_axes[0] / k))), max(1, int(round(det.semi_axes[1] / k)))),
+                float(np.degrees(det.angle)), 0, 360, 255, -1)
+    sel = (disc > 0) & (mask > 0)
+    if not sel.any():
+        return -np.inf
+    img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    return float(model.fruit_z(np.median(pixel_scores(img[sel], model))))
 
 
 def _whole_ellipse(pts, usable, radius_range, max_aspect: float):
@@ -527,12 +569,94 @@ def _merge_elongated(arcs, pts, max_aspect: float):
     return arcs
 
 
-def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
-    """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc."""
+def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config: DetectorConfig,
+                        camera_name, whole_first: bool = True, min_coverage: float | None = None,
+                        arcs=None) -> list[Detection]:
+    """Detections from one ordered contour (M, 2) (processing pixels) whose ``usable`` points
+    may be fruit silhouette: arcs, then one ellipse grown from each arc."""
     from .arcs import extract_arcs, refine_circles
 
     sx, sy = px_scale
     k = 0.5 * (sx + sy)
+    r_min, r_max = radius_range
+    detections: list[Detection] = []
+    if arcs is None and whole_first:
+        arcs = _whole_ellipse(pts, usable, (r_min, r_max), config.max_aspect)
+    if arcs is None:  # not one clean, whole fruit: look for the arcs
+        arcs = extract_arcs(pts, usable, mask, (r_min, r_max),
+                            min_coverage=config.arc_min_coverage if min_coverage is None else min_coverage,
+                            min_fill=config.arc_min_fill)
+        arcs = _merge_elongated(arcs, pts, config.max_aspect)
+    if not arcs:
+        return []
+    # every contour point belongs to the arc whose circle it lies closest to (relative);
+    # an arc then grows over its points with a tolerance loose enough for ellipses
+    rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
+    owner = np.argmin(rel, axis=0)
+    raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
+    ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
+    for j, arc in enumerate(arcs):
+        ideal = ideal_all[arc.inliers]
+        circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
+        if not np.isfinite(circle_r[0]):
+            continue
+        rc = float(circle_r[0])
+        centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
+        # grow from the arc's circle to the ellipse of the fruit: refit on the points of
+        # this arc's share of the outline within 0.1 a of the current shape until the set
+        # stops changing (elongated fruit need a few rounds to reach their ends), then
+        # once more within 0.04 a
+        own = ideal_all[usable & (owner == j)]
+
+        def refit(tol_frac, centre, axes, angle):
+            """Fitzgibbon on the owned points near the current shape, or None."""
+            sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, tol_frac * axes[0])
+            if np.count_nonzero(sel) < 8 or _angular_coverage(own[sel], centre, axes, angle) < 0.4:
+                return None, sel
+            fit = fit_ellipse_direct(own[sel])
+            if fit is None:
+                return None, sel
+            c_e, a_e, _ = fit
+            ok = (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
+                  and a_e[0] / a_e[1] <= config.max_aspect)
+            return (fit if ok else None), sel
+
+        whole = arc.coverage >= 1.0 and (fit := fit_ellipse_direct(own)) is not None
+        if whole:  # the whole outline is one ellipse (see _whole_ellipse): nothing to grow
+            centre, axes, angle = fit
+        prev = None
+        for _ in range(0 if whole else 6):
+            fit, sel = refit(0.1, centre, axes, angle)
+            if fit is None:
+                break
+            centre, axes, angle = fit
+            if prev is not None and np.array_equal(sel, prev):
+                break  # converged
+            prev = sel
+        fit, _ = refit(0.04, centre, axes, angle)
+        if fit is not None:
+            centre, axes, angle = fit
+        ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
+        if len(ideal) < 5:
+            continue
+        d = ellipse_distance(ideal, centre, axes, angle)
+        residual = float(np.sqrt(np.mean(d ** 2)))
+        axes = axes + BOUNDARY_OFFSET_PX * k
+        visible = _angular_coverage(ideal, centre, axes, angle)
+        if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
+            continue
+        quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
+        raw_c = camera.project(camera.rays(centre[None]), distort=True)[0] if undistort else centre.copy()
+        detections.append(Detection(
+            centroid=centre, semi_axes=axes, angle=float(angle), perimeter=ramanujan_perimeter(*axes),
+            area=float(arc.fill * np.pi * axes[0] * axes[1]), quality=quality, visible_fraction=visible,
+            fit_residual=residual, raw_centroid=raw_c, boundary=ideal, camera=camera_name))
+    return detections
+
+
+def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
+    """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc; then the
+    fruit pixels no detection explains are searched once more (:func:`_residual_detections`)."""
     r_min, r_max = radius_range
     h_w, w_w = mask.shape
     area_lo = config.min_area_frac * np.pi * r_min ** 2
@@ -545,76 +669,97 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
             continue
         pts = cnt.reshape(-1, 2).astype(float)
         usable = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w_w - 1) & (pts[:, 1] < h_w - 1)
-        arcs = _whole_ellipse(pts, usable, (r_min, r_max), config.max_aspect)
-        if arcs is None:  # not one clean, whole fruit: look for the arcs
-            arcs = extract_arcs(pts, usable, mask, (r_min, r_max), min_coverage=config.arc_min_coverage,
-                                min_fill=config.arc_min_fill)
-            arcs = _merge_elongated(arcs, pts, config.max_aspect)
-        if not arcs:
-            continue
-        # every contour point belongs to the arc whose circle it lies closest to (relative);
-        # an arc then grows over its points with a tolerance loose enough for ellipses
-        rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
-        owner = np.argmin(rel, axis=0)
-        raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
-        ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
-        for j, arc in enumerate(arcs):
-            ideal = ideal_all[arc.inliers]
-            circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
-            if not np.isfinite(circle_r[0]):
-                continue
-            rc = float(circle_r[0])
-            centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
-            # grow from the arc's circle to the ellipse of the fruit: refit on the points of
-            # this arc's share of the outline within 0.1 a of the current shape until the set
-            # stops changing (elongated fruit need a few rounds to reach their ends), then
-            # once more within 0.04 a
-            own = ideal_all[usable & (owner == j)]
-
-            def refit(tol_frac, centre, axes, angle):
-                """Fitzgibbon on the owned points near the current shape, or None."""
-                sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, tol_frac * axes[0])
-                if np.count_nonzero(sel) < 8 or _angular_coverage(own[sel], centre, axes, angle) < 0.4:
-                    return None, sel
-                fit = fit_ellipse_direct(own[sel])
-                if fit is None:
-                    return None, sel
-                c_e, a_e, _ = fit
-                ok = (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
-                      and a_e[0] / a_e[1] <= config.max_aspect)
-                return (fit if ok else None), sel
-
-            whole = arc.coverage >= 1.0 and (fit := fit_ellipse_direct(own)) is not None
-            if whole:  # the whole outline is one ellipse (see _whole_ellipse): nothing to grow
-                centre, axes, angle = fit
-            prev = None
-            for _ in range(0 if whole else 6):
-                fit, sel = refit(0.1, centre, axes, angle)
-                if fit is None:
-                    break
-                centre, axes, angle = fit
-                if prev is not None and np.array_equal(sel, prev):
-                    break  # converged
-                prev = sel
-            fit, _ = refit(0.04, centre, axes, angle)
-            if fit is not None:
-                centre, axes, angle = fit
-            ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
-            if len(ideal) < 5:
-                continue
-            d = ellipse_distance(ideal, centre, axes, angle)
-            residual = float(np.sqrt(np.mean(d ** 2)))
-            axes = axes + BOUNDARY_OFFSET_PX * k
-            visible = _angular_coverage(ideal, centre, axes, angle)
-            if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
-                continue
-            quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
-            raw_c = camera.project(camera.rays(centre[None]), distort=True)[0] if undistort else centre.copy()
-            detections.append(Detection(
-                centroid=centre, semi_axes=axes, angle=float(angle), perimeter=ramanujan_perimeter(*axes),
-                area=float(arc.fill * np.pi * axes[0] * axes[1]), quality=quality, visible_fraction=visible,
-                fit_residual=residual, raw_centroid=raw_c, boundary=ideal, camera=camera_name))
+        detections += _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
+                                          camera_name)
+    if config.residual_pass and detections:
+        detections += _residual_detections(mask, detections, px_scale, radius_range, camera, undistort, config,
+                                           camera_name)
     return detections
+
+
+def _one_circle(pts, usable, mask, radius_range, config: DetectorConfig):
+    """[Arc] when all usable points of a left-over region lie on one circle, else None.
+
+    A fruit in the middle of a cluster shows its silhouette in short pieces between its
+    neighbours; no single piece is long enough to be an arc of its own, but together they pin
+    its circle.
+    """
+    from .arcs import CONTOUR_SPACING_PX, Arc, disc_fill, refine_circles
+
+    idx = np.flatnonzero(usable)
+    if len(idx) < 12:
+        return None
+    c, r = refine_circles(pts[idx], np.ones((1, len(idx))))
+    c, r = c[0], float(r[0])
+    if not (np.isfinite(r) and radius_range[0] <= r <= radius_range[1]):
+        return None
+    d = np.abs(np.hypot(*(pts[idx] - c).T) - r)
+    tol = max(1.2, 0.05 * r)
+    if np.sqrt(np.mean(d ** 2)) > tol:
+        return None
+    coverage = min(1.0, len(idx) * CONTOUR_SPACING_PX / (2 * np.pi * r))
+    fill = float(disc_fill(mask, c[None], np.array([r]))[0])
+    if coverage < config.residual_min_coverage or fill < config.arc_min_fill:
+        return None
+    return [Arc(c, r, idx[d <= tol], coverage, fill)]
+
+
+def _residual_detections(mask, detections, px_scale, radius_range, camera, undistort, config: DetectorConfig,
+                         camera_name) -> list[Detection]:
+    """Fruit inside a cluster whose outline arcs lost out to their neighbours'.
+
+    A fruit in the middle of a cluster shows little of its silhouette on the cluster's outline,
+    so its arc ranks low and is suppressed near the accepted ones.  Once the accepted fruit are
+    drawn (their fitted ellipses), what is left of the blob is searched again: the left-over
+    region's contour points on the blob's own outline are silhouette (usable), those along an
+    accepted ellipse are occluder edges (not usable).
+    """
+    sx, sy = px_scale
+    k = 0.5 * (sx + sy)
+    r_min = radius_range[0]
+    h_w, w_w = mask.shape
+    explained = np.zeros_like(mask)
+    for d in detections:
+        c = (np.asarray(d.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
+        if not np.all(np.isfinite(c)):
+            continue
+        cv2.ellipse(explained, (int(round(c[0])), int(round(c[1]))),
+                    (int(round(d.semi_axes[0] / k)) + 1, int(round(d.semi_axes[1] / k)) + 1),
+                    float(np.degrees(d.angle)), 0, 360, 255, -1)
+    left_over = cv2.bitwise_and(mask, cv2.bitwise_not(explained))
+    ro = max(1, int(round(config.residual_open_frac * r_min)))
+    left_over = cv2.morphologyEx(left_over, cv2.MORPH_OPEN, _disc(ro))
+    contours, _ = cv2.findContours(left_over, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8)))  # the blob's own outline
+    # the opening pulls the left-over contour up to ``ro`` px in from the outline
+    near_outline = cv2.dilate(outline, _disc(ro + 1)) > 0
+    out: list[Detection] = []
+    for cnt in contours:
+        if len(cnt) < 12 or cv2.contourArea(cnt) < config.residual_min_area_frac * np.pi * r_min ** 2:
+            continue
+        pts = cnt.reshape(-1, 2).astype(float)
+        xi, yi = cnt[:, 0, 0], cnt[:, 0, 1]
+        usable = near_outline[yi, xi] & (xi > 0) & (yi > 0) & (xi < w_w - 1) & (yi < h_w - 1)
+        for det in _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
+                                       camera_name, whole_first=False,
+                                       min_coverage=config.residual_min_coverage,
+                                       arcs=_one_circle(pts, usable, mask, radius_range, config)):
+            # a second fit of a fruit already found (its ellipse drawn a little small) is not new
+            if det.quality < config.residual_min_quality or any(
+                    np.hypot(*(det.centroid - d.centroid)) < 0.6 * max(det.semi_axes[0], d.semi_axes[0])
+                    for d in detections):
+                continue
+            # the new fruit must own a good part of its disc: left-over pixels, not its neighbours'
+            disc = np.zeros_like(mask)
+            c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
+            cv2.ellipse(disc, (int(round(c[0])), int(round(c[1]))),
+                        (max(1, int(round(det.semi_axes[0] / k))), max(1, int(round(det.semi_axes[1] / k)))),
+                        float(np.degrees(det.angle)), 0, 360, 255, -1)
+            n_disc = np.count_nonzero(disc)
+            if n_disc == 0 or np.count_nonzero(cv2.bitwise_and(disc, left_over)) < config.residual_min_own * n_disc:
+                continue
+            out.append(det)
+    return out
 
 
 def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera, config, rng,

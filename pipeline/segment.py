@@ -138,6 +138,7 @@ class LDAModel:
     projected: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
     _lut: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _score_lut: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def project(self, bgr_pixels: np.ndarray) -> np.ndarray:
         """(N,) projections ``wᵀx`` of (N,3) BGR pixels."""
@@ -146,13 +147,26 @@ class LDAModel:
     def lut(self) -> np.ndarray:
         """(64³,) uint8 table, index ``(B>>2)<<12 | (G>>2)<<6 | (R>>2)``, 255 = fruit."""
         if self._lut is None:
+            self._lut = np.where(self.score_lut() >= self.threshold, 255, 0).astype(np.uint8)
+        return self._lut
+
+    def score_lut(self) -> np.ndarray:
+        """(64³,) float32 table of the projections ``wᵀx`` (same index as :meth:`lut`)."""
+        if self._score_lut is None:
             levels = 1 << LUT_BITS
             step = 256 // levels
             centre = np.arange(levels) * step + (step - 1) / 2.0
             b, g, r = np.meshgrid(centre, centre, centre, indexing="ij")
             grid = np.column_stack([b.ravel(), g.ravel(), r.ravel()])
-            self._lut = np.where(self.project(grid) >= self.threshold, 255, 0).astype(np.uint8)
-        return self._lut
+            self._score_lut = self.project(grid).astype(np.float32)
+        return self._score_lut
+
+    def fruit_z(self, y: np.ndarray) -> np.ndarray:
+        """Projections as standard scores of the training fruit class, ``(y − mean) / std``."""
+        mean, std = self.projected.get("fruit_mean"), self.projected.get("fruit_std")
+        if mean is None or not std:
+            return np.full(np.shape(y), np.inf)  # a model without class statistics: no region test
+        return (np.asarray(y, float) - mean) / std
 
     def to_dict(self) -> dict:
         return {
@@ -426,6 +440,13 @@ def segment(image_bgr: np.ndarray, model: LDAModel | None = None) -> np.ndarray:
     t_b, t_g, t_r = _INDEX_TABLES
     idx = cv2.bitwise_or(cv2.bitwise_or(cv2.LUT(b, t_b), cv2.LUT(g, t_g)), cv2.LUT(r, t_r))
     return np.take(model.lut(), idx)
+
+
+def pixel_scores(bgr_pixels: np.ndarray, model: LDAModel) -> np.ndarray:
+    """(N,) projections ``wᵀx`` of (N, 3) uint8 BGR pixels through the model's table."""
+    px = np.asarray(bgr_pixels, np.uint8).reshape(-1, 3).astype(np.int32) >> (8 - LUT_BITS)
+    idx = (px[:, 0] << (2 * LUT_BITS)) | (px[:, 1] << LUT_BITS) | px[:, 2]
+    return np.take(model.score_lut(), idx)
 
 
 _levels = np.arange(256, dtype=np.int32) >> (8 - LUT_BITS)

@@ -218,3 +218,53 @@ def test_arcs_split_a_chain_of_three_and_keep_an_elongated_fruit_whole(synthetic
     d = min(dets, key=lambda d: np.hypot(*(d.centroid - long_fruit[0])))
     np.testing.assert_allclose(d.centroid, long_fruit[0], atol=1.0)
     np.testing.assert_allclose(d.semi_axes, long_fruit[1], atol=1.0)
+
+
+def test_residual_pass_finds_the_fruit_in_the_middle_of_a_cluster(synthetic_model):
+    """A fruit ringed by four others shows its outline only in four short pieces between them:
+    no arc of its own, but once its neighbours are explained, the left-over pixels give it."""
+    import dataclasses
+
+    rng = np.random.default_rng(5)
+    img = _background(rng)
+    centres = [(320.0, 240.0)] + [(320 + 56 * np.cos(a), 240 + 56 * np.sin(a)) for a in np.radians([0, 90, 180, 270])]
+    for c in centres:
+        _paint(img, _ellipse_mask(c, (32, 31), 0.0), FRUIT_BGR, rng)
+    without = detect_fruits(img, None, synthetic_model, dataclasses.replace(CFG, residual_pass=False))
+    dets = detect_fruits(img, None, synthetic_model, CFG)
+    assert len(without) == 4
+    assert min(np.hypot(*(d.centroid - centres[0])) for d in without) > 20
+    assert len(dets) == 5
+    for c in centres:
+        assert min(np.hypot(*(d.centroid - c)) for d in dets) < 1.5
+
+
+def test_region_colour_test_drops_an_orange_ish_leaf(synthetic_model):
+    """A dull orange leaf passes the threshold pixel by pixel, but its pixels sit just above it:
+    the region's median projection is far below the fruit class's, so it is dropped."""
+    import dataclasses
+
+    from pipeline.segment import pixel_scores
+
+    m = synthetic_model
+    fruit, bg = np.array(FRUIT_BGR, float), np.array([40.0, 110.0, 50.0])
+    # the colour between background and fruit whose projection is 1/3 of the way from the
+    # threshold to the fruit mean: every pixel is "fruit", yet far below the fruit class
+    target = m.threshold + (m.projected["fruit_mean"] - m.threshold) / 3
+    t = np.linspace(0, 1, 1001)
+    y = m.project(bg + t[:, None] * (fruit - bg))
+    leaf_bgr = bg + t[int(np.argmin(np.abs(y - target)))] * (fruit - bg)
+    assert m.fruit_z(m.project(leaf_bgr[None]))[0] < -2.0 and m.project(leaf_bgr[None])[0] > m.threshold
+    rng = np.random.default_rng(8)
+    img = _background(rng)
+    _paint(img, _ellipse_mask((200, 240), (40, 39), 0.0), FRUIT_BGR, rng)
+    _paint(img, _ellipse_mask((450, 240), (45, 38), 0.4), leaf_bgr, rng, sigma=2)
+    kept = detect_fruits(img, None, m, dataclasses.replace(CFG, region_min_z=None))
+    dets = detect_fruits(img, None, m, CFG)
+    assert len(kept) == 2
+    assert len(dets) == 1 and np.hypot(*(dets[0].centroid - (200, 240))) < 1.0
+    # the score table is the projection of each cell's centre colour
+    px = rng.integers(0, 256, (500, 3)).astype(np.uint8)
+    cell = (px.astype(int) >> 2) * 4 + 1.5
+    np.testing.assert_allclose(pixel_scores(px, m), m.project(cell), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(m.lut(), np.where(m.score_lut() >= m.threshold, 255, 0))
