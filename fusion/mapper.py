@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.errors import CitrusmapError
+from pipeline.frames import invert_transform, transform_points
 from pipeline.observation import Observation
 from pipeline.rig import StereoRig
 
@@ -52,6 +53,14 @@ class MapperConfig:
     new_statistical_min_quality : on a stereo rig, a statistical observation (no right match)
         starts a new fruit only with at least this quality; below it, it may still match an
         existing fruit.  Low-quality single-camera detections are mostly false ones (phantoms).
+    move_min_quality : a fruit is moved (new epoch) only by an observation of at least this
+        quality; a poorer one that fits no fruit but lies within the move radius of one is
+        ignored (stored, no factor).  Fits of half-hidden fruit are often 5–10 cm off (simulated
+        canopy: 12–30 % of observations below quality 0.7 are > 8 cm off, ≤ 7 % above), and one
+        of them must not drag a well-mapped fruit away.
+    bearing_absorb_frac : an observation that matches no fruit is not a new fruit when its
+        left-image centre lies within this fraction of a live map fruit's predicted image radius
+        of that fruit's predicted centre: it is that fruit with a range far off (0: off).
     """
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -67,6 +76,8 @@ class MapperConfig:
     max_range_rel_sigma: float = 0.2
     min_depth_m: float = 0.05
     new_statistical_min_quality: float = 0.5
+    move_min_quality: float = 0.7
+    bearing_absorb_frac: float = 0.5
 
 
 @dataclass
@@ -271,7 +282,13 @@ class Mapper:
             f = fruit_list[m]
             action[k] = ("match", f.landmark, f.id)
             touched[f.id] = f
+        moved = []
         for k, m in assoc.moved:
+            if obs[k].quality < cfg.move_min_quality:
+                action[k] = ("ignored", None, None)
+                result.ignored += 1
+                continue
+            moved.append((k, m))
             f = fruit_list[m]
             j = self._next_landmark
             self._next_landmark += 1
@@ -283,7 +300,13 @@ class Mapper:
         for k in assoc.absorbed:
             action[k] = ("absorbed", None, None)
         stereo_rig = self.rig.right is not None
+        on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
         for k in assoc.new:
+            if k in on_fruit:
+                # the detection sits on a map fruit's image: that fruit, with a range far off
+                action[k] = ("ignored", None, None)
+                result.ignored += 1
+                continue
             if stereo_rig and obs[k].method != "stereo" and obs[k].quality < cfg.new_statistical_min_quality:
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
@@ -309,7 +332,7 @@ class Mapper:
             result.update_seconds = time.perf_counter() - t1
             for f in new_fruits:
                 self.fruits[f.id] = f
-            for (k, m) in assoc.moved:
+            for (k, m) in moved:
                 f = fruit_list[m]
                 f.landmark = action[k][1]
                 f.epoch += 1
@@ -340,8 +363,9 @@ class Mapper:
                 self.graph.update([landmark_link_factor(a, b, s) for a, b, s in merge_links], {}, {})
                 self._refresh_estimates([self.fruits[k] for k, _ in merged])
             result.merged = len(merged)
-            result.matched, result.moved = len(assoc.matches), len(assoc.moved)
-            result.absorbed, result.new = len(assoc.absorbed), len(assoc.new) - result.ignored
+            result.matched, result.moved = len(assoc.matches), len(moved)
+            result.absorbed = len(assoc.absorbed)
+            result.new = sum(1 for k in assoc.new if action[k][0] == "new")
             for o, why in rejected:  # kept for the record (a non-finite one cannot be stored)
                 if why == "not finite":
                     continue
@@ -359,6 +383,29 @@ class Mapper:
         self._view_index[idx] = view.id
         result.seconds = time.perf_counter() - t0
         return result
+
+    def _on_map_fruit(self, obs, candidates_idx, fruit_list, world_T_left) -> set[int]:
+        """Indices (of ``candidates_idx``) of observations whose left-image centre lies within
+        ``bearing_absorb_frac`` of a live map fruit's predicted image radius of its predicted
+        centre."""
+        frac = self.config.bearing_absorb_frac
+        live = [f for f in fruit_list if f.status in ("tentative", "confirmed")]
+        if frac <= 0 or not live or not candidates_idx:
+            return set()
+        K = np.asarray(self.rig.left.K, float)
+        left_T_world = invert_transform(world_T_left)
+        p = transform_points(left_T_world, np.array([f.position for f in live]).reshape(-1, 3))
+        z = p[:, 2]
+        ok = z > self.config.min_depth_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.column_stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]])
+            r_px = 0.5 * (K[0, 0] + K[1, 1]) * np.array([f.radius or self.config.default_radius_m for f in live]) / z
+        out = set()
+        for k in candidates_idx:
+            d = np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T)
+            if np.any(ok & (d < frac * r_px)):
+                out.add(k)
+        return out
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
         """One valid observation per left detection (stereo when there is a valid one), and the

@@ -9,9 +9,8 @@
 4. picking loop: take the plan's next fruit, mark it picked in the map, remove it from the
    simulated scene and move its neighbours 1–3 cm (branches spring back), render a view of
    the spot from the side the rig saw it from, append that view to the session, perceive and
-   ingest it, replan — until no planned fruit is left; then one close view centred on each
-   tentative fruit (seen in one view only: confirmed if it is really there, then picked), and
-   a sweep of a few views over the whole tree (fruit hidden behind picked ones come into
+   ingest it, replan — until no planned fruit is left; then two views aimed at each map fruit
+   seen in one view only (confirmed if it is really there, then picked), and a sweep of a few views over the whole tree (fruit hidden behind picked ones come into
    sight); picking goes on while a sweep brings new fruit (at most ``max_sweeps``);
 5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
    loop's record (true fruit left on the tree that were never confirmed are reported as
@@ -68,8 +67,10 @@ class DemoConfig:
     max_sweeps, sweep_views, sweep_shift_m : when no planned fruit is left, up to ``max_sweeps``
         sweeps of ``sweep_views`` views each (scan viewpoints moved ``sweep_shift_m`` sideways)
         look at the whole tree again; picking goes on while a sweep brings new fruit.
-    verify_tentative : when the plan is done, look at each tentative map fruit (seen in one view
-        only) once from close by, centred on it, so a real fruit gets confirmed and picked.
+    verify_tentative, verify_views, verify_shift_m : when the plan is done, look at each map fruit
+        seen in one view only (tentative, or lost by fusion after missed predictions) from close
+        by: ``verify_views`` views aimed at it, ``verify_shift_m`` to either side, so a real fruit
+        gets confirmed and picked.
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
@@ -96,7 +97,9 @@ class DemoConfig:
     max_sweeps: int = 2  # whole-tree sweeps when the plan is done (fruit hidden before come into view)
     sweep_views: int = 6  # views per sweep, spread over the scan
     sweep_shift_m: float = 0.12  # sweep viewpoints sit this far beside the scan's (alternating sides)
-    verify_tentative: bool = True  # one close view of each tentative fruit when the plan is done
+    verify_tentative: bool = True  # close views of each tentative fruit when the plan is done
+    verify_views: int = 2  # close views per tentative fruit …
+    verify_shift_m: float = 0.03  # … this far to either side of the one centred on it
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:
@@ -235,6 +238,16 @@ def verification_pose(fruit_position: np.ndarray, scan_poses: list[np.ndarray], 
     R = best[:3, :3]
     z = distance if distance is not None else depth
     return make_transform(R, fruit_position - R[:, 2] * z)
+
+
+def _near_image_centre(point_world: np.ndarray, world_T_left: np.ndarray, camera, share: float = 0.3) -> bool:
+    """The point projects within ``share`` of the image size of the principal point."""
+    p = invert_transform(world_T_left)[:3, :3] @ point_world + invert_transform(world_T_left)[:3, 3]
+    if p[2] <= 0:
+        return False
+    u = camera.fx * p[0] / p[2]
+    v = camera.fy * p[1] / p[2]
+    return abs(u) < share * camera.width and abs(v) < share * camera.height
 
 
 def plan_as_dict(plan) -> dict:
@@ -531,11 +544,17 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
 
             def unverified_tentative():
-                # a fruit first seen in a verification view is not looked at again: close views
-                # of one fruit would otherwise chase each other's single-view phantoms
-                return [f for f in store.fruits(include_picked=False)
-                        if f.status == "tentative" and f.id not in verified
-                        and not f.first_seen.startswith(VERIFY_PREFIX)] if config.verify_tentative else []
+                # fruit seen in one view only: tentative ones, and those fusion gave up on (lost
+                # after missed predictions: a mostly hidden fruit is missed often), but not the ones
+                # the robot found empty.  A fruit first seen in a verification view is not looked at
+                # again: close views would otherwise chase each other's single-view phantoms.
+                if not config.verify_tentative:
+                    return []
+                found_empty = set(result.lost)
+                return [f for f in store.fruits(include_picked=False, include_lost=True)
+                        if (f.status == "tentative" or (f.status == "lost" and f.n_views == 1
+                                                        and f.id not in found_empty))
+                        and f.id not in verified and not f.first_seen.startswith(VERIFY_PREFIX)]
 
             while step_no < max_steps:
                 if not order and unverified_tentative():
@@ -543,14 +562,30 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     # confirms it (a second view) if it is there
                     step_no += 1
                     pending = unverified_tentative()
-                    vids = [f"{VERIFY_PREFIX}{step_no:03d}{k:02d}" for k in range(len(pending))]
-                    for k, (f, vid) in enumerate(zip(pending, vids)):
-                        T_true = verification_pose(f.position, scan_poses, config.view_distance_m)
-                        render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k]),
-                                       np.random.default_rng([seed, 8, step_no, k]), step_no)
+                    vids, looked_at = [], []
+                    for k, f in enumerate(pending):
+                        if f.id in verified:
+                            continue  # near the middle of an earlier verification view
+                        looked_at.append(f.id)
+                        T_centre = verification_pose(f.position, scan_poses, config.view_distance_m)
+                        # two views a little apart: a real fruit is seen in both (two views confirm
+                        # it even when it comes back as a new map fruit), a phantom rarely
+                        for j, dx in enumerate(np.linspace(-1, 1, config.verify_views) * config.verify_shift_m
+                                               if config.verify_views > 1 else [0.0]):
+                            T_true = T_centre.copy()
+                            T_true[:3, 3] += T_true[:3, 0] * dx
+                            vid = f"{VERIFY_PREFIX}{step_no:03d}{k:02d}{j}"
+                            render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k, j]),
+                                           np.random.default_rng([seed, 8, step_no, k, j]), step_no)
+                            vids.append(vid)
                         verified.add(f.id)
+                        # the views also look at the other candidates near their middle
+                        for g in pending:
+                            if g.id not in verified and _near_image_centre(g.position, T_centre, session.rig.left):
+                                verified.add(g.id)
+                                looked_at.append(g.id)
                     record = {"step": step_no, "action": "verify", "map_id": None, "truth_id": None,
-                              "position": None, "moved": {}, "views": vids, "verified": [f.id for f in pending]}
+                              "position": None, "moved": {}, "views": vids, "verified": looked_at}
                     manifest["steps"].append(record)
                     _write_manifest(out, manifest)
                     order, skipped = plan_now()

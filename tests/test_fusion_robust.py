@@ -91,3 +91,34 @@ def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp
         low = replace(stat[1], view_id="x", det_id=0)
         v2 = replace(views[0][0], id="again")
         assert mapper.ingest(v2, [low]).matched == 1
+
+
+def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_path):
+    """A fit of a half-hidden fruit gives the right bearing and a range 25 cm off: it gates with
+    no fruit, but its centre sits on a map fruit's image, so it is ignored, not a duplicate.  An
+    observation beside the fruit's image still starts a new fruit."""
+    rig = thesis_rig()
+    views = _views(3)
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig)
+        for k in range(2):
+            obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(10 + k))
+            mapper.ingest(views[k][0], obs)
+        assert len(store.fruits()) == 3
+        view, T = views[2]
+        camera = T[:3, 3]
+        ray = (CENTRES[0] - camera) / np.linalg.norm(CENTRES[0] - camera)
+        far = CENTRES[0] + 0.25 * ray                                  # same bearing, range 25 cm off
+        beside = far - 0.1 * T[:3, 0]                                  # off the fruit's image
+        odd, _ = synthetic_observations(view, T, np.array([far, beside]), rig, np.random.default_rng(3),
+                                        pixel_sigma=0.1, range_rel_sigma=0.005)
+        r = mapper.ingest(view, odd)
+        assert (r.matched, r.new, r.ignored) == (0, 1, 1)
+        assert len(store.fruits()) == 4
+    # with the rule off, the far one is a second fruit
+    with MapStore(tmp_path / "off.sqlite") as store:
+        mapper = Mapper(store, rig, MapperConfig(bearing_absorb_frac=0.0))
+        for k in range(2):
+            obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(10 + k))
+            mapper.ingest(views[k][0], obs)
+        assert mapper.ingest(view, odd).new == 2
