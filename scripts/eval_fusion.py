@@ -5,7 +5,7 @@ Usage::
     .venv/bin/python scripts/eval_fusion.py SESSION_DIR [SESSION_DIR ...] [--methods stereo,statistical,best]
 
 For each session and method: perceives every view once (method 'both', cached in the session
-folder as ``.fusion_obs-<noise model hash>.pkl``), builds a map from the stereo / statistical / best observations,
+folder as ``.fusion_obs-<hash of noise model, detector settings and model>.pkl``), builds a map from the stereo / statistical / best observations,
 and prints single-view vs fused errors, depth error %, recall/precision, 3-σ consistency, and
 the reported vs fused pose errors against ``ground_truth_poses.csv``.
 """
@@ -39,14 +39,21 @@ def perceive_all(session, root: Path):
     from pipeline.estimate import NoiseModel
     from pipeline.perceive import PerceptionConfig, perceive_view
 
+    import dataclasses
+
+    from pipeline.detect import DetectorConfig
+
     noise = NoiseModel(**NOISE_OVERRIDES)
-    # the cache is keyed by the noise model: a changed model must not reuse old covariances
-    key = hashlib.sha1(json.dumps(vars(noise), sort_keys=True).encode()).hexdigest()[:10]
+    model = detector_model()
+    # the cache is keyed by what made the observations (noise model, detector settings and
+    # model): a changed detector or model must not reuse old observations
+    what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()),
+            "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
+    key = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
     cache = root / f".fusion_obs-{key}.pkl"
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     config = PerceptionConfig(method="both", noise=noise)
-    model = detector_model()
     out = {v.id: perceive_view(v, session.rig, model, config).observations for v in session.views}
     cache.write_bytes(pickle.dumps(out))
     return out
