@@ -504,15 +504,30 @@ def region_colour_z(image, mask, det: Detection, px_scale, model: LDAModel) -> f
     c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
     if not np.all(np.isfinite(c)):
         return -np.inf
-    disc = np.zeros(mask.shape, np.uint8)
-    cv2.ellipse(disc, (int(round(c[0])), int(round(c[1]))),
-                (max(1, int(round(det.semi_axes[0] / k))), max(1, int(round(det.semi_axes[1] / k)))),
-                float(np.degrees(det.angle)), 0, 360, 255, -1)
-    sel = (disc > 0) & (mask > 0)
+    roi, disc = _ellipse_roi(mask.shape, c, det.semi_axes / k, det.angle)
+    if roi is None:
+        return -np.inf
+    sel = (disc > 0) & (mask[roi] > 0)
     if not sel.any():
         return -np.inf
     img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    return float(model.fruit_z(np.median(pixel_scores(img[sel], model))))
+    return float(model.fruit_z(np.median(pixel_scores(img[roi][sel], model))))
+
+
+def _ellipse_roi(shape, centre, axes, angle):
+    """(slices of the ellipse's bounding box in an image of ``shape``, its filled (h, w) uint8
+    raster there), or (None, None) when it lies off the image.  Drawing in the box, not the whole
+    image, keeps per-detection tests cheap."""
+    a = float(max(axes[0], axes[1])) + 1.0
+    x0, y0 = max(0, int(np.floor(centre[0] - a))), max(0, int(np.floor(centre[1] - a)))
+    x1, y1 = min(shape[1], int(np.ceil(centre[0] + a)) + 1), min(shape[0], int(np.ceil(centre[1] + a)) + 1)
+    if x1 <= x0 or y1 <= y0:
+        return None, None
+    disc = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.ellipse(disc, (int(round(centre[0] - x0)), int(round(centre[1] - y0))),
+                (max(1, int(round(axes[0]))), max(1, int(round(axes[1])))),
+                float(np.degrees(angle)), 0, 360, 255, -1)
+    return (slice(y0, y1), slice(x0, x1)), disc
 
 
 def _whole_ellipse(pts, usable, radius_range, max_aspect: float):
@@ -750,13 +765,10 @@ def _residual_detections(mask, detections, px_scale, radius_range, camera, undis
                     for d in detections):
                 continue
             # the new fruit must own a good part of its disc: left-over pixels, not its neighbours'
-            disc = np.zeros_like(mask)
             c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
-            cv2.ellipse(disc, (int(round(c[0])), int(round(c[1]))),
-                        (max(1, int(round(det.semi_axes[0] / k))), max(1, int(round(det.semi_axes[1] / k)))),
-                        float(np.degrees(det.angle)), 0, 360, 255, -1)
-            n_disc = np.count_nonzero(disc)
-            if n_disc == 0 or np.count_nonzero(cv2.bitwise_and(disc, left_over)) < config.residual_min_own * n_disc:
+            roi, disc = _ellipse_roi(mask.shape, c, det.semi_axes / k, det.angle)
+            n_disc = 0 if roi is None else np.count_nonzero(disc)
+            if n_disc == 0 or np.count_nonzero(cv2.bitwise_and(disc, left_over[roi])) < config.residual_min_own * n_disc:
                 continue
             out.append(det)
     return out
