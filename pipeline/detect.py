@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .observation import Detection
-from .segment import LDAModel, load_model, pixel_scores, segment
+from .segment import LDAModel, load_model, median_green_red, pixel_scores, segment
 
 # Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
 # measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
@@ -71,6 +71,8 @@ class DetectorConfig:
     region_min_z : 'arcs': a detection whose fruit pixels' median discriminant projection is more
         than this many training-fruit σ below the fruit mean is dropped (orange-ish leaves);
         None: no colour test.
+    region_chroma : 'arcs': drop a detection whose fruit pixels' median G/R exceeds the model's
+        ``region_max_green_red`` (when the model has one; yellow leaves).
     residual_pass : 'arcs': search the fruit pixels no detection explains once more (fruit
         inside clusters).
     residual_open_frac, residual_min_area_frac : that pass opens the left-over pixels with a disc
@@ -102,6 +104,7 @@ class DetectorConfig:
     arc_min_fill: float = 0.55
     residual_pass: bool = True
     region_min_z: float | None = -2.0
+    region_chroma: bool = True
     residual_open_frac: float = 0.35
     residual_min_area_frac: float = 0.35
     residual_min_coverage: float = 0.25
@@ -455,9 +458,14 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     mask = clean_mask(segment(work, model), r_min, config)
     if config.fit == "arcs":
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
-        if config.region_min_z is not None:
-            detections = [d for d in detections
-                          if region_colour_z(work, mask, d, (sx, sy), model) >= config.region_min_z]
+        gr_max = model.region_max_green_red if config.region_chroma else None
+        if config.region_min_z is not None or gr_max is not None:
+            keep = []
+            for d in detections:
+                z, gr = region_colour(work, mask, d, (sx, sy), model)
+                if (config.region_min_z is None or z >= config.region_min_z) and (gr_max is None or gr <= gr_max):
+                    keep.append(d)
+            detections = keep
         if return_mask:
             full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
             return detections, full
@@ -491,27 +499,29 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     return detections
 
 
-def region_colour_z(image, mask, det: Detection, px_scale, model: LDAModel) -> float:
-    """Median discriminant projection of a detection's fruit pixels (inside its ellipse), as a
-    standard score of the training fruit class (:meth:`LDAModel.fruit_z`).
+def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:
+    """Colour of a detection's fruit pixels (inside its ellipse): (median discriminant projection
+    as a standard score of the training fruit class (:meth:`LDAModel.fruit_z`), median G/R).
 
-    Pixel by pixel an orange-ish leaf passes the threshold as well as a fruit does, but its
-    pixels sit just above it while a fruit's spread around the fruit class mean: the median over
-    the region tells them apart (simulated canopy: fruit ≥ −1.3, old leaves ≤ −2.8).
+    Pixel by pixel an orange-ish leaf passes the threshold like a fruit, but its pixels sit just
+    above it while a fruit's spread around the fruit class mean: the median over the region tells
+    them apart (simulated canopy: fruit ≥ −1.3, old leaves ≤ −2.8).  A sunlit yellow leaf scores
+    as high as a fruit but is yellower (median G/R 0.73–0.87 against ≤ 0.72 for fruit).
     """
     sx, sy = px_scale
     k = 0.5 * (sx + sy)
     c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
     if not np.all(np.isfinite(c)):
-        return -np.inf
+        return -np.inf, np.inf
     roi, disc = _ellipse_roi(mask.shape, c, det.semi_axes / k, det.angle)
     if roi is None:
-        return -np.inf
+        return -np.inf, np.inf
     sel = (disc > 0) & (mask[roi] > 0)
     if not sel.any():
-        return -np.inf
+        return -np.inf, np.inf
     img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    return float(model.fruit_z(np.median(pixel_scores(img[roi][sel], model))))
+    px = img[roi][sel]
+    return float(model.fruit_z(np.median(pixel_scores(px, model)))), median_green_red(px)
 
 
 def _ellipse_roi(shape, centre, axes, angle):

@@ -123,6 +123,9 @@ class LDAModel:
     prior_fruit : fruit prior used for the threshold (None = class frequencies).
     projected : per-class mean/std of the projection and the training error rates.
     training : free-form provenance (recipe, images, parameters).
+    region_max_green_red : optional region-level colour bound: the largest median G/R (8-bit
+        values) of a training fruit's pixels, plus a margin; a detection whose fruit pixels have a
+        larger median is not a fruit (yellow leaves).  None = no such bound (file key absent).
     """
 
     feature_space: str
@@ -137,6 +140,7 @@ class LDAModel:
     prior_fruit: float | None = 0.5
     projected: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
+    region_max_green_red: float | None = None
     _lut: np.ndarray | None = field(default=None, repr=False, compare=False)
     _score_lut: np.ndarray | None = field(default=None, repr=False, compare=False)
 
@@ -185,7 +189,7 @@ class LDAModel:
             "n_background": int(self.n_background),
             "projected": self.projected,
             "training": self.training,
-        }
+        } | ({} if self.region_max_green_red is None else {"region_max_green_red": float(self.region_max_green_red)})
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "LDAModel":
@@ -210,9 +214,18 @@ class LDAModel:
                 raise DetectorModelError(f"{source}: key '{key}' has shape {arr[key].shape}, expected ({k}, {k})")
         if not all(np.all(np.isfinite(v)) for v in arr.values()) or not np.isfinite(threshold):
             raise DetectorModelError(f"{source}: contains NaN or infinity")
+        gr = d.get("region_max_green_red")
+        if gr is not None:
+            try:
+                gr = float(gr)
+            except (TypeError, ValueError):
+                raise DetectorModelError(f"{source}: key 'region_max_green_red' is {gr!r}, expected a number") from None
+            if not (np.isfinite(gr) and gr > 0):
+                raise DetectorModelError(f"{source}: key 'region_max_green_red' is {gr}, expected a positive number")
         return cls(feature_space=fs, threshold=threshold, n_fruit=int(d.get("n_fruit", 0)),
                    n_background=int(d.get("n_background", 0)), prior_fruit=d.get("prior_fruit", 0.5),
-                   projected=d.get("projected", {}), training=d.get("training", {}), **arr)
+                   projected=d.get("projected", {}), training=d.get("training", {}),
+                   region_max_green_red=gr, **arr)
 
 
 def save_model(model: LDAModel, path: str | Path) -> Path:
@@ -440,6 +453,27 @@ def segment(image_bgr: np.ndarray, model: LDAModel | None = None) -> np.ndarray:
     t_b, t_g, t_r = _INDEX_TABLES
     idx = cv2.bitwise_or(cv2.bitwise_or(cv2.LUT(b, t_b), cv2.LUT(g, t_g)), cv2.LUT(r, t_r))
     return np.take(model.lut(), idx)
+
+
+def median_green_red(bgr_pixels: np.ndarray) -> float:
+    """Median G / (R + 1) of (N, 3) BGR pixels (8-bit values): how yellow a region is."""
+    px = np.asarray(bgr_pixels, float).reshape(-1, 3)
+    return float(np.median(px[:, 1] / (px[:, 2] + 1.0))) if len(px) else float("nan")
+
+
+def region_green_red_bound(images_bgr, fruit_ids, min_pixels: int = 200, margin: float = 0.03) -> float:
+    """``region_max_green_red`` from training images and per-pixel fruit ids (−1 = not fruit):
+    the largest median G/R over the fruit regions of at least ``min_pixels``, plus ``margin``."""
+    worst = 0.0
+    for img, ids in zip(images_bgr, fruit_ids):
+        ids = np.asarray(ids)
+        for f in np.unique(ids[ids >= 0]):
+            sel = ids == f
+            if np.count_nonzero(sel) >= min_pixels:
+                worst = max(worst, median_green_red(np.asarray(img)[sel]))
+    if worst == 0.0:
+        raise CitrusmapError(f"no fruit region of at least {min_pixels} pixels to set the region colour bound")
+    return worst + margin
 
 
 def pixel_scores(bgr_pixels: np.ndarray, model: LDAModel) -> np.ndarray:

@@ -6,7 +6,9 @@ fruit (with white specular highlights) and its leaf colours differ, so simulated
 this model. Recipe: canopy scenario, seeds 101 and 102 (evaluation uses other seeds), the first
 4 views of each, left and right images; fruit mask = the simulator's fruit-id buffer
 (``render_view``), background = every other pixel; up to 200 000 pixels per class per image;
-feature space ``quad``; threshold at the minimum Bayes error with fruit prior 0.5.
+feature space ``quad``; threshold at the minimum Bayes error with fruit prior 0.5. The model's
+region colour bound ``region_max_green_red`` is the largest median G/R of a training fruit region
+(≥ 200 visible pixels, from the same id buffers) plus 0.03 (``pipeline.segment.region_green_red_bound``).
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.segment import save_model, train_lda, training_pixels  # noqa: E402
+from pipeline.segment import region_green_red_bound, save_model, train_lda, training_pixels  # noqa: E402
 from pipeline.sim import build_scenario, render_view  # noqa: E402
 
 SEEDS = (101, 102)
@@ -32,7 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--prior", type=float, default=0.5)
     ap.add_argument("-o", "--output", type=Path, default=REPO / "configs" / "detector-sim.json")
     args = ap.parse_args(argv)
-    images, masks = [], []
+    images, masks, ids_all = [], [], []
     for seed in SEEDS:
         spec = build_scenario("canopy", seed)
         for k, pose in enumerate(spec.true_poses[:VIEWS]):
@@ -41,15 +43,18 @@ def main(argv=None) -> int:
                 if img is not None:
                     images.append(img)
                     masks.append((ids >= 0).astype(np.uint8))
+                    ids_all.append(ids)
     fruit, background = training_pixels(images, masks=masks)
     model = train_lda(fruit, background, args.features, args.prior, {
         "images": [f"sim canopy seeds {list(SEEDS)}, views 0-{VIEWS - 1}, left+right"],
         "annotation": "simulator fruit-id buffer", "recipe": "scripts/train_sim_detector.py",
         "max_per_class": 200_000, "seed": 0})
+    model.region_max_green_red = region_green_red_bound(images, ids_all)
     save_model(model, args.output)
     p = model.projected
     print(f"wrote {args.output}: features {model.feature_space}, fisher ratio {p['fisher_ratio']:.2f}, "
-          f"miss {p['training_miss_rate']:.3f}, false alarm {p['training_false_alarm_rate']:.4f}")
+          f"miss {p['training_miss_rate']:.3f}, false alarm {p['training_false_alarm_rate']:.4f}, "
+          f"region G/R bound {model.region_max_green_red:.3f}")
     return 0
 
 

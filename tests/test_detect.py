@@ -268,3 +268,32 @@ def test_region_colour_test_drops_an_orange_ish_leaf(synthetic_model):
     cell = (px.astype(int) >> 2) * 4 + 1.5
     np.testing.assert_allclose(pixel_scores(px, m), m.project(cell), rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(m.lut(), np.where(m.score_lut() >= m.threshold, 255, 0))
+
+
+def test_region_green_red_bound_drops_a_yellow_leaf(synthetic_model):
+    """A sunlit yellow leaf scores like a fruit but is yellower: the model's region bound on the
+    median G/R (learned from training fruit regions) drops it; a model without one keeps it."""
+    import dataclasses
+
+    from pipeline.segment import LDAModel, region_green_red_bound
+
+    rng = np.random.default_rng(9)
+    img = _background(rng)
+    fruit_mask = _ellipse_mask((200, 240), (40, 39), 0.0)
+    _paint(img, fruit_mask, FRUIT_BGR, rng)
+    _paint(img, _ellipse_mask((450, 240), (42, 38), 0.3), (40, 190, 235), rng, sigma=4)
+    ids = np.where(fruit_mask, 0, -1)
+    bound = region_green_red_bound([img], [ids])
+    assert abs(bound - (FRUIT_BGR[1] / (FRUIT_BGR[2] + 1) + 0.03)) < 0.03
+    no_bound = detect_fruits(img, None, synthetic_model, CFG)
+    assert len(no_bound) == 2
+    with_bound = dataclasses.replace(synthetic_model, region_max_green_red=bound)
+    dets = detect_fruits(img, None, with_bound, CFG)
+    assert len(dets) == 1 and np.hypot(*(dets[0].centroid - (200, 240))) < 1.0
+    assert len(detect_fruits(img, None, with_bound, dataclasses.replace(CFG, region_chroma=False))) == 2
+    # the bound round-trips through the model file; a bad value is refused by name
+    d = with_bound.to_dict()
+    assert LDAModel.from_dict(d).region_max_green_red == pytest.approx(bound)
+    assert "region_max_green_red" not in synthetic_model.to_dict()
+    with pytest.raises(Exception, match="region_max_green_red"):
+        LDAModel.from_dict(dict(d, region_max_green_red=-1), "m.json")
