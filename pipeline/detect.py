@@ -71,6 +71,8 @@ class DetectorConfig:
     region_min_z : 'arcs': a detection whose fruit pixels' median discriminant projection is more
         than this many training-fruit σ below the fruit mean is dropped (orange-ish leaves);
         None: no colour test.
+    min_quality : 'arcs': drop detections of lower quality (0: keep all; the Seville evaluation
+        uses 0.48, chosen on its training photos).
     region_chroma : 'arcs': drop a detection whose fruit pixels' median G/R exceeds the model's
         ``region_max_green_red`` (when the model has one; yellow leaves).
     residual_pass : 'arcs': search the fruit pixels no detection explains once more (fruit
@@ -105,6 +107,7 @@ class DetectorConfig:
     residual_pass: bool = True
     region_min_z: float | None = -2.0
     region_chroma: bool = True
+    min_quality: float = 0.0
     residual_open_frac: float = 0.35
     residual_min_area_frac: float = 0.35
     residual_min_coverage: float = 0.25
@@ -458,6 +461,8 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     mask = clean_mask(segment(work, model), r_min, config)
     if config.fit == "arcs":
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
+        if config.min_quality > 0:
+            detections = [d for d in detections if d.quality >= config.min_quality]
         gr_max = model.region_max_green_red if config.region_chroma else None
         if config.region_min_z is not None or gr_max is not None:
             keep = []

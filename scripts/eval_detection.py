@@ -39,11 +39,13 @@ SEVILLE_RADIUS_PX = (17.0, 55.0)
 
 def seville_config(scale: float = 0.5, **overrides) -> DetectorConfig:
     """Detector settings for the Seville photos (no calibration: fruit size given in pixels)."""
-    # splitting tuned on these photos (held-out images): seeds deeper and further apart than the
-    # simulator-tuned defaults, because real fruit blobs are ragged with shadowed parts
-    # 'robust' (split + RANSAC per region) scores higher F1 here than the default 'arcs'
-    # (test images: 0.683/0.597 vs 0.523/0.663 P/R): the drone photos' blobs are ragged
-    settings = dict(radius_px=SEVILLE_RADIUS_PX, scale=scale, peak_merge=1.5, peak_min_frac=0.7, fit="robust")
+    # the default 'arcs' detector with a quality floor: it finds more of these ragged, shadowed
+    # fruit than 'robust' (split + RANSAC per region) but also more false ones; the floor 0.48
+    # maximises min(precision, recall) on the model's training photos (DJI_0047, DJI_0050):
+    # 0.688 / 0.697 there; test photos 0.712 / 0.654 (robust: 0.704 / 0.617).  The splitting
+    # settings serve fit='robust' (seeds deeper and further apart than the simulator's defaults).
+    settings = dict(radius_px=SEVILLE_RADIUS_PX, scale=scale, peak_merge=1.5, peak_min_frac=0.7, fit="arcs",
+                    min_quality=0.48)
     settings.update(overrides)
     return DetectorConfig(**settings)
 
@@ -137,7 +139,9 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="detector model JSON (default: shipped default)")
     ap.add_argument("--images", default=",".join(IMAGES), help="comma-separated photo names")
     ap.add_argument("--scale", type=float, default=0.5, help="processing scale")
-    ap.add_argument("--fit", default="robust", choices=["arcs", "robust", "thesis"])
+    ap.add_argument("--fit", default="arcs", choices=["arcs", "robust", "thesis"])
+    ap.add_argument("--min-quality", type=float, default=None,
+                    help="drop detections below this quality ('arcs'; default: seville_config's 0.48)")
     ap.add_argument("--iou", type=float, default=0.3)
     ap.add_argument("--box-scale", type=float, default=BOX_SCALE,
                     help="grow detection boxes by this factor before scoring (boxes are drawn loosely)")
@@ -147,7 +151,8 @@ def main(argv=None) -> int:
     model = load_model(args.model)
     print(f"model: {args.model or 'configs/detector-default.json'} ({model.feature_space}); "
           f"training images: {', '.join(model.training.get('images', [])) or 'unknown'}")
-    evaluate(model, args.images.split(","), seville_config(args.scale, fit=args.fit), args.iou,
+    over = {"fit": args.fit} | ({} if args.min_quality is None else {"min_quality": args.min_quality})
+    evaluate(model, args.images.split(","), seville_config(args.scale, **over), args.iou,
              args.overlays, args.root, box_scale=args.box_scale)
     return 0
 
