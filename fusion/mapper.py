@@ -302,12 +302,10 @@ class Mapper:
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
         for k in assoc.new:
-            if k in on_fruit:
-                # the detection sits on a map fruit's image: that fruit, with a range far off
-                action[k] = ("ignored", None, None)
-                result.ignored += 1
-                continue
-            if stereo_rig and obs[k].method != "stereo" and obs[k].quality < cfg.new_statistical_min_quality:
+            # a detection on a map fruit's image is that fruit with its range far off; a poor
+            # single-camera one is most likely a phantom
+            if k in on_fruit or (stereo_rig and obs[k].method != "stereo"
+                                 and obs[k].quality < cfg.new_statistical_min_quality):
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
                 continue
@@ -392,20 +390,16 @@ class Mapper:
         live = [f for f in fruit_list if f.status in ("tentative", "confirmed")]
         if frac <= 0 or not live or not candidates_idx:
             return set()
-        K = np.asarray(self.rig.left.K, float)
-        left_T_world = invert_transform(world_T_left)
-        p = transform_points(left_T_world, np.array([f.position for f in live]).reshape(-1, 3))
-        z = p[:, 2]
-        ok = z > self.config.min_depth_m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.column_stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]])
-            r_px = 0.5 * (K[0, 0] + K[1, 1]) * np.array([f.radius or self.config.default_radius_m for f in live]) / z
-        out = set()
-        for k in candidates_idx:
-            d = np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T)
-            if np.any(ok & (d < frac * r_px)):
-                out.add(k)
-        return out
+        cam = self.rig.left
+        p = transform_points(invert_transform(world_T_left), np.array([f.position for f in live]).reshape(-1, 3))
+        ahead = p[:, 2] > self.config.min_depth_m
+        if not ahead.any():
+            return set()
+        uv = cam.project(p[ahead], distort=False)  # ideal pixels, as the observations' bearings
+        radius = np.array([f.radius or self.config.default_radius_m for f, a in zip(live, ahead) if a])
+        r_px = 0.5 * (cam.fx + cam.fy) * radius / p[ahead, 2]
+        return {k for k in candidates_idx
+                if np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
         """One valid observation per left detection (stereo when there is a valid one), and the

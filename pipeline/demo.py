@@ -10,15 +10,18 @@
    simulated scene and move its neighbours 1–3 cm (branches spring back), render a view of
    the spot from the side the rig saw it from, append that view to the session, perceive and
    ingest it, replan — until no planned fruit is left; then two views aimed at each map fruit
-   seen in one view only (confirmed if it is really there, then picked), and a sweep of a few views over the whole tree (fruit hidden behind picked ones come into
-   sight); picking goes on while a sweep brings new fruit (at most ``max_sweeps``);
+   seen in one view only (confirmed if it is really there, then picked), and a sweep of a few
+   views over the whole tree (fruit hidden behind picked ones come into sight); picking goes
+   on while a sweep brings new fruit (at most ``max_sweeps``);
 5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
    loop's record (true fruit left on the tree that were never confirmed are reported as
    failures), the recording's size and the wall time per phase.
 
-A seed gives the same run: the simulator, the displacements and the views are seeded, and the
-planner's roadmap has a fixed size instead of a time budget.  A view that fusion cannot take
-is logged and skipped (the store's transaction keeps the map intact).
+The simulator, the displacements and the views are seeded, and the planner's roadmap has a
+fixed size instead of a time budget; the picking order of more than 18 fruit comes from
+fast-tsp's time-budgeted, randomly seeded search, so on a loaded machine two runs of one seed
+can part (docs/demo.md).  A view that fusion cannot take is logged and skipped (the store's
+transaction keeps the map intact).
 
 Everything is logged to ``OUT/demo.rrd`` (:mod:`pipeline.rerun_log`).  ``OUT/run.json`` is the
 run manifest (seed, configuration, steps done): a second run into the same folder continues
@@ -36,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CitrusmapError
-from .frames import invert_transform, make_transform
+from .frames import invert_transform, make_transform, transform_points
 
 MANIFEST = "run.json"
 MANIFEST_VERSION = 1
@@ -227,7 +230,7 @@ def verification_pose(fruit_position: np.ndarray, scan_poses: list[np.ndarray], 
     """
     best, best_off = None, np.inf
     for T in scan_poses:
-        p = invert_transform(T)[:3, :3] @ fruit_position + invert_transform(T)[:3, 3]
+        p = transform_points(invert_transform(T), fruit_position)
         if p[2] <= 0:
             continue
         off = np.hypot(p[0], p[1]) / p[2]
@@ -242,12 +245,11 @@ def verification_pose(fruit_position: np.ndarray, scan_poses: list[np.ndarray], 
 
 def _near_image_centre(point_world: np.ndarray, world_T_left: np.ndarray, camera, share: float = 0.3) -> bool:
     """The point projects within ``share`` of the image size of the principal point."""
-    p = invert_transform(world_T_left)[:3, :3] @ point_world + invert_transform(world_T_left)[:3, 3]
+    p = transform_points(invert_transform(world_T_left), point_world)
     if p[2] <= 0:
         return False
-    u = camera.fx * p[0] / p[2]
-    v = camera.fy * p[1] / p[2]
-    return abs(u) < share * camera.width and abs(v) < share * camera.height
+    du, dv = camera.project(p, distort=False)[0] - (camera.cx, camera.cy)
+    return abs(du) < share * camera.width and abs(dv) < share * camera.height
 
 
 def plan_as_dict(plan) -> dict:
@@ -343,7 +345,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     from planning.planner import PickingPlanner, PlannerConfig, PlanningFailure, PlanningInputError
 
     from .evaluate import evaluate_map, read_truth_views
-    from .perceive import PerceptionConfig, perceive_view
+    from .perceive import PerceptionConfig, perceive_images
     from .progress import progress
     from .rerun_log import RerunLog
     from .session import load_session
@@ -404,8 +406,9 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 A view that fusion cannot take is logged and skipped: the store's transaction
                 leaves the map as it was, and the mapper is rebuilt from the store.
                 """
+                left, right = view.load_left(), view.load_right()  # decoded once: perception and the log
                 with phases("perceive"):
-                    vr = perceive_view(view, session.rig, model=model, config=pconf)
+                    vr = perceive_images(view.id, left, right, session.rig, view.world_T_left, model, pconf)
                 detections_by_view[view.id] = np.array([d.raw_centroid for d in vr.left_detections]).reshape(-1, 2)
                 if not store.has_view("demo", view.id) and view.id not in result.skipped_views:
                     with phases("ingest"):
@@ -420,7 +423,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                             fusion["mapper"] = Mapper(store, session.rig, session="demo")
                 with phases("rerun logging"):
                     log.set_time(view=[v.id for v in session.views].index(view.id), pick=pick_step)
-                    log.log_view(view.id, view.world_T_left, session.rig, view.load_left(), view.load_right(),
+                    log.log_view(view.id, view.world_T_left, session.rig, left, right,
                                  left_mask=vr.left_mask, right_mask=vr.right_mask,
                                  left_detections=vr.left_detections, right_detections=vr.right_detections,
                                  matches=vr.matches, observations=vr.observations)
@@ -557,11 +560,11 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                         and f.id not in verified and not f.first_seen.startswith(VERIFY_PREFIX)]
 
             while step_no < max_steps:
-                if not order and unverified_tentative():
-                    # a fruit seen in one view only is not reached for; a close view centred on it
-                    # confirms it (a second view) if it is there
+                pending = unverified_tentative() if not order else []
+                if pending:
+                    # a fruit seen in one view only is not reached for; views aimed at it confirm
+                    # it (seen in two views) if it is there
                     step_no += 1
-                    pending = unverified_tentative()
                     vids, looked_at = [], []
                     for k, f in enumerate(pending):
                         if f.id in verified:

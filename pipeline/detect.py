@@ -505,7 +505,8 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
 
 
 def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:
-    """Colour of a detection's fruit pixels (inside its ellipse): (median discriminant projection
+    """Colour of a detection's fruit pixels (inside its ellipse; ``image`` (H, W, 3) BGR and
+    ``mask`` at processing scale): (median discriminant projection
     as a standard score of the training fruit class (:meth:`LDAModel.fruit_z`), median G/R).
 
     Pixel by pixel an orange-ish leaf passes the threshold like a fruit, but its pixels sit just
@@ -513,26 +514,29 @@ def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tup
     them apart (simulated canopy: fruit ≥ −1.3, old leaves ≤ −2.8).  A sunlit yellow leaf scores
     as high as a fruit but is yellower (median G/R 0.73–0.87 against ≤ 0.72 for fruit).
     """
-    sx, sy = px_scale
-    k = 0.5 * (sx + sy)
-    c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
-    if not np.all(np.isfinite(c)):
-        return -np.inf, np.inf
-    roi, disc = _ellipse_roi(mask.shape, c, det.semi_axes / k, det.angle)
+    roi, disc = _ellipse_roi(mask.shape, *_processing_ellipse(det, px_scale), det.angle)
     if roi is None:
         return -np.inf, np.inf
     sel = (disc > 0) & (mask[roi] > 0)
     if not sel.any():
         return -np.inf, np.inf
-    img = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-    px = img[roi][sel]
+    px = image[roi][sel]
     return float(model.fruit_z(np.median(pixel_scores(px, model)))), median_green_red(px)
+
+
+def _processing_ellipse(det: Detection, px_scale) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (2,), semi-axes (2,)) of a detection in processing pixels (its raw centroid and
+    axes were reported in input-image pixels)."""
+    sx, sy = px_scale
+    return (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5, np.asarray(det.semi_axes) / (0.5 * (sx + sy))
 
 
 def _ellipse_roi(shape, centre, axes, angle):
     """(slices of the ellipse's bounding box in an image of ``shape``, its filled (h, w) uint8
     raster there), or (None, None) when it lies off the image.  Drawing in the box, not the whole
     image, keeps per-detection tests cheap."""
+    if not np.all(np.isfinite(centre)):
+        return None, None
     a = float(max(axes[0], axes[1])) + 1.0
     x0, y0 = max(0, int(np.floor(centre[0] - a))), max(0, int(np.floor(centre[1] - a)))
     x1, y1 = min(shape[1], int(np.ceil(centre[0] + a)) + 1), min(shape[0], int(np.ceil(centre[1] + a)) + 1)
@@ -688,7 +692,6 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
     """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc; then the
     fruit pixels no detection explains are searched once more (:func:`_residual_detections`)."""
     r_min, r_max = radius_range
-    h_w, w_w = mask.shape
     area_lo = config.min_area_frac * np.pi * r_min ** 2
     area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -698,13 +701,19 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
         if len(cnt) < 12 or not area_lo <= cv2.contourArea(cnt) <= area_hi:
             continue
         pts = cnt.reshape(-1, 2).astype(float)
-        usable = (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w_w - 1) & (pts[:, 1] < h_w - 1)
+        usable = _off_border(pts, mask.shape)
         detections += _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
                                           camera_name)
     if config.residual_pass and detections:
         detections += _residual_detections(mask, detections, px_scale, radius_range, camera, undistort, config,
                                            camera_name)
     return detections
+
+
+def _off_border(pts: np.ndarray, shape) -> np.ndarray:
+    """(M,) bool: contour points (M, 2) not on the image border (the border is no silhouette)."""
+    h, w = shape[:2]
+    return (pts[:, 0] > 0) & (pts[:, 1] > 0) & (pts[:, 0] < w - 1) & (pts[:, 1] < h - 1)
 
 
 def _one_circle(pts, usable, mask, radius_range, config: DetectorConfig):
@@ -744,18 +753,14 @@ def _residual_detections(mask, detections, px_scale, radius_range, camera, undis
     region's contour points on the blob's own outline are silhouette (usable), those along an
     accepted ellipse are occluder edges (not usable).
     """
-    sx, sy = px_scale
-    k = 0.5 * (sx + sy)
     r_min = radius_range[0]
-    h_w, w_w = mask.shape
     explained = np.zeros_like(mask)
     for d in detections:
-        c = (np.asarray(d.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
+        c, axes = _processing_ellipse(d, px_scale)
         if not np.all(np.isfinite(c)):
             continue
         cv2.ellipse(explained, (int(round(c[0])), int(round(c[1]))),
-                    (int(round(d.semi_axes[0] / k)) + 1, int(round(d.semi_axes[1] / k)) + 1),
-                    float(np.degrees(d.angle)), 0, 360, 255, -1)
+                    (int(round(axes[0])) + 1, int(round(axes[1])) + 1), float(np.degrees(d.angle)), 0, 360, 255, -1)
     left_over = cv2.bitwise_and(mask, cv2.bitwise_not(explained))
     ro = max(1, int(round(config.residual_open_frac * r_min)))
     left_over = cv2.morphologyEx(left_over, cv2.MORPH_OPEN, _disc(ro))
@@ -768,8 +773,7 @@ def _residual_detections(mask, detections, px_scale, radius_range, camera, undis
         if len(cnt) < 12 or cv2.contourArea(cnt) < config.residual_min_area_frac * np.pi * r_min ** 2:
             continue
         pts = cnt.reshape(-1, 2).astype(float)
-        xi, yi = cnt[:, 0, 0], cnt[:, 0, 1]
-        usable = near_outline[yi, xi] & (xi > 0) & (yi > 0) & (xi < w_w - 1) & (yi < h_w - 1)
+        usable = near_outline[cnt[:, 0, 1], cnt[:, 0, 0]] & _off_border(pts, mask.shape)
         for det in _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
                                        camera_name, whole_first=False,
                                        min_coverage=config.residual_min_coverage,
@@ -780,8 +784,7 @@ def _residual_detections(mask, detections, px_scale, radius_range, camera, undis
                     for d in detections):
                 continue
             # the new fruit must own a good part of its disc: left-over pixels, not its neighbours'
-            c = (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5
-            roi, disc = _ellipse_roi(mask.shape, c, det.semi_axes / k, det.angle)
+            roi, disc = _ellipse_roi(mask.shape, *_processing_ellipse(det, px_scale), det.angle)
             n_disc = 0 if roi is None else np.count_nonzero(disc)
             if n_disc == 0 or np.count_nonzero(cv2.bitwise_and(disc, left_over[roi])) < config.residual_min_own * n_disc:
                 continue

@@ -228,6 +228,18 @@ class LDAModel:
                    region_max_green_red=gr, **arr)
 
 
+def describe_model(model: LDAModel) -> str:
+    """One line on a trained model: training pixels, features, threshold, separation, errors."""
+    p = model.projected
+    line = (f"{model.n_fruit} fruit / {model.n_background} background pixels, features {model.feature_space}, "
+            f"threshold {model.threshold:.4f}, fisher ratio {p.get('fisher_ratio', float('nan')):.2f}, "
+            f"training miss rate {p.get('training_miss_rate', float('nan')):.3f}, "
+            f"false-alarm rate {p.get('training_false_alarm_rate', float('nan')):.4f}")
+    if model.region_max_green_red is not None:
+        line += f", region G/R bound {model.region_max_green_red:.3f}"
+    return line
+
+
 def save_model(model: LDAModel, path: str | Path) -> Path:
     """Write a model as indented JSON; returns the path."""
     path = Path(path)
@@ -478,9 +490,9 @@ def region_green_red_bound(images_bgr, fruit_ids, min_pixels: int = 200, margin:
 
 def pixel_scores(bgr_pixels: np.ndarray, model: LDAModel) -> np.ndarray:
     """(N,) projections ``wᵀx`` of (N, 3) uint8 BGR pixels through the model's table."""
-    px = np.asarray(bgr_pixels, np.uint8).reshape(-1, 3).astype(np.int32) >> (8 - LUT_BITS)
-    idx = (px[:, 0] << (2 * LUT_BITS)) | (px[:, 1] << LUT_BITS) | px[:, 2]
-    return np.take(model.score_lut(), idx)
+    px = np.asarray(bgr_pixels, np.uint8).reshape(-1, 3)
+    t_b, t_g, t_r = _INDEX_TABLES
+    return np.take(model.score_lut(), t_b[px[:, 0]] | t_g[px[:, 1]] | t_r[px[:, 2]])
 
 
 _levels = np.arange(256, dtype=np.int32) >> (8 - LUT_BITS)

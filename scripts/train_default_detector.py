@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.commands.train_detector import train_from_files  # noqa: E402
-from pipeline.segment import save_model  # noqa: E402
+from pipeline.segment import describe_model, save_model  # noqa: E402
 
 SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
 TRAIN = ["DJI_0047", "DJI_0050"]
@@ -41,10 +41,7 @@ def main(argv=None) -> int:
                              feature_space="quad", prior_fruit=0.2, scale=0.5, shrink=0.8, margin=0.15)
     model.training["recipe"] = "scripts/train_default_detector.py"
     save_model(model, args.output)
-    p = model.projected
-    print(f"wrote {args.output}: feature space {model.feature_space}, threshold {model.threshold:.4f}, "
-          f"fisher ratio {p['fisher_ratio']:.2f}, training miss {p['training_miss_rate']:.3f}, "
-          f"false alarm {p['training_false_alarm_rate']:.4f}")
+    print(f"wrote {args.output}: {describe_model(model)}")
     return 0
 
 

@@ -21,7 +21,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.segment import region_green_red_bound, save_model, train_lda, training_pixels  # noqa: E402
+from pipeline.segment import (describe_model, region_green_red_bound, save_model, train_lda,  # noqa: E402
+                              training_pixels)
 from pipeline.sim import build_scenario, render_view  # noqa: E402
 
 SEEDS = (101, 102)
@@ -51,10 +52,7 @@ def main(argv=None) -> int:
         "max_per_class": 200_000, "seed": 0})
     model.region_max_green_red = region_green_red_bound(images, ids_all)
     save_model(model, args.output)
-    p = model.projected
-    print(f"wrote {args.output}: features {model.feature_space}, fisher ratio {p['fisher_ratio']:.2f}, "
-          f"miss {p['training_miss_rate']:.3f}, false alarm {p['training_false_alarm_rate']:.4f}, "
-          f"region G/R bound {model.region_max_green_red:.3f}")
+    print(f"wrote {args.output}: {describe_model(model)}")
     return 0
 
 

@@ -30,6 +30,11 @@ def _paint(img, mask, bgr, rng, sigma=12):
     img[mask] = np.clip(rng.normal(bgr, sigma, (np.count_nonzero(mask), 3)), 0, 255)
 
 
+def _nearest(dets, xy):
+    """The detection whose centroid is nearest to ``xy`` (pixels)."""
+    return min(dets, key=lambda d: np.hypot(*(d.centroid - xy)))
+
+
 @pytest.fixture(scope="module")
 def synthetic_model():
     rng = np.random.default_rng(0)
@@ -93,7 +98,7 @@ def test_touching_fruits_are_split(synthetic_model):
     dets = detect_fruits(img, None, synthetic_model, CFG)
     assert len(dets) == 4
     for x, y, r in truth:
-        d = min(dets, key=lambda d: np.hypot(*(d.centroid - (x, y))))
+        d = _nearest(dets, (x, y))
         assert np.hypot(*(d.centroid - (x, y))) < 2.5
         assert abs(d.semi_axes[0] - r) < 2.5
     unsplit = detect_fruits(img, None, synthetic_model, DetectorConfig(radius_px=(20, 90), fit="robust", split="none"))
@@ -212,10 +217,10 @@ def test_arcs_split_a_chain_of_three_and_keep_an_elongated_fruit_whole(synthetic
     dets = detect_fruits(img, None, synthetic_model, CFG)
     assert len(dets) == 4
     for x, y, r in chain:
-        d = min(dets, key=lambda d: np.hypot(*(d.centroid - (x, y))))
+        d = _nearest(dets, (x, y))
         assert np.hypot(*(d.centroid - (x, y))) < 3.0
         assert abs(d.semi_axes[0] - r) < 3.0
-    d = min(dets, key=lambda d: np.hypot(*(d.centroid - long_fruit[0])))
+    d = _nearest(dets, long_fruit[0])
     np.testing.assert_allclose(d.centroid, long_fruit[0], atol=1.0)
     np.testing.assert_allclose(d.semi_axes, long_fruit[1], atol=1.0)
 
@@ -233,10 +238,10 @@ def test_residual_pass_finds_the_fruit_in_the_middle_of_a_cluster(synthetic_mode
     without = detect_fruits(img, None, synthetic_model, dataclasses.replace(CFG, residual_pass=False))
     dets = detect_fruits(img, None, synthetic_model, CFG)
     assert len(without) == 4
-    assert min(np.hypot(*(d.centroid - centres[0])) for d in without) > 20
+    assert np.hypot(*(_nearest(without, centres[0]).centroid - centres[0])) > 20
     assert len(dets) == 5
     for c in centres:
-        assert min(np.hypot(*(d.centroid - c)) for d in dets) < 1.5
+        assert np.hypot(*(_nearest(dets, c).centroid - c)) < 1.5
 
 
 def test_region_colour_test_drops_an_orange_ish_leaf(synthetic_model):

@@ -83,7 +83,7 @@ def train_from_files(images, boxes_suffix=None, masks=None, feature_space="quad"
 
 
 def run(args) -> int:
-    from ..segment import FEATURE_SPACES, save_model
+    from ..segment import FEATURE_SPACES, describe_model, save_model
 
     if args.features not in FEATURE_SPACES:
         raise CitrusmapError(f"--features '{args.features}' is not one of {sorted(FEATURE_SPACES)}")
@@ -105,8 +105,5 @@ def run(args) -> int:
     model = train_from_files(images, args.boxes_suffix, masks, args.features, prior, args.scale,
                              args.shrink, args.margin, args.max_per_class)
     save_model(model, args.output)
-    p = model.projected
-    print(f"wrote {args.output}: {model.n_fruit} fruit / {model.n_background} background pixels, "
-          f"features {model.feature_space}, threshold {model.threshold:.4f}, "
-          f"training miss rate {p['training_miss_rate']:.3f}, false-alarm rate {p['training_false_alarm_rate']:.4f}")
+    print(f"wrote {args.output}: {describe_model(model)}")
     return 0
