@@ -103,6 +103,8 @@ class NoiseModel:
     axis_occlusion_power: float = 1.95
     axis_residual_power: float = 0.75
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
+    pair_gain: float = 1.0  # stereo: disparity σ grows by this × the left/right size disagreement
+
 
     RESIDUAL_REF_PX = 0.5
     RESIDUAL_FLOOR_PX = 0.25  # the occlusion term never vanishes (an exact outline with half of it hidden)
@@ -127,6 +129,17 @@ class NoiseModel:
     def axis_sigma(self, det: Detection) -> float:
         return self._sigma(det, self.axis_base_px, self.axis_residual_gain, self.axis_occlusion_gain,
                            self.axis_occlusion_power, self.axis_residual_power)
+
+    def pair_sigma(self, size_disagreement_px: float) -> float:
+        """Extra disparity σ (pixels) of a stereo pair whose two silhouettes disagree in size.
+
+        One sphere seen from both cameras has (nearly) the same silhouette size; when the two
+        fitted sizes differ, at least one fit is wrong and its centre is off by about as much
+        (leaves hide a different part of the fruit in each image).  The disagreement is an
+        error the single-image σ cannot see; on simulated canopy views the median disparity
+        error is 0.2 px below 1 px of disagreement and 8.6 px at 4–8 px.
+        """
+        return self.pair_gain * max(0.0, float(size_disagreement_px))
 
 
 DEFAULT_FRUIT = FruitModel()
@@ -590,14 +603,17 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
     uvL = rays_to_rectified(ray_l, rect.R1, rect.P1)[0]
     uvR = rays_to_rectified(ray_r, rect.R2, rect.P2)[0]
     stereo_px = np.array([uvL[0], uvR[0], 0.5 * (uvL[1] + uvR[1])])
+    R = rig.R
+    centre_r = -R.T @ np.asarray(rig.T, float)
+    p_mid = triangulate_midpoint(ray_l, R.T @ ray_r, centre_r)
     sl, sr = noise.centroid_sigma(det_left), noise.centroid_sigma(det_right)
     # row: the mean of two rows plus rectification error
     sv = math.sqrt(0.25 * (sl ** 2 + sr ** 2) + noise.row_base_px ** 2)
-    stereo_sigma = np.array([sl, sr, sv])
+    # disparity: split the pair's size disagreement between the two columns
+    s_pair = noise.pair_sigma(size_disagreement_px(det_left, det_right, rig, p_mid)) / math.sqrt(2.0)
+    stereo_sigma = np.array([math.hypot(sl, s_pair), math.hypot(sr, s_pair), sv])
     if triangulation == "midpoint":
-        R = rig.R
-        centre_r = -R.T @ np.asarray(rig.T, float)
-        p = triangulate_midpoint(ray_l, R.T @ ray_r, centre_r)
+        p = p_mid
     elif triangulation == "opencv":
         p = triangulate_opencv(project_ideal(rig.left, ray_l), project_ideal(rig.right, ray_r), rig)
     elif triangulation == "rectified":
@@ -606,8 +622,27 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
         raise ValueError(f"triangulation must be one of {TRIANGULATIONS}, got {triangulation!r}")
     cov_rect = rectified_covariance(stereo_px, stereo_sigma, rect)
     cov = rect.R1.T @ cov_rect @ rect.R1
-    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=sl,
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=float(stereo_sigma[0]),
                          stereo_px=stereo_px, stereo_sigma_px=stereo_sigma)
+
+
+def size_disagreement_px(det_left: Detection, det_right: Detection, rig: StereoRig, p_left: np.ndarray) -> float:
+    """How far apart, in pixels, the two silhouettes' sizes are once the different distances of
+    the two cameras to the fruit at ``p_left`` (left frame, m) are allowed for.
+
+    Sizes are the mean silhouette half-angles; the right one is predicted from the left by
+    sin α_r = sin α_l · range_l / range_r.  Returns f̄ · |α_r − α_r,predicted|.
+    """
+    a_l = float(np.mean(detection_cone(det_left, rig.left).half_angles))
+    a_r = float(np.mean(detection_cone(det_right, rig.right).half_angles))
+    p = np.asarray(p_left, float)
+    range_l = float(np.linalg.norm(p))
+    range_r = float(np.linalg.norm(p + rig.R.T @ np.asarray(rig.T, float)))
+    if not (math.isfinite(range_l) and math.isfinite(range_r)) or range_r <= 0.0:
+        return 0.0
+    a_pred = math.asin(min(1.0, math.sin(a_l) * range_l / range_r))
+    f = 0.5 * (rig.right.fx + rig.right.fy)
+    return f * abs(a_r - a_pred)
 
 
 # --------------------------------------------------------------------------- block (thesis exp1)

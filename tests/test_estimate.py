@@ -1,6 +1,7 @@
 """Statistical and stereo estimators on analytic silhouettes (exact ellipsoid outlines)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +12,8 @@ from pipeline.detect import conic_to_ellipse
 from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, detection_cone,
                                ellipse_to_conic, match_costs, match_detections, match_greedy, match_hungarian,
                                order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
-                               rectified_rig, statistical_estimate, stereo_estimate, triangulate_pixels)
+                               rectified_rig, size_disagreement_px, statistical_estimate, stereo_estimate,
+                               triangulate_pixels)
 from pipeline.rig import ideal_to_rectified, thesis_rig
 from pipeline.silhouette import ellipsoid_detection
 
@@ -113,6 +115,24 @@ def test_stereo_cone_axes_give_centre(rig, triangulation):
         assert np.linalg.norm(est.p - c) < 1e-6
         centroid = stereo_estimate(dl, dr, rig, triangulation=triangulation, centre="centroid")
         assert np.linalg.norm(centroid.p - c) < 0.02  # close, but biased off-axis
+
+
+def test_stereo_size_disagreement_widens_disparity_sigma(rig):
+    """One sphere gives silhouettes of consistent size in both cameras (near and off axis); a right
+    fit too small by 3 px means one fit is wrong, and the disparity σ grows by about as much."""
+    for c in [np.array([0.0, 0.0, 0.4]), np.array([0.3, -0.2, 0.8])]:
+        dl = ellipsoid_detection(rig.left, c, [0.0445] * 3)
+        dr = ellipsoid_detection(rig.right, right_frame(rig, c), [0.0445] * 3, rotation=rig.R, name="right")
+        assert size_disagreement_px(dl, dr, rig, c) < 0.05
+        exact = stereo_estimate(dl, dr, rig)
+        dr_small = dataclasses.replace(dr, semi_axes=dr.semi_axes - 3.0)
+        assert 2.5 < size_disagreement_px(dl, dr_small, rig, c) < 3.5
+        wrong = stereo_estimate(dl, dr_small, rig)
+        disparity_sigma = lambda e: math.hypot(e.stereo_sigma_px[0], e.stereo_sigma_px[1])  # noqa: E731
+        assert disparity_sigma(exact) < 0.2
+        assert 2.5 < disparity_sigma(wrong) < 3.5
+        no_pair_term = stereo_estimate(dl, dr_small, rig, noise=NoiseModel(pair_gain=0.0))
+        assert disparity_sigma(no_pair_term) < 0.2
 
 
 def test_stereo_px_reproduces_point(rig):
