@@ -87,7 +87,8 @@ class NoiseModel:
     quantile regression of |error| (cone axis vs the true centre's projection; half-angle vs
     the true silhouette's) at τ = 0.683, so σ is the conditional 68th percentile.  The
     remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel rather than
-    folded into σ.  ``base_px`` is a floor (exact detections have no residual).  Held-out seeds:
+    folded into σ.  ``base_px`` is a floor (exact detections have no residual).  A stereo pair
+    adds :meth:`pair_sigma` to its disparity.  Held-out seeds:
     71–75 % of centre and size errors within 1σ, 96 % within 3σ (per coordinate); exp4's
     leaf-covered fruit are the worst (centre / size 83 % / 77 % within 3σ); docs/perception.md has the table.
     """

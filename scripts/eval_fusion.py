@@ -80,6 +80,31 @@ def rotation_deg(A, B):
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
+def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict) -> dict:
+    """Fused map against single views on the *same* fruit.
+
+    ``per_view_errors``: per view, {true fruit index: error (m)} of its observations;
+    ``fused_errors``: {true fruit index: error (m)} of the matched map fruit.  A view's RMS over
+    the fruit it saw is compared with the map's RMS over those fruit (a view that saw only its
+    easiest fruit is not compared with the map's hardest).  Returns the best view's pair
+    (``best_view_same_rms_mm`` / ``fused_on_best_view_rms_mm``, best = the lowest view RMS;
+    a fruit the map lacks counts with the view's own error, i.e. no gain) and the share of views
+    the map beats (``views_beaten``).
+    """
+    rows = []
+    for by_fruit in per_view_errors:
+        ks = list(by_fruit)
+        view_rms = float(np.sqrt(np.mean([by_fruit[k] ** 2 for k in ks])))
+        fused_rms = float(np.sqrt(np.mean([fused_errors.get(k, by_fruit[k]) ** 2 for k in ks])))
+        rows.append((view_rms, fused_rms))
+    if not rows:
+        return {"best_view_same_rms_mm": float("nan"), "fused_on_best_view_rms_mm": float("nan"),
+                "views_beaten": float("nan")}
+    best = min(rows)
+    return {"best_view_same_rms_mm": 1000 * best[0], "fused_on_best_view_rms_mm": 1000 * best[1],
+            "views_beaten": float(np.mean([f < v for v, f in rows]))}
+
+
 def evaluate(root: Path, method: str) -> dict:
     from pipeline.sim import read_true_poses, read_view_visibility
 
@@ -93,13 +118,15 @@ def evaluate(root: Path, method: str) -> dict:
     obs_by_view = perceive_all(session, root)
 
     single_err, single_depth, per_view_rms, detected = [], [], [], set()
+    per_view_errors = []  # per view: {true fruit index: that view's error}
     for v in session.views:
-        errs = []
+        errs, by_fruit = [], {}
         for o in select(obs_by_view[v.id], method):
             d = np.linalg.norm(centres - o.p_world, axis=1)
             k = int(np.argmin(d))
             if d[k] < 0.05:
                 errs.append(d[k])
+                by_fruit[k] = min(d[k], by_fruit.get(k, np.inf))
                 detected.add(ids[k])
                 p_true = transform_points(invert_transform(true_poses[v.id]), centres[k])
                 p_est = transform_points(invert_transform(true_poses[v.id]), o.p_world)
@@ -107,6 +134,7 @@ def evaluate(root: Path, method: str) -> dict:
         single_err += errs
         if errs:
             per_view_rms.append(float(np.sqrt(np.mean(np.square(errs)))))
+            per_view_errors.append(by_fruit)
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
@@ -127,6 +155,8 @@ def evaluate(root: Path, method: str) -> dict:
     score = score_map(fruits, centres)
     score_plain = score_map(plain, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
+    same_fruit = same_fruit_comparison(per_view_errors, {c: float(np.linalg.norm(fruits[r].position - centres[c]))
+                                                         for r, c in score["matched"]})
     depth = []
     for r, c in score["matched"]:
         for v in session.views:  # depth error of the fused centre in every view that saw the fruit
@@ -148,6 +178,7 @@ def evaluate(root: Path, method: str) -> dict:
         "single_mean_mm": 1000 * float(np.mean(single_err)) if single_err else float("nan"),
         "single_rms_mm": 1000 * float(np.sqrt(np.mean(np.square(single_err)))) if single_err else float("nan"),
         "best_view_rms_mm": 1000 * min(per_view_rms) if per_view_rms else float("nan"),
+        **same_fruit,
         "single_depth_pct": 100 * float(np.mean(single_depth)) if single_depth else float("nan"),
         "fused_depth_pct": 100 * float(np.mean(depth)) if depth else float("nan"),
         "within_3sigma": score["within_3sigma"], "within_3sigma_plain_marginal": score_plain["within_3sigma"],
@@ -166,11 +197,43 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import json
     NOISE_OVERRIDES.update(json.loads(args.noise))
+    results = []
     for root in args.sessions:
         for method in args.methods.split(","):
             m = evaluate(root, method)
+            results.append(m)
             print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()), flush=True)
+    print()
+    print(summary_table(results))
     return 0
+
+
+def summary_table(results: list[dict]) -> str:
+    """Markdown table of means over the sessions of each scenario (session name up to '-s<seed>')
+    and method, as in docs/fusion.md."""
+    import re
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for m in results:
+        scenario = re.sub(r"-s\d+.*$", "", m["session"])
+        groups.setdefault((scenario, m["method"]), []).append(m)
+    lines = ["| scenario, method | seeds | single view mean / RMS | best single view / fused on its fruit | fused < best "
+             "| views beaten | fused RMS | single depth % | fused depth % | recall ½-visible (ceiling) | precision "
+             "| fused within 3σ plain (as reported) | pose error reported → fused |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for (scenario, method), ms in groups.items():
+        def mean(key):
+            vals = [m[key] for m in ms if np.isfinite(m[key])]
+            return float(np.mean(vals)) if vals else float("nan")
+        beats = sum(m["fused_on_best_view_rms_mm"] < m["best_view_same_rms_mm"] for m in ms)
+        exact = mean("pose_t_reported_mm") < 1e-6
+        pose = "exact" if exact else f"{mean('pose_t_reported_mm'):.2f} → {mean('pose_t_fused_mm'):.2f}"
+        lines.append(
+            f"| {scenario} {method} | {len(ms)} | {mean('single_mean_mm'):.1f} / {mean('single_rms_mm'):.1f} "
+            f"| {mean('best_view_same_rms_mm'):.1f} / {mean('fused_on_best_view_rms_mm'):.1f} | {beats}/{len(ms)} "
+            f"| {mean('views_beaten'):.2f} | {mean('fused_rms_mm'):.1f} | {mean('single_depth_pct'):.2f} "
+            f"| **{mean('fused_depth_pct'):.2f}** | {mean('recall_half_visible'):.2f} ({mean('obs_recall_half_visible'):.2f}) "
+            f"| {mean('precision'):.2f} | {mean('within_3sigma_plain_marginal'):.2f} ({mean('within_3sigma'):.2f}) | {pose} |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -174,24 +174,35 @@ def honesty(model, seeds: dict[str, list[int]], noise=None) -> None:
     print("\n=== covariance honesty: share of true errors within 3σ (every axis |e_i| ≤ 3σ_i / "
           "Mahalanobis d² ≤ 14.16), true camera frame; seeds " + ", ".join(f"{k} {v}" for k, v in seeds.items())
           + " ===")
+    pooled = collections.defaultdict(list)
     for name in seeds:
         for label, config in (("statistical, spheroid (default)", PerceptionConfig(method="statistical", noise=noise)),
                               ("statistical, thesis", PerceptionConfig(method="statistical", statistical_mode="thesis",
                                                                        noise=noise)),
-                              ("stereo (default)", PerceptionConfig(method="stereo", noise=noise))):
+                              ("stereo (default)", PerceptionConfig(method="stereo", noise=noise)),
+                              # what fusion gets: stereo where matched, statistical for the rest
+                              ("best, stereo part", PerceptionConfig(method="best", noise=noise)),
+                              ("best, statistical part", PerceptionConfig(method="best", noise=noise))):
             scored, n_match = [], collections.Counter()
             for seed in seeds[name]:
                 root = session_dir(name, seed)
                 sc, results, session = score_session(root, config, model, method_label=label)
+                if label.startswith("best, "):
+                    part = label.split(", ")[1].split()[0]
+                    sc = [x for x in sc if x.source_method == part]
                 scored += sc
                 if config.method == "stereo":
                     n_match.update(match_quality(results, session, root))
+            pooled[label] += scored
             axis, maha = within_3sigma(scored)
             extra = ""
             if n_match:
                 extra = (f"   matches: {n_match['correct']}/{n_match['found']} correct, "
                          f"{n_match['found']}/{n_match['possible']} of the pairs detected in both images")
             print(f"  {name:7s} {label:34s} n={len(scored):4d}  {100 * axis:5.1f} % / {100 * maha:5.1f} %{extra}")
+    for label, scored in pooled.items():
+        axis, maha = within_3sigma(scored)
+        print(f"  {'pooled':7s} {label:34s} n={len(scored):4d}  {100 * axis:5.1f} % / {100 * maha:5.1f} %")
 
 
 def canopy_detection(model, seeds) -> None:
