@@ -12,7 +12,8 @@
    ingest it, replan — until no planned fruit is left; then two views aimed at each map fruit
    seen in one view only (confirmed if it is really there, then picked), and a sweep of a few
    views over the whole tree (fruit hidden behind picked ones come into sight); picking goes
-   on while a sweep brings new fruit (at most ``max_sweeps``);
+   on while a sweep brings new fruit (at most ``max_sweeps``); last, one approach to each map
+   fruit seen in one view only that nothing confirmed (``try_unconfirmed``);
 5. ``OUT/report.md``: the map's evaluation after the scan (thesis-style tables), the picking
    loop's record (true fruit left on the tree that were never confirmed are reported as
    failures), the recording's size and the wall time per phase.
@@ -74,6 +75,10 @@ class DemoConfig:
         seen in one view only (tentative, or lost by fusion after missed predictions) from close
         by: ``verify_views`` views aimed at it, ``verify_shift_m`` to either side, so a real fruit
         gets confirmed and picked.
+    try_unconfirmed : before leaving the tree, the arm tries once each map fruit that was seen in
+        one view only and that the close views could not confirm (not one the robot found empty,
+        and not within a fruit's width of a picked one).  An approach costs seconds; a fruit left
+        on the tree costs the fruit (one mostly hidden behind leaves is seen well once, if ever).
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
@@ -103,6 +108,7 @@ class DemoConfig:
     verify_tentative: bool = True  # close views of each tentative fruit when the plan is done
     verify_views: int = 2  # close views per tentative fruit …
     verify_shift_m: float = 0.03  # … this far to either side of the one centred on it
+    try_unconfirmed: bool = True  # before leaving, one approach to each candidate nothing confirmed
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:
@@ -124,6 +130,7 @@ class DemoResult:
     unreachable: dict = field(default_factory=dict)          # map id -> reason
     reappeared: list[str] = field(default_factory=list)      # map fruit that came back where one was picked
     unconfirmed: list[str] = field(default_factory=list)     # tentative map fruit never reached for
+    tried: list[str] = field(default_factory=list)           # unconfirmed candidates the arm tried at the end
     skipped_views: list[str] = field(default_factory=list)   # views fusion could not take
     n_views: int = 0                                         # views in the session at the end
     phase_seconds: dict = field(default_factory=dict)        # wall time per phase
@@ -491,6 +498,9 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             current = {"plan": None}
 
             planned_at: dict[str, np.ndarray] = {}  # fruit id -> the position the planner last saw
+            # the last tries (DemoConfig.try_unconfirmed): candidates chosen once, each tried once
+            picked_or_tried = {st.get("map_id") for st in manifest["steps"]}
+            trying: set[str] = set(manifest.get("final_tries", [])) - picked_or_tried
 
             def plan_now(at_fruit: str | None = None, picked: bool = False):
                 """Plan (first time) or replan after a pick, reusing the planner's leg costs.
@@ -501,13 +511,15 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 ``replan_move_m`` (a branch springing back does; re-estimation noise does not).
                 """
                 live = []
-                for f in store.fruits(include_picked=False):
-                    if f.status not in config.plan_statuses:
+                for f in store.fruits(include_picked=False, include_lost=True):
+                    if f.status not in config.plan_statuses and f.id not in trying:
                         continue  # a tentative fruit (one view) is not reached for until confirmed
                     old = planned_at.get(f.id)
                     if old is None or np.linalg.norm(f.position - old) > config.replan_move_m:
                         planned_at[f.id] = f.position.copy()
-                    live.append(dataclasses.replace(f, position=planned_at[f.id]))
+                    # a last try is planned like a tentative fruit (the store keeps it lost)
+                    status = "tentative" if f.id in trying else f.status
+                    live.append(dataclasses.replace(f, position=planned_at[f.id], status=status))
                 plan = current["plan"]
                 here = start
                 if plan is not None and at_fruit in plan.approaches:
@@ -559,6 +571,31 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                                                         and f.id not in found_empty))
                         and f.id not in verified and not f.first_seen.startswith(VERIFY_PREFIX)]
 
+            def last_try_candidates():
+                # seen once, never confirmed, not found empty, and not overlapping a picked fruit
+                # (a candidate there is most likely that fruit seen before it was picked)
+                found_empty = {st.get("map_id") for st in manifest["steps"]
+                               if st.get("action") == "pick" and not st.get("truth_id")}
+                return [f for f in store.fruits(include_picked=False, include_lost=True)
+                        if f.status in ("tentative", "lost") and f.n_views == 1 and f.id not in found_empty
+                        and not any(np.linalg.norm(f.position - p) < 2 * f.radius for p in picked_places)]
+
+            def start_last_tries() -> bool:
+                """Choose the last tries (once per run); True when there is any to make."""
+                nonlocal order, skipped, max_steps
+                if not config.try_unconfirmed:
+                    return False
+                tries = [f.id for f in last_try_candidates()]
+                manifest["final_tries"] = tries
+                _write_manifest(out, manifest)
+                if not tries:
+                    return False
+                trying.update(tries)
+                max_steps += len(tries)
+                order, skipped = plan_now()
+                log.text(f"last tries: {len(tries)} candidate(s) seen once and never confirmed")
+                return bool(order)
+
             while step_no < max_steps:
                 pending = unverified_tentative() if not order else []
                 if pending:
@@ -596,8 +633,11 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                              f"{len(order)} fruit to pick")
                     bar.total = max(bar.total or 0, bar.n + len(order))
                     continue
+                if not order and "final_tries" not in manifest and sweeps >= config.max_sweeps:
+                    if start_last_tries():
+                        continue
                 if not order:
-                    if sweeps >= config.max_sweeps:
+                    if sweeps >= config.max_sweeps or "final_tries" in manifest:
                         break
                     # the plan is done: look at the whole tree again for fruit not yet in the map
                     step_no += 1
@@ -617,12 +657,14 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     new = [i for i in order if i not in before]
                     log.text(f"step {step_no}: sweep of {len(vids)} views; {len(new)} new fruit to pick")
                     if not new and not unverified_tentative():
+                        if start_last_tries():
+                            continue
                         break  # the sweep found nothing more to pick or to look at
                     bar.total = (bar.total or 0) + len(order)
                     continue
                 step_no += 1
                 fid = order[0]
-                fruit = {f.id: f for f in store.fruits()}[fid]
+                fruit = {f.id: f for f in store.fruits(include_lost=True)}[fid]
                 truth_id = _true_fruit_of(fruit, scene)
                 rng = np.random.default_rng([seed, 3, step_no])
                 record = {"step": step_no, "map_id": fid, "truth_id": truth_id,
@@ -653,6 +695,9 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                         if f.id not in before and _true_fruit_of(f, scene) is None and any(
                                 np.linalg.norm(f.position - p) < 0.045 for p in picked_places):
                             result.reappeared.append(f.id)
+                if fid in trying:
+                    trying.discard(fid)
+                    record["last_try"] = True
                 manifest["steps"].append(record)
                 _write_manifest(out, manifest)
                 with phases("rerun logging"):
@@ -672,6 +717,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             unreachable_truth = {_true_fruit_of(by_id[i], scene) for i in skipped if i in by_id}
             result.missed = [i for i in result.left_on_tree if i not in unreachable_truth]
             result.unconfirmed = [f.id for f in store.fruits(include_picked=False) if f.status == "tentative"]
+            result.tried = [st["map_id"] for st in manifest["steps"] if st.get("last_try")]
             result.n_views = len(session.views)
             write_scene_ground_truth(session_dir, scene, "ground_truth_after_picking.csv")
             final_fruits = store.fruits(include_picked=True, include_lost=True)
@@ -702,6 +748,7 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
                         fruits=[f for f in scan_fruits if f.status in ("confirmed", "tentative", "picked")])
     n_sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
     n_verify = sum(st.get("action") == "verify" for st in manifest["steps"])
+    tries = [st for st in manifest["steps"] if st.get("last_try")]
     lines = [f"# citrusmap demo report (seed {seed})", "",
              f"Scenario `{config.scenario}`; wall time **{result.seconds:.0f} s**"
              + (" (this invocation; the run was continued)" if continuing else "")
@@ -713,6 +760,9 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
              f"verification steps of tentative fruit) |",
              f"| picked (a real fruit was there) | {len(result.picked)} |",
              f"| map fruit with no fruit there (marked lost) | {len(result.lost)} |",
+             f"| last tries of candidates seen once, never confirmed (a fruit was there / empty) | "
+             f"{len(tries)} ({sum(bool(st.get('truth_id')) for st in tries)} / "
+             f"{sum(not st.get('truth_id') for st in tries)}) |",
              f"| reported unreachable (map fruit) | {len(result.unreachable)} |",
              f"| tentative map fruit left (seen in one view only, not confirmed by a close view) | "
              f"{len(result.unconfirmed)} |",
@@ -742,7 +792,8 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
             lines.append(f"| {st['step']} | verify | {', '.join(st.get('verified') or [])} "
                          f"({len(st.get('views') or [])} close views) | | |")
             continue
-        lines.append(f"| {st['step']} | {st.get('action', 'pick')} | {st['map_id']} | "
+        action = st.get("action", "pick") + (" (last try)" if st.get("last_try") else "")
+        lines.append(f"| {st['step']} | {action} | {st['map_id']} | "
                      f"{st['truth_id'] or '— (nothing there: marked lost)'} | "
                      f"{len(st.get('moved') or {})} |")
     body = report_markdown(ev, title="Map after the scan (before picking)", plots=plots)

@@ -104,7 +104,7 @@ class NoiseModel:
     axis_occlusion_power: float = 1.95
     axis_residual_power: float = 0.75
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
-    pair_gain: float = 1.0  # stereo: disparity σ grows by this × the left/right size disagreement
+    pair_gain: float = 0.5  # stereo: disparity σ grows by this × the left/right size disagreement
 
 
     RESIDUAL_REF_PX = 0.5

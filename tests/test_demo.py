@@ -119,6 +119,16 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     assert result.reappeared == []
     assert set(result.missed) <= set(result.left_on_tree)
     assert any(st["action"] == "sweep" for st in manifest["steps"])
+    # before leaving, each candidate seen once and never confirmed was tried once (or is unreachable),
+    # and none of them is a spot the robot had already found empty
+    assert "final_tries" in manifest
+    tried = [st["map_id"] for st in manifest["steps"] if st.get("last_try")]
+    assert sorted(tried) == sorted(set(tried)) and set(tried) <= set(manifest["final_tries"])
+    assert set(manifest["final_tries"]) <= set(tried) | set(result.unreachable)
+    empty_before = {st["map_id"] for st in manifest["steps"] if st["action"] == "pick" and not st["truth_id"]
+                    and not st.get("last_try")}
+    assert not empty_before & set(manifest["final_tries"])
+    assert set(result.tried) == set(tried)
     # a fruit seen in one view only was looked at once more, from close by, before the run ended
     # (unless it was first seen in such a close view)
     verified = {i for st in manifest["steps"] if st["action"] == "verify" for i in st["verified"]}

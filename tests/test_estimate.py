@@ -127,10 +127,11 @@ def test_stereo_size_disagreement_widens_disparity_sigma(rig):
         exact = stereo_estimate(dl, dr, rig)
         dr_small = dataclasses.replace(dr, semi_axes=dr.semi_axes - 3.0)
         assert 2.5 < size_disagreement_px(dl, dr_small, rig, c) < 3.5
-        wrong = stereo_estimate(dl, dr_small, rig)
         disparity_sigma = lambda e: math.hypot(e.stereo_sigma_px[0], e.stereo_sigma_px[1])  # noqa: E731
         assert disparity_sigma(exact) < 0.2
+        wrong = stereo_estimate(dl, dr_small, rig, noise=NoiseModel(pair_gain=1.0))
         assert 2.5 < disparity_sigma(wrong) < 3.5
+        assert disparity_sigma(exact) < disparity_sigma(stereo_estimate(dl, dr_small, rig)) < disparity_sigma(wrong)
         no_pair_term = stereo_estimate(dl, dr_small, rig, noise=NoiseModel(pair_gain=0.0))
         assert disparity_sigma(no_pair_term) < 0.2
 
