@@ -42,7 +42,7 @@ def main(n_views: int = 2000, decode: bool = False) -> None:
             best = float("inf")
             for _ in range(3):
                 t0 = time.perf_counter()
-                session = load_session(root, check_images=check)
+                load_session(root, check_images=check)
                 best = min(best, time.perf_counter() - t0)
             print(f"load_session({n_views} stereo views, check_images={check}): {best * 1000:.0f} ms (best of 3)")
         if decode:
