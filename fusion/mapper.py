@@ -58,6 +58,11 @@ class MapperConfig:
         ignored (stored, no factor).  Fits of half-hidden fruit are often 5–10 cm off (simulated
         canopy: 12–30 % of observations below quality 0.7 are > 8 cm off, ≤ 7 % above), and one
         of them must not drag a well-mapped fruit away.
+    move_only_after_pick : a fruit moves only once the robot has picked something (branches
+        spring back when load is removed; the tree is static until then).  Before any pick, an
+        observation that would move a fruit is ignored (stored, no factor): in a static scan it
+        is a wrong fit, not a moved fruit (simulated exp4: a quality-0.88 stereo fit 36 mm off
+        moved a fruit there).  False: fruit may move at any time (a tree re-scanned days later).
     bearing_absorb_frac : an observation that matches no fruit is not a new fruit when its
         left-image centre lies within this fraction of a live map fruit's predicted image radius
         of that fruit's predicted centre: it is that fruit with a range far off (0: off).
@@ -77,6 +82,7 @@ class MapperConfig:
     min_depth_m: float = 0.05
     new_statistical_min_quality: float = 0.5
     move_min_quality: float = 0.7
+    move_only_after_pick: bool = True
     bearing_absorb_frac: float = 0.5
 
 
@@ -283,8 +289,9 @@ class Mapper:
             action[k] = ("match", f.landmark, f.id)
             touched[f.id] = f
         moved = []
+        any_picked = any(f.status == "picked" for f in self.fruits.values())
         for k, m in assoc.moved:
-            if obs[k].quality < cfg.move_min_quality:
+            if obs[k].quality < cfg.move_min_quality or (cfg.move_only_after_pick and not any_picked):
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
                 continue

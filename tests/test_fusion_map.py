@@ -134,3 +134,36 @@ def test_picking_moves_and_new_fruit(tmp_path):
 def _unit(rng):
     v = rng.normal(size=3)
     return v / np.linalg.norm(v)
+
+
+def test_no_fruit_moves_before_anything_is_picked(tmp_path):
+    """A static tree: a good-looking observation 4 cm off a well-mapped fruit is a wrong fit, not a
+    moved fruit, until the robot has picked something; after a pick the same evidence moves it."""
+    rig = thesis_rig()
+    rng = np.random.default_rng(8)
+    sigma = PoseSigma(0.002, np.radians(0.1))
+    centres = np.array([[0.0, 0.0, 1.0], [0.2, 0.0, 1.0]])
+    views = orbit_views(5, np.array([0.1, 0.0, 1.0]), 0.8, np.radians(40), rng, sigma)
+    shifted = centres + np.array([[0.0, 0.04, 0.0], [0.0, 0.0, 0.0]])
+
+    def run(pick_second_first: bool):
+        with MapStore(tmp_path / f"m{int(pick_second_first)}.sqlite") as store:
+            mapper = Mapper(store, rig)
+            for k, (v, T) in enumerate(views[:3]):
+                obs, _ = synthetic_observations(v, T, centres, rig, np.random.default_rng([8, k]))
+                mapper.ingest(v, obs)
+            ids = {int(np.argmin(np.linalg.norm(centres - f.position, axis=1))): f.id for f in store.fruits()}
+            if pick_second_first:
+                store.mark_picked(ids[1])
+            v, T = views[3]
+            obs, truth = synthetic_observations(v, T, shifted, rig, np.random.default_rng([8, 3]))
+            obs = [o for o, t in zip(obs, truth) if t == 0]
+            result = mapper.ingest(v, obs)
+            return result, {f.id: f.position for f in store.fruits()}[ids[0]]
+
+    result, position = run(pick_second_first=False)
+    assert result.ignored == 1 and result.moved == 0
+    assert np.linalg.norm(position - centres[0]) < 0.01  # stayed where three views put it
+    result, position = run(pick_second_first=True)
+    assert result.moved == 1
+    assert np.linalg.norm(position - shifted[0]) < 0.01
