@@ -557,6 +557,9 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                                                if st.get("truth_id")]
             bar = progress(total=len(order), desc="picking")
             verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
+            # a continued run reports the whole run's picks, not only this invocation's
+            result.picked = [st["map_id"] for st in manifest["steps"] if st.get("action") == "pick" and st.get("truth_id")]
+            result.lost = [st["map_id"] for st in manifest["steps"] if st.get("action") == "pick" and not st.get("truth_id")]
 
             def unverified_tentative():
                 # fruit seen in one view only: tentative ones, and those fusion gave up on (lost
@@ -597,76 +600,85 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                 return bool(order)
 
             while step_no < max_steps:
-                pending = unverified_tentative() if not order else []
-                if pending:
-                    # a fruit seen in one view only is not reached for; views aimed at it confirm
-                    # it (seen in two views) if it is there
-                    step_no += 1
-                    vids, looked_at = [], []
-                    for k, f in enumerate(pending):
-                        if f.id in verified:
-                            continue  # near the middle of an earlier verification view
-                        looked_at.append(f.id)
-                        T_centre = verification_pose(f.position, scan_poses, config.view_distance_m)
-                        # two views a little apart: a real fruit is seen in both (two views confirm
-                        # it even when it comes back as a new map fruit), a phantom rarely
-                        for j, dx in enumerate(np.linspace(-1, 1, config.verify_views) * config.verify_shift_m
-                                               if config.verify_views > 1 else [0.0]):
-                            T_true = T_centre.copy()
-                            T_true[:3, 3] += T_true[:3, 0] * dx
-                            vid = f"{VERIFY_PREFIX}{step_no:03d}{k:02d}{j}"
-                            render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k, j]),
-                                           np.random.default_rng([seed, 8, step_no, k, j]), step_no)
-                            vids.append(vid)
-                        verified.add(f.id)
-                        # the views also look at the other candidates near their middle
-                        for g in pending:
-                            if g.id not in verified and _near_image_centre(g.position, T_centre, session.rig.left):
-                                verified.add(g.id)
-                                looked_at.append(g.id)
-                    record = {"step": step_no, "action": "verify", "map_id": None, "truth_id": None,
-                              "position": None, "moved": {}, "views": vids, "verified": looked_at}
-                    manifest["steps"].append(record)
-                    _write_manifest(out, manifest)
-                    order, skipped = plan_now()
-                    log.text(f"step {step_no}: {len(vids)} verification view(s) of tentative fruit; "
-                             f"{len(order)} fruit to pick")
-                    bar.total = max(bar.total or 0, bar.n + len(order))
-                    continue
-                if not order and "final_tries" not in manifest and sweeps >= config.max_sweeps:
-                    if start_last_tries():
+                # a pick a stopped run began but did not record is done first, the same way
+                redo = manifest.pop("pending_pick", None)
+                if redo is not None:
+                    step_no, fid = int(redo["step"]), redo["map_id"]
+                else:
+                    pending = unverified_tentative() if not order else []
+                    if pending:
+                        # a fruit seen in one view only is not reached for; views aimed at it confirm
+                        # it (seen in two views) if it is there
+                        step_no += 1
+                        vids, looked_at = [], []
+                        for k, f in enumerate(pending):
+                            if f.id in verified:
+                                continue  # near the middle of an earlier verification view
+                            looked_at.append(f.id)
+                            T_centre = verification_pose(f.position, scan_poses, config.view_distance_m)
+                            # two views a little apart: a real fruit is seen in both (two views confirm
+                            # it even when it comes back as a new map fruit), a phantom rarely
+                            for j, dx in enumerate(np.linspace(-1, 1, config.verify_views) * config.verify_shift_m
+                                                   if config.verify_views > 1 else [0.0]):
+                                T_true = T_centre.copy()
+                                T_true[:3, 3] += T_true[:3, 0] * dx
+                                vid = f"{VERIFY_PREFIX}{step_no:03d}{k:02d}{j}"
+                                render_and_see(T_true, vid, np.random.default_rng([seed, 7, step_no, k, j]),
+                                               np.random.default_rng([seed, 8, step_no, k, j]), step_no)
+                                vids.append(vid)
+                            verified.add(f.id)
+                            # the views also look at the other candidates near their middle
+                            for g in pending:
+                                if g.id not in verified and _near_image_centre(g.position, T_centre, session.rig.left):
+                                    verified.add(g.id)
+                                    looked_at.append(g.id)
+                        record = {"step": step_no, "action": "verify", "map_id": None, "truth_id": None,
+                                  "position": None, "moved": {}, "views": vids, "verified": looked_at}
+                        manifest["steps"].append(record)
+                        _write_manifest(out, manifest)
+                        order, skipped = plan_now()
+                        log.text(f"step {step_no}: {len(vids)} verification view(s) of tentative fruit; "
+                                 f"{len(order)} fruit to pick")
+                        bar.total = max(bar.total or 0, bar.n + len(order))
                         continue
-                if not order:
-                    if sweeps >= config.max_sweeps or "final_tries" in manifest:
-                        break
-                    # the plan is done: look at the whole tree again for fruit not yet in the map
-                    step_no += 1
-                    sweeps += 1
-                    before = {f.id for f in store.fruits(include_picked=False) if f.status in config.plan_statuses}
-                    poses = sweep_poses([spec.true_poses[i] for i in range(n_scan)], config.sweep_views,
-                                        config.sweep_shift_m * (1 if sweeps % 2 else -1))
-                    vids = [f"s{step_no:03d}{k}" for k in range(len(poses))]
-                    for k, (T_true, vid) in enumerate(zip(poses, vids)):
-                        render_and_see(T_true, vid, np.random.default_rng([seed, 5, step_no, k]),
-                                       np.random.default_rng([seed, 6, step_no, k]), step_no)
-                    record = {"step": step_no, "action": "sweep", "map_id": None, "truth_id": None,
-                              "position": None, "moved": {}, "views": vids}
-                    manifest["steps"].append(record)
-                    _write_manifest(out, manifest)
-                    order, skipped = plan_now()
-                    new = [i for i in order if i not in before]
-                    log.text(f"step {step_no}: sweep of {len(vids)} views; {len(new)} new fruit to pick")
-                    if not new and not unverified_tentative():
+                    if not order and "final_tries" not in manifest and sweeps >= config.max_sweeps:
                         if start_last_tries():
                             continue
-                        break  # the sweep found nothing more to pick or to look at
-                    bar.total = (bar.total or 0) + len(order)
-                    continue
-                step_no += 1
-                fid = order[0]
-                fruit = {f.id: f for f in store.fruits(include_lost=True)}[fid]
+                    if not order:
+                        if sweeps >= config.max_sweeps or "final_tries" in manifest:
+                            break
+                        # the plan is done: look at the whole tree again for fruit not yet in the map
+                        step_no += 1
+                        sweeps += 1
+                        before = {f.id for f in store.fruits(include_picked=False) if f.status in config.plan_statuses}
+                        poses = sweep_poses([spec.true_poses[i] for i in range(n_scan)], config.sweep_views,
+                                            config.sweep_shift_m * (1 if sweeps % 2 else -1))
+                        vids = [f"s{step_no:03d}{k}" for k in range(len(poses))]
+                        for k, (T_true, vid) in enumerate(zip(poses, vids)):
+                            render_and_see(T_true, vid, np.random.default_rng([seed, 5, step_no, k]),
+                                           np.random.default_rng([seed, 6, step_no, k]), step_no)
+                        record = {"step": step_no, "action": "sweep", "map_id": None, "truth_id": None,
+                                  "position": None, "moved": {}, "views": vids}
+                        manifest["steps"].append(record)
+                        _write_manifest(out, manifest)
+                        order, skipped = plan_now()
+                        new = [i for i in order if i not in before]
+                        log.text(f"step {step_no}: sweep of {len(vids)} views; {len(new)} new fruit to pick")
+                        if not new and not unverified_tentative():
+                            if start_last_tries():
+                                continue
+                            break  # the sweep found nothing more to pick or to look at
+                        bar.total = (bar.total or 0) + len(order)
+                        continue
+                    step_no += 1
+                    fid = order[0]
+                fruit = {f.id: f for f in store.fruits(include_picked=True, include_lost=True)}[fid]
                 truth_id = _true_fruit_of(fruit, scene)
                 rng = np.random.default_rng([seed, 3, step_no])
+                # write ahead: a run stopped from here on redoes this pick when continued (the store
+                # and the session may already hold its effects; redoing them changes nothing)
+                manifest["pending_pick"] = {"step": step_no, "map_id": fid}
+                _write_manifest(out, manifest)
                 record = {"step": step_no, "map_id": fid, "truth_id": truth_id,
                           "position": fruit.position.tolist(), "moved": {}, "action": "pick"}
                 if truth_id is None:
@@ -699,6 +711,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                     trying.discard(fid)
                     record["last_try"] = True
                 manifest["steps"].append(record)
+                manifest.pop("pending_pick", None)
                 _write_manifest(out, manifest)
                 with phases("rerun logging"):
                     log.log_map(store.fruits(include_lost=True))

@@ -159,3 +159,47 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     assert again.status == "already complete"
     with pytest.raises(DemoError):
         run_demo(out, 6, config, echo=lines.append)
+
+
+@pytest.mark.slow
+def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, detector, monkeypatch):
+    """A run that stops inside a pick (after the map marked the fruit picked, before the step was
+    recorded) redoes that pick when continued: no fruit is lost or picked twice, and the report
+    counts the whole run."""
+    import pipeline.demo as demo
+    from fusion.store import MapStore
+
+    out = tmp_path / "out"
+    config = DemoConfig(**SMALL, max_sweeps=0, verify_tentative=False, try_unconfirmed=False, detector=detector)
+    real = demo.neighbour_displacements
+    calls = []
+
+    def stop_on_second_pick(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt("stopped mid-pick (injected)")
+        return real(*args, **kw)
+
+    monkeypatch.setattr(demo, "neighbour_displacements", stop_on_second_pick)
+    with pytest.raises(KeyboardInterrupt):
+        run_demo(out, 5, config, echo=lambda line: None)
+    stopped = json.loads((out / "run.json").read_text())
+    pending = stopped["pending_pick"]
+    assert pending["step"] == len(stopped["steps"]) + 1
+    with MapStore(out / "map.sqlite") as store:  # the map already has it picked
+        assert {f.id: f.status for f in store.fruits(include_picked=True)}[pending["map_id"]] == "picked"
+
+    monkeypatch.setattr(demo, "neighbour_displacements", real)
+    result = run_demo(out, 5, config, echo=lambda line: None)
+    assert result.status == "done"
+    manifest = json.loads((out / "run.json").read_text())
+    assert "pending_pick" not in manifest
+    picks = [st for st in manifest["steps"] if st["action"] == "pick"]
+    redone = next(st for st in picks if st["step"] == pending["step"])
+    assert redone["map_id"] == pending["map_id"] and redone["truth_id"]
+    truth_ids = [st["truth_id"] for st in picks if st["truth_id"]]
+    assert len(truth_ids) == len(set(truth_ids))  # no fruit picked twice
+    with MapStore(out / "map.sqlite") as store:
+        picked = {f.id for f in store.fruits(include_picked=True) if f.status == "picked"}
+    assert picked == {st["map_id"] for st in picks if st["truth_id"]} == set(result.picked)
+    assert len(result.picked) == len(truth_ids) >= 2  # the whole run, not this invocation
