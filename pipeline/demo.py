@@ -577,8 +577,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
             def last_try_candidates():
                 # seen once, never confirmed, not found empty, and not overlapping a picked fruit
                 # (a candidate there is most likely that fruit seen before it was picked)
-                found_empty = {st.get("map_id") for st in manifest["steps"]
-                               if st.get("action") == "pick" and not st.get("truth_id")}
+                found_empty = set(result.lost)
                 return [f for f in store.fruits(include_picked=False, include_lost=True)
                         if f.status in ("tentative", "lost") and f.n_views == 1 and f.id not in found_empty
                         and not any(np.linalg.norm(f.position - p) < 2 * f.radius for p in picked_places)]

@@ -106,7 +106,6 @@ class NoiseModel:
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
     pair_gain: float = 0.5  # stereo: disparity σ grows by this × the left/right size disagreement
 
-
     RESIDUAL_REF_PX = 0.5
     RESIDUAL_FLOOR_PX = 0.25  # the occlusion term never vanishes (an exact outline with half of it hidden)
 
@@ -604,9 +603,7 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
     uvL = rays_to_rectified(ray_l, rect.R1, rect.P1)[0]
     uvR = rays_to_rectified(ray_r, rect.R2, rect.P2)[0]
     stereo_px = np.array([uvL[0], uvR[0], 0.5 * (uvL[1] + uvR[1])])
-    R = rig.R
-    centre_r = -R.T @ np.asarray(rig.T, float)
-    p_mid = triangulate_midpoint(ray_l, R.T @ ray_r, centre_r)
+    p_mid = triangulate_midpoint(ray_l, rig.R.T @ ray_r, rig.right_centre_in_left)
     sl, sr = noise.centroid_sigma(det_left), noise.centroid_sigma(det_right)
     # row: the mean of two rows plus rectification error
     sv = math.sqrt(0.25 * (sl ** 2 + sr ** 2) + noise.row_base_px ** 2)
@@ -638,7 +635,7 @@ def size_disagreement_px(det_left: Detection, det_right: Detection, rig: StereoR
     a_r = float(np.mean(detection_cone(det_right, rig.right).half_angles))
     p = np.asarray(p_left, float)
     range_l = float(np.linalg.norm(p))
-    range_r = float(np.linalg.norm(p + rig.R.T @ np.asarray(rig.T, float)))
+    range_r = float(np.linalg.norm(p - rig.right_centre_in_left))
     if not (math.isfinite(range_l) and math.isfinite(range_r)) or range_r <= 0.0:
         return 0.0
     a_pred = math.asin(min(1.0, math.sin(a_l) * range_l / range_r))
@@ -671,8 +668,7 @@ def triangulate_pixels(uv_left_ideal: np.ndarray, uv_right_ideal: np.ndarray, ri
                        method: str = "midpoint") -> np.ndarray:
     """Triangulate (N,2) matched ideal pixels; returns (N,3) in the left frame."""
     out = []
-    R = rig.R
-    centre_r = -R.T @ np.asarray(rig.T, float)
+    R, centre_r = rig.R, rig.right_centre_in_left
     for ul, ur in zip(np.asarray(uv_left_ideal, float).reshape(-1, 2), np.asarray(uv_right_ideal, float).reshape(-1, 2)):
         if method == "midpoint":
             out.append(triangulate_midpoint(ray_through(rig.left, ul), R.T @ ray_through(rig.right, ur), centre_r))

@@ -114,6 +114,11 @@ class StereoRig:
         return float(np.linalg.norm(self.T))
 
     @property
+    def right_centre_in_left(self) -> np.ndarray:
+        """(3,) the right camera's optical centre in the left-camera frame, metres."""
+        return -self.R.T @ np.asarray(self.T, float)
+
+    @property
     def image_size(self) -> tuple[int, int]:
         """(width, height) in pixels."""
         return (self.left.width, self.left.height)
