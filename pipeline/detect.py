@@ -13,7 +13,7 @@ Geometry is fitted in *ideal* pixels (boundary points undistorted by the camera 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import math
 
@@ -75,6 +75,8 @@ class DetectorConfig:
         uses 0.48, chosen on its training photos).
     region_chroma : 'arcs': drop a detection whose fruit pixels' median G/R exceeds the model's
         ``region_max_green_red`` (when the model has one; yellow leaves).
+    verify : apply the model's verifier when it has one (:mod:`pipeline.verify`); the detector
+        then runs with the verifier's ``candidate_settings`` in place of these fields.
     residual_pass : 'arcs': search the fruit pixels no detection explains once more (fruit
         inside clusters).
     residual_open_frac, residual_min_area_frac : that pass opens the left-over pixels with a disc
@@ -113,6 +115,7 @@ class DetectorConfig:
     residual_min_coverage: float = 0.25
     residual_min_own: float = 0.45
     residual_min_quality: float = 0.35
+    verify: bool = True
 
 
 # --------------------------------------------------------------------------------------------
@@ -444,14 +447,55 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     image), and, with ``return_mask``, the (H, W) uint8 cleaned mask (255 = fruit).
     """
     config = DetectorConfig() if config is None else config
-    img = None if image_bgr is None else np.asarray(image_bgr)
-    if img is None or img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
+    model = load_model() if model is None else model
+    verifier = model.verifier if config.verify else None
+    if verifier is not None:  # its probabilities hold for candidates made as it was trained
+        config = replace(config, **verifier.candidate_settings)
+    found = _detect(image_bgr, camera, model, config, camera_name)
+    if found is None:
+        img = None if image_bgr is None else np.asarray(image_bgr)
         shape = (0, 0) if img is None or img.ndim < 2 else img.shape[:2]
         return ([], np.zeros(shape, np.uint8)) if return_mask else []
+    detections, work, mask, px_scale, r_min, shape = found
+    if verifier is not None and detections:
+        from .verify import detection_features
+
+        prob = verifier.probability(detection_features(work, mask, detections, px_scale, r_min, model))
+        detections = [d for d, p in zip(detections, prob) if p >= verifier.threshold]  # NaN: dropped
+    if return_mask:
+        full = mask if mask.shape == shape else cv2.resize(mask, shape[::-1], interpolation=cv2.INTER_NEAREST)
+        return detections, full
+    return detections
+
+
+def detection_candidates(image_bgr, camera=None, model: LDAModel | None = None,
+                         config: DetectorConfig | None = None, camera_name: str = "left"):
+    """Detections before any verifier, with their verifier features (for training one).
+
+    Returns (list of :class:`~pipeline.observation.Detection`, (N, k) features of
+    :data:`pipeline.verify.FEATURES`).
+    """
+    from .verify import FEATURES, detection_features
+
+    config = DetectorConfig() if config is None else config
+    model = load_model() if model is None else model
+    found = _detect(image_bgr, camera, model, config, camera_name)
+    if found is None or not found[0]:
+        return [], np.zeros((0, len(FEATURES)))
+    detections, work, mask, px_scale, r_min, _ = found
+    return detections, detection_features(work, mask, detections, px_scale, r_min, model)
+
+
+def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_name: str):
+    """The detector without the verifier: (detections, processing image, cleaned mask at
+    processing scale, (sx, sy) processing → input pixel factors, smallest radius in processing
+    pixels, input image (H, W)), or None for an unusable image."""
+    img = None if image_bgr is None else np.asarray(image_bgr)
+    if img is None or img.size == 0 or img.ndim not in (2, 3) or min(img.shape[:2]) < 2:
+        return None
     if img.ndim == 2:
         img = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_GRAY2BGR)
     H, W = img.shape[:2]
-    model = load_model() if model is None else model
     r_lo, r_hi = _radius_range(img.shape, camera, config)
     s = float(config.scale)
     work = img if s == 1.0 else cv2.resize(img, (max(2, round(W * s)), max(2, round(H * s))),
@@ -471,10 +515,7 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
                 if (config.region_min_z is None or z >= config.region_min_z) and (gr_max is None or gr <= gr_max):
                     keep.append(d)
             detections = keep
-        if return_mask:
-            full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
-            return detections, full
-        return detections
+        return detections, work, mask, (sx, sy), r_min, (H, W)
     n, cc, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     area_lo = config.min_area_frac * np.pi * r_min ** 2
     area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
@@ -498,10 +539,7 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
                               camera if undistort else None, config, rng, camera_name)
             if det is not None:
                 detections.append(det)
-    if return_mask:
-        full = mask if s == 1.0 else cv2.resize(mask, (W, H), interpolation=cv2.INTER_NEAREST)
-        return detections, full
-    return detections
+    return detections, work, mask, (sx, sy), r_min, (H, W)
 
 
 def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:

@@ -126,6 +126,8 @@ class LDAModel:
     region_max_green_red : optional region-level colour bound: the largest median G/R (8-bit
         values) of a training fruit's pixels, plus a margin; a detection whose fruit pixels have a
         larger median is not a fruit (yellow leaves).  None = no such bound (file key absent).
+    verifier : optional :class:`pipeline.verify.Verifier` that checks each detection as a whole
+        (file key ``verifier``); None = none.
     """
 
     feature_space: str
@@ -141,6 +143,7 @@ class LDAModel:
     projected: dict = field(default_factory=dict)
     training: dict = field(default_factory=dict)
     region_max_green_red: float | None = None
+    verifier: object | None = None
     _lut: np.ndarray | None = field(default=None, repr=False, compare=False)
     _score_lut: np.ndarray | None = field(default=None, repr=False, compare=False)
 
@@ -189,7 +192,8 @@ class LDAModel:
             "n_background": int(self.n_background),
             "projected": self.projected,
             "training": self.training,
-        } | ({} if self.region_max_green_red is None else {"region_max_green_red": float(self.region_max_green_red)})
+        } | ({} if self.region_max_green_red is None else {"region_max_green_red": float(self.region_max_green_red)}) \
+          | ({} if self.verifier is None else {"verifier": self.verifier.to_dict()})
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<dict>") -> "LDAModel":
@@ -222,10 +226,15 @@ class LDAModel:
                 raise DetectorModelError(f"{source}: key 'region_max_green_red' is {gr!r}, expected a number") from None
             if not (np.isfinite(gr) and gr > 0):
                 raise DetectorModelError(f"{source}: key 'region_max_green_red' is {gr}, expected a positive number")
+        verifier = None
+        if d.get("verifier") is not None:
+            from .verify import Verifier  # verify builds on this module
+
+            verifier = Verifier.from_dict(d["verifier"], source)
         return cls(feature_space=fs, threshold=threshold, n_fruit=int(d.get("n_fruit", 0)),
                    n_background=int(d.get("n_background", 0)), prior_fruit=d.get("prior_fruit", 0.5),
                    projected=d.get("projected", {}), training=d.get("training", {}),
-                   region_max_green_red=gr, **arr)
+                   region_max_green_red=gr, verifier=verifier, **arr)
 
 
 def describe_model(model: LDAModel) -> str:
@@ -237,6 +246,10 @@ def describe_model(model: LDAModel) -> str:
             f"false-alarm rate {p.get('training_false_alarm_rate', float('nan')):.4f}")
     if model.region_max_green_red is not None:
         line += f", region G/R bound {model.region_max_green_red:.3f}"
+    if model.verifier is not None:
+        cv = model.verifier.training.get("cross_validated", {})
+        line += (f", verifier on {len(model.verifier.features)} features, threshold {model.verifier.threshold:.3f}"
+                 f" (held-out precision {cv.get('precision', float('nan')):.3f}, recall {cv.get('recall', float('nan')):.3f})")
     return line
 
 

@@ -30,6 +30,7 @@ sys.path.insert(0, str(REPO))
 
 from pipeline.detect import DetectorConfig, detect_fruits, detection_boxes  # noqa: E402
 from pipeline.segment import load_model, read_boxes  # noqa: E402
+from pipeline.verify import matched_boxes  # noqa: E402
 
 SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
 IMAGES = ["DJI_0047", "DJI_0048", "DJI_0050", "DJI_0051", "DJI_0052", "DJI_0067"]
@@ -39,10 +40,10 @@ SEVILLE_RADIUS_PX = (17.0, 55.0)
 
 def seville_config(scale: float = 0.5, **overrides) -> DetectorConfig:
     """Detector settings for the Seville photos (no calibration: fruit size given in pixels)."""
-    # the default 'arcs' detector with a quality floor: it finds more of these ragged, shadowed
-    # fruit than 'robust' (split + RANSAC per region) but also more false ones; the floor 0.48
-    # maximises min(precision, recall) on the model's training photos (DJI_0047, DJI_0050):
-    # 0.688 / 0.697 there; test photos 0.712 / 0.654 (robust: 0.704 / 0.617).  The splitting
+    # the default 'arcs' detector.  With the shipped model's verifier (pipeline/verify.py) its
+    # gates are the verifier's candidate gates and the verifier decides; without one
+    # (verify=False) the quality floor 0.48 applies, the floor that maximises
+    # min(precision, recall) on the model's training photos (DJI_0047, DJI_0050).  The splitting
     # settings serve fit='robust' (seeds deeper and further apart than the simulator's defaults).
     settings = dict(radius_px=SEVILLE_RADIUS_PX, scale=scale, peak_merge=1.5, peak_min_frac=0.7, fit="arcs",
                     min_quality=0.48)
@@ -50,25 +51,9 @@ def seville_config(scale: float = 0.5, **overrides) -> DetectorConfig:
     return DetectorConfig(**settings)
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, M) IoU of boxes a (N, 4) and b (M, 4), x0 y0 x1 y1."""
-    a = np.asarray(a, float).reshape(-1, 4)
-    b = np.asarray(b, float).reshape(-1, 4)
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-12)
-
-
 def match_boxes(pred: np.ndarray, truth: np.ndarray, iou_min: float = 0.3) -> tuple[int, int, int]:
     """One-to-one Hungarian matching; returns (true positives, n_pred, n_truth)."""
-    if len(pred) == 0 or len(truth) == 0:
-        return 0, len(pred), len(truth)
-    iou = box_iou(pred, truth)
-    rows, cols = linear_sum_assignment(-iou)
-    return int(np.count_nonzero(iou[rows, cols] >= iou_min)), len(pred), len(truth)
+    return int(matched_boxes(pred, truth, iou_min).sum()), len(pred), len(truth)
 
 
 def prf(tp: int, n_pred: int, n_truth: int) -> tuple[float, float, float]:
@@ -142,6 +127,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fit", default="arcs", choices=["arcs", "robust", "thesis"])
     ap.add_argument("--min-quality", type=float, default=None,
                     help="drop detections below this quality ('arcs'; default: seville_config's 0.48)")
+    ap.add_argument("--no-verify", action="store_true",
+                    help="ignore the model's detection verifier (colour model and detector gates alone)")
     ap.add_argument("--iou", type=float, default=0.3)
     ap.add_argument("--box-scale", type=float, default=BOX_SCALE,
                     help="grow detection boxes by this factor before scoring (boxes are drawn loosely)")
@@ -149,9 +136,12 @@ def main(argv=None) -> int:
     ap.add_argument("--root", type=Path, default=SEVILLE)
     args = ap.parse_args(argv)
     model = load_model(args.model)
-    print(f"model: {args.model or 'configs/detector-default.json'} ({model.feature_space}); "
+    verifier = model.verifier is not None and not args.no_verify
+    print(f"model: {args.model or 'configs/detector-default.json'} ({model.feature_space}"
+          f"{', with its verifier' if verifier else ''}); "
           f"training images: {', '.join(model.training.get('images', [])) or 'unknown'}")
-    over = {"fit": args.fit} | ({} if args.min_quality is None else {"min_quality": args.min_quality})
+    over = {"fit": args.fit, "verify": not args.no_verify} | (
+        {} if args.min_quality is None else {"min_quality": args.min_quality})
     evaluate(model, args.images.split(","), seville_config(args.scale, **over), args.iou,
              args.overlays, args.root, box_scale=args.box_scale)
     return 0

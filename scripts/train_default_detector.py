@@ -9,12 +9,17 @@ Recipe (measured choices, see docs/detection.md):
   background: everything outside every box grown by 15 % (the ring between is ignored);
   up to 200 000 random pixels per class per photo (seed 0);
 * feature space ``quad`` (R, G, B, their squares and products), Fisher LDA, threshold at the
-  minimum Bayes error of the two projected histograms with a fruit prior of 0.2.
+  minimum Bayes error of the two projected histograms with a fruit prior of 0.2;
+* a detection verifier (``pipeline/verify.py``): logistic regression on region features of the
+  detector's candidates on the same two photos (Seville detector settings, the verifier's loose
+  candidate gates), a candidate being a fruit when its box grown by 1.3 matches a hand-drawn box
+  (IoU ≥ 0.3); its threshold chosen by leave-one-photo-out between the two.
 
 Equivalent CLI::
 
     citrusmap train-detector --images '…/orchard-seville/DJI_00{47,50}.jpg' \\
-        --boxes-suffix .boxes.json --scale 0.5 --features quad --prior 0.2 -o configs/detector-default.json
+        --boxes-suffix .boxes.json --scale 0.5 --features quad --prior 0.2 \\
+        --verifier --radius-px 17,55 --box-scale 1.3 -o configs/detector-default.json
 """
 from __future__ import annotations
 
@@ -25,7 +30,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.commands.train_detector import train_from_files  # noqa: E402
+from eval_detection import BOX_SCALE, seville_config  # noqa: E402
+from pipeline.commands.train_detector import train_from_files, train_verifier_from_files  # noqa: E402
 from pipeline.segment import describe_model, save_model  # noqa: E402
 
 SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
@@ -36,9 +42,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Train the default detector model from the Seville photos.")
     ap.add_argument("--root", type=Path, default=SEVILLE)
     ap.add_argument("-o", "--output", type=Path, default=REPO / "configs" / "detector-default.json")
+    ap.add_argument("--no-verifier", action="store_true", help="the colour model alone")
     args = ap.parse_args(argv)
-    model = train_from_files([args.root / f"{n}.jpg" for n in TRAIN], boxes_suffix=".boxes.json",
+    images = [args.root / f"{n}.jpg" for n in TRAIN]
+    model = train_from_files(images, boxes_suffix=".boxes.json",
                              feature_space="quad", prior_fruit=0.2, scale=0.5, shrink=0.8, margin=0.15)
+    if not args.no_verifier:
+        model = train_verifier_from_files(model, images, ".boxes.json", seville_config(0.5), box_scale=BOX_SCALE)
     model.training["recipe"] = "scripts/train_default_detector.py"
     save_model(model, args.output)
     print(f"wrote {args.output}: {describe_model(model)}")

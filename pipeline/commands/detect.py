@@ -23,6 +23,8 @@ def add_arguments(parser) -> None:
                         help="stereo triangulation")
     parser.add_argument("--model", default=None, metavar="PATH",
                         help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="ignore the detector model's verifier (pipeline/verify.py) and use the detector's own gates")
     parser.add_argument("--overlays", action="store_true",
                         help="also write DIR/overlays/<view>.png (mask and fitted ellipses on the left image)")
 
@@ -30,6 +32,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
+    from pipeline.detect import DetectorConfig
     from pipeline.observations_io import write_observations
     from pipeline.perceive import PerceptionConfig, perceive_view
     from pipeline.progress import progress
@@ -40,7 +43,8 @@ def run(args) -> int:
     model = model_for_session(session.root, args.model)
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,
-                              keep_masks=bool(args.overlays))
+                              keep_masks=bool(args.overlays),
+                              detect_config=DetectorConfig(verify=not args.no_verify))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     observations = []

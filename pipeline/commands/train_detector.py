@@ -28,6 +28,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--shrink", type=float, default=0.8, help="inscribed-ellipse semi-axis factor for boxes")
     parser.add_argument("--margin", type=float, default=0.15, help="ignored ring around boxes, fraction of box size")
     parser.add_argument("--max-per-class", type=int, default=200_000, help="pixel samples per class per image")
+    parser.add_argument("--verifier", action="store_true",
+                        help="also train a detection verifier (needs --boxes-suffix; pipeline/verify.py)")
+    parser.add_argument("--radius-px", default=None, metavar="MIN,MAX",
+                        help="--verifier: fruit radius range in pixels of the training images (they have no calibration)")
+    parser.add_argument("--box-scale", type=float, default=1.0,
+                        help="--verifier: grow candidate boxes by this factor before matching (loose hand-drawn boxes)")
     parser.add_argument("-o", "--output", required=True, help="model JSON to write")
 
 
@@ -102,8 +108,60 @@ def run(args) -> int:
         masks = _expand(args.masks, "--masks")
         if len(masks) != len(images):
             raise CitrusmapError(f"--masks matches {len(masks)} files but --images matches {len(images)}")
+    if args.verifier:
+        if not args.boxes_suffix:
+            raise CitrusmapError("--verifier needs box annotations (--boxes-suffix)")
+        if not args.radius_px:
+            raise CitrusmapError("--verifier needs --radius-px MIN,MAX (fruit radius in pixels of the training images)")
+        try:
+            radius = tuple(float(v) for v in args.radius_px.split(","))
+        except ValueError:
+            radius = ()
+        if len(radius) != 2 or not 0 < radius[0] < radius[1]:
+            raise CitrusmapError(f"--radius-px '{args.radius_px}' is not MIN,MAX with 0 < MIN < MAX")
+        if not args.box_scale > 0:
+            raise CitrusmapError(f"--box-scale {args.box_scale} is not positive")
     model = train_from_files(images, args.boxes_suffix, masks, args.features, prior, args.scale,
                              args.shrink, args.margin, args.max_per_class)
+    if args.verifier:
+        from ..detect import DetectorConfig
+
+        model = train_verifier_from_files(model, images, args.boxes_suffix,
+                                          DetectorConfig(radius_px=radius, scale=args.scale), args.box_scale)
     save_model(model, args.output)
     print(f"wrote {args.output}: {describe_model(model)}")
     return 0
+
+
+def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scale: float = 1.0,
+                              l2: float = 1.0):
+    """Train a :class:`~pipeline.verify.Verifier` for ``model`` on box-annotated images and
+    attach it to the model (returned).
+
+    Candidates are the detector's detections with ``config`` (its gates replaced by
+    :data:`pipeline.verify.CANDIDATE_GATES`); a candidate's bounding box, grown by
+    ``box_scale`` about its centre (hand-drawn boxes are loose), is a fruit when it matches an
+    annotated box one-to-one with IoU ≥ 0.3.
+    """
+    from dataclasses import replace
+
+    import cv2
+
+    from ..detect import detection_boxes, detection_candidates
+    from ..segment import read_boxes
+    from ..verify import CANDIDATE_GATES, train_verifier
+
+    config = replace(config, **CANDIDATE_GATES, verify=False)
+    samples = []
+    for path in (Path(p) for p in images):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise CitrusmapError(f"{path}: not a readable image")
+        truth = read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix))
+        dets, X = detection_candidates(img, None, model, config)
+        samples.append((X, detection_boxes(dets, scale=box_scale), truth))
+    model.verifier = train_verifier(samples, CANDIDATE_GATES, l2=l2, training={
+        "images": [Path(p).stem for p in images], "box_scale": box_scale, "iou_min": 0.3,
+        "detector": {k: (list(v) if isinstance(v, tuple) else v) for k, v in
+                     (("scale", config.scale), ("radius_px", config.radius_px))}})
+    return model
