@@ -153,6 +153,7 @@ def evaluate(root: Path, method: str) -> dict:
         mapper.optimize_batch()  # the offline optimum, for comparison
         batch = score_map(store.fruits(include_picked=True, include_lost=False), centres)
     score = score_map(fruits, centres)
+    confirmed = score_map([f for f in fruits if f.status != "tentative"], centres)
     score_plain = score_map(plain, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
     same_fruit = same_fruit_comparison(per_view_errors, {c: float(np.linalg.norm(fruits[r].position - centres[c]))
@@ -174,6 +175,9 @@ def evaluate(root: Path, method: str) -> dict:
         "recall_half_visible": len(half_visible & matched_true) / max(1, len(half_visible)),
         "obs_recall_half_visible": len(half_visible & detected) / max(1, len(half_visible)),  # the ceiling
         "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
+        "tentative": sum(f.status == "tentative" for f in fruits),
+        "recall_confirmed": len(half_visible & {ids[c] for _, c in confirmed["matched"]}) / max(1, len(half_visible)),
+        "precision_confirmed": confirmed["precision"],
         "fused_batch_rms_mm": 1000 * batch["rms"],
         "single_mean_mm": 1000 * float(np.mean(single_err)) if single_err else float("nan"),
         "single_rms_mm": 1000 * float(np.sqrt(np.mean(np.square(single_err)))) if single_err else float("nan"),
