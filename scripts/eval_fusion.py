@@ -222,8 +222,9 @@ def summary_table(results: list[dict]) -> str:
         groups.setdefault((scenario, m["method"]), []).append(m)
     lines = ["| scenario, method | seeds | single view mean / RMS | best single view / fused on its fruit | fused < best "
              "| views beaten | fused RMS | single depth % | fused depth % | recall ½-visible (ceiling) | precision "
+             "| confirmed only: recall / precision (tentative) "
              "| fused within 3σ plain (as reported) | pose error reported → fused |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (scenario, method), ms in groups.items():
         def mean(key):
             vals = [m[key] for m in ms if np.isfinite(m[key])]
@@ -236,7 +237,9 @@ def summary_table(results: list[dict]) -> str:
             f"| {mean('best_view_same_rms_mm'):.1f} / {mean('fused_on_best_view_rms_mm'):.1f} | {beats}/{len(ms)} "
             f"| {mean('views_beaten'):.2f} | {mean('fused_rms_mm'):.1f} | {mean('single_depth_pct'):.2f} "
             f"| **{mean('fused_depth_pct'):.2f}** | {mean('recall_half_visible'):.2f} ({mean('obs_recall_half_visible'):.2f}) "
-            f"| {mean('precision'):.2f} | {mean('within_3sigma_plain_marginal'):.2f} ({mean('within_3sigma'):.2f}) | {pose} |")
+            f"| {mean('precision'):.2f} | {mean('recall_confirmed'):.2f} / {mean('precision_confirmed'):.2f} "
+            f"({mean('tentative'):.1f}) "
+            f"| {mean('within_3sigma_plain_marginal'):.2f} ({mean('within_3sigma'):.2f}) | {pose} |")
     return "\n".join(lines)
 
 
