@@ -34,7 +34,7 @@ def run(args) -> int:
 
     from pipeline.detect import DetectorConfig
     from pipeline.observations_io import write_observations
-    from pipeline.perceive import PerceptionConfig, perceive_view
+    from pipeline.perceive import PerceptionConfig, perceive_images
     from pipeline.progress import progress
     from pipeline.segment import model_for_session
     from pipeline.session import load_session
@@ -50,12 +50,14 @@ def run(args) -> int:
     observations = []
     n_det = 0
     for view in progress(session.views, desc="detect"):
-        result = perceive_view(view, session.rig, model, config)
+        left = view.load_left()  # decoded once, for perception and the overlay
+        right = view.load_right() if config.method != "statistical" else None
+        result = perceive_images(view.id, left, right, session.rig, view.world_T_left, model, config)
         observations.extend(result.observations)
         n_det += len(result.left_detections)
         if args.overlays:
             from pipeline.overlay import draw_overlay, write_png
-            write_png(out / "overlays" / f"{view.id}.png", draw_overlay(view.load_left(), result, session.rig.left))
+            write_png(out / "overlays" / f"{view.id}.png", draw_overlay(left, result, session.rig.left))
     path = write_observations(out / "observations.csv", observations)
     print(f"{len(session.views)} views, {n_det} left detections, {len(observations)} observations → {path}")
     return 0
