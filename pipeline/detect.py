@@ -428,7 +428,7 @@ def _radius_range(image_shape, camera, config: DetectorConfig) -> tuple[float, f
 
 def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
                   config: DetectorConfig | None = None, camera_name: str = "left",
-                  return_mask: bool = False):
+                  return_mask: bool = False, near=None):
     """Detect fruits in one image.
 
     Parameters
@@ -440,6 +440,8 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     config : :class:`DetectorConfig`; None = defaults.
     camera_name : 'left' or 'right', copied into each detection.
     return_mask : also return the cleaned fruit mask.
+    near : optional (u, v, radius) in input-image pixels: only the fruit blobs reaching into that
+        disc are searched (a fruit whose place is known, :mod:`pipeline.track`); None = all.
 
     Returns
     -------
@@ -451,7 +453,7 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     verifier = model.verifier if config.verify else None
     if verifier is not None:  # its probabilities hold for candidates made as it was trained
         config = replace(config, **verifier.candidate_settings)
-    found = _detect(image_bgr, camera, model, config, camera_name)
+    found = _detect(image_bgr, camera, model, config, camera_name, near)
     if found is None:
         img = None if image_bgr is None else np.asarray(image_bgr)
         shape = (0, 0) if img is None or img.ndim < 2 else img.shape[:2]
@@ -486,7 +488,7 @@ def detection_candidates(image_bgr, camera=None, model: LDAModel | None = None,
     return detections, detection_features(work, mask, detections, px_scale, r_min, model)
 
 
-def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_name: str):
+def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_name: str, near=None):
     """The detector without the verifier: (detections, processing image, cleaned mask at
     processing scale, (sx, sy) processing → input pixel factors, smallest radius in processing
     pixels, input image (H, W)), or None for an unusable image."""
@@ -503,6 +505,8 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
     sx, sy = W / work.shape[1], H / work.shape[0]  # processing px → input px
     r_min, r_max = r_lo / sx, r_hi / sx
     mask = clean_mask(segment(work, model), r_min, config)
+    if near is not None:
+        mask = _blobs_near(mask, (near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
     if config.fit == "arcs":
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
         if config.min_quality > 0:
@@ -540,6 +544,16 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
             if det is not None:
                 detections.append(det)
     return detections, work, mask, (sx, sy), r_min, (H, W)
+
+
+def _blobs_near(mask: np.ndarray, u: float, v: float, radius: float) -> np.ndarray:
+    """``mask`` with only the blobs that reach into the disc (u, v, radius) (processing pixels)."""
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    disc = np.zeros(mask.shape, np.uint8)
+    cv2.circle(disc, (int(round(u)), int(round(v))), max(1, int(round(radius))), 255, -1)
+    keep = np.unique(labels[(disc > 0) & (mask > 0)])
+    keep = keep[keep > 0]
+    return np.where(np.isin(labels, keep), 255, 0).astype(np.uint8)
 
 
 def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:

@@ -8,6 +8,12 @@ detections to rectified pixels, match (Hungarian), triangulate and build the obs
 with covariances.  Whole-image rectification (cv2.remap of both images), which the pipeline
 does not need, is timed separately for reference.
 
+Then, for visual servoing, ``pipeline.track.track_fruit`` is timed on the same pairs: one known
+fruit (every fruit at least half visible in both images) from a prediction off by
+``--track-sigma`` per axis (seeded), searched in a window of each image; its error is compared
+with the whole-pair pipeline's estimate of the same fruit (the observation nearest the
+prediction within one fruit radius).
+
 Usage:  .venv/bin/python scripts/bench_perception.py [--pairs N] [--scenario canopy] [--write-docs]
 """
 from __future__ import annotations
@@ -43,12 +49,62 @@ def cpu_model() -> str:
 
 
 def load_pairs(scenario: str, n: int, seed: int):
-    """(rig, [(view_id, left, right, world_T_left)]) from the simulator, decoded up front."""
+    """(rig, [(view_id, left, right, world_T_left)], session folder) from the simulator, decoded
+    up front."""
     from perception_eval import session_dir
     from pipeline.session import load_session
-    session = load_session(session_dir(scenario, seed, n_views=n))
+    root = session_dir(scenario, seed, n_views=n)
+    session = load_session(root)
     pairs = [(v.id, v.load_left(), v.load_right(), v.world_T_left) for v in session.views]
-    return session.rig, pairs
+    return session.rig, pairs, root
+
+
+def bench_tracking(rig, pairs, root, model, results, sigma_m: float, seed: int = 0) -> list[str]:
+    """Time :func:`pipeline.track.track_fruit` and compare it with the whole-pair estimates
+    (``results``: view id → ViewResult)."""
+    from pipeline.frames import invert_transform, transform_points
+    from pipeline.session import load_session
+    from pipeline.sim import read_view_visibility
+    from pipeline.track import track_fruit
+
+    truth = {g.id: g.center for g in load_session(root).ground_truth()}
+    vis = {(r["view"], r["camera"], r["fruit"]): r["visible_fraction"] for r in read_view_visibility(root)}
+    rng = np.random.default_rng(seed)
+    times, err_track, err_whole, methods = [], [], [], {}
+    for vid, left, right, pose in pairs:
+        for fid, centre in truth.items():
+            if min(vis.get((vid, "left", fid), 0.0), vis.get((vid, "right", fid), 0.0)) < 0.5:
+                continue
+            p_true = transform_points(invert_transform(pose), centre)
+            p_pred = p_true + rng.normal(0.0, sigma_m, 3)
+            t0 = time.perf_counter()
+            res = track_fruit(left, right, rig, p_pred, model)
+            times.append(1e3 * (time.perf_counter() - t0))
+            methods[res.method] = methods.get(res.method, 0) + 1
+            err_track.append(np.inf if res.estimate is None else float(np.linalg.norm(res.estimate.p - p_true)))
+            uv = rig.left.project(p_pred[None])[0]
+            r_px = rig.left.fx * 0.0445 / np.linalg.norm(p_pred)
+            near = [o for o in results[vid].observations if np.hypot(*(o.left.raw_centroid - uv)) < r_px]
+            best = min(near, key=lambda o: np.hypot(*(o.left.raw_centroid - uv))) if near else None
+            err_whole.append(np.inf if best is None else float(np.linalg.norm(best.p_left - p_true)))
+    times.sort()
+
+    def summary(e):
+        e = np.array(e)
+        ok = e[np.isfinite(e)]
+        return (f"found {np.isfinite(e).mean():.3f}, median error {1e3 * np.median(ok):.1f} mm, within 1 / 2 / 5 cm "
+                f"{np.mean(e < 0.01):.3f} / {np.mean(e < 0.02):.3f} / {np.mean(e < 0.05):.3f}")
+
+    med = statistics.median(times)
+    found = ", ".join(f"{k or 'not found'} {v}" for k, v in methods.items())
+    return [
+        f"tracking one known fruit (pipeline.track, prediction off by σ {1e3 * sigma_m:.0f} mm per axis, "
+        f"{len(times)} fruit-pairs, fruit ≥ half visible in both images): median {med:.2f} ms, "
+        f"p90 {times[int(0.9 * (len(times) - 1))]:.2f} ms per pair; "
+        f"{found}",
+        f"tracking accuracy: {summary(err_track)}; the whole-pair pipeline on the same fruit: {summary(err_whole)}",
+        f"tracking goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)",
+    ]
 
 
 def main(argv=None) -> int:
@@ -57,13 +113,16 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=12, help="distinct stereo pairs (views of the scenario)")
     ap.add_argument("--repeat", type=int, default=5, help="timed passes over the pairs")
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--track-sigma", type=float, default=0.01,
+                    help="error of the tracked fruit's predicted position per axis, metres")
+    ap.add_argument("--no-track", action="store_true", help="skip the tracking benchmark")
     ap.add_argument("--write-docs", action="store_true", help="write the figures into docs/benchmarks.md")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
     from perception_eval import detector_model
     model, model_source = detector_model()
-    rig, pairs = load_pairs(args.scenario, args.pairs, args.seed)
+    rig, pairs, root = load_pairs(args.scenario, args.pairs, args.seed)
     config = PerceptionConfig(method="both")
     rect = rectify(rig)
     # warm-up (model LUT, rectification cache, remap maps)
@@ -73,10 +132,11 @@ def main(argv=None) -> int:
 
     from pipeline.perceive import estimate_view
     times, remap_times, est_times, n_dets, n_obs = [], [], [], [], []
+    results = {}
     for _ in range(args.repeat):
         for vid, left, right, pose in pairs:
             t0 = time.perf_counter()
-            res = perceive_images(vid, left, right, rig, pose, model, config)
+            res = results[vid] = perceive_images(vid, left, right, rig, pose, model, config)
             t1 = time.perf_counter()
             rectify_images(rect, left, right)
             t2 = time.perf_counter()
@@ -106,6 +166,8 @@ def main(argv=None) -> int:
         f"machine: {machine}",
         f"goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)",
     ]
+    if not args.no_track:
+        lines += bench_tracking(rig, pairs, root, model, results, args.track_sigma)
     print("\n".join(lines))
     if args.write_docs:
         write_docs(lines)
@@ -113,16 +175,19 @@ def main(argv=None) -> int:
 
 
 def write_docs(lines: list[str]) -> None:
+    """Replace the figures (the bullet list) at the top of ``## Perception`` in docs/benchmarks.md;
+    the notes on earlier runs below it are kept."""
     path = REPO / "docs" / "benchmarks.md"
     text = path.read_text() if path.exists() else "# Benchmarks\n"
-    body = ("## Perception\n\n"
+    head = ("## Perception\n\n"
             "`scripts/bench_perception.py` (one core, `cv2.setNumThreads(1)`, 640×480 simulated pairs, "
             "images decoded beforehand). The pipeline undistorts and rectifies the detections' points, "
             "not whole images.\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n")
-    if "## Perception" in text:
-        text = re.sub(r"## Perception\n.*?(?=\n## |\Z)", body.rstrip("\n") + "\n", text, flags=re.S)
+    pattern = r"## Perception\n\n[^\n]*\n\n(?:- [^\n]*\n)*"
+    if re.search(pattern, text):
+        text = re.sub(pattern, lambda _: head, text, count=1)
     else:
-        text = text.rstrip("\n") + "\n\n" + body
+        text = text.rstrip("\n") + "\n\n" + head
     path.write_text(text)
     print(f"wrote {path}")
 
