@@ -508,7 +508,8 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
     if near is not None:
         mask = _blobs_near(mask, (near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
     if config.fit == "arcs":
-        detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name)
+        near_px = None if near is None else ((near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
+        detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name, near_px)
         if config.min_quality > 0:
             detections = [d for d in detections if d.quality >= config.min_quality]
         gr_max = model.region_max_green_red if config.region_chroma else None
@@ -657,9 +658,10 @@ def _merge_elongated(arcs, pts, max_aspect: float):
 
 def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config: DetectorConfig,
                         camera_name, whole_first: bool = True, min_coverage: float | None = None,
-                        arcs=None) -> list[Detection]:
+                        arcs=None, near_px=None) -> list[Detection]:
     """Detections from one ordered contour (M, 2) (processing pixels) whose ``usable`` points
-    may be fruit silhouette: arcs, then one ellipse grown from each arc."""
+    may be fruit silhouette: arcs, then one ellipse grown from each arc (with ``near_px``
+    (u, v, r), only the arcs whose circle centre lies within r of (u, v), plus half their radius)."""
     from .arcs import extract_arcs, refine_circles
 
     sx, sy = px_scale
@@ -682,6 +684,9 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
     ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
     for j, arc in enumerate(arcs):
+        if near_px is not None and np.hypot(arc.centre[0] - near_px[0], arc.centre[1] - near_px[1]) > (
+                near_px[2] + 0.5 * arc.radius):
+            continue  # not the fruit looked for (its points still belong to it, above)
         ideal = ideal_all[arc.inliers]
         circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
         if not np.isfinite(circle_r[0]):
@@ -740,9 +745,11 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     return detections
 
 
-def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name):
+def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name, near_px=None):
     """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc; then the
-    fruit pixels no detection explains are searched once more (:func:`_residual_detections`)."""
+    fruit pixels no detection explains are searched once more (:func:`_residual_detections`).
+    With ``near_px`` (u, v, r) (processing pixels) only the fruit centred within r of (u, v) are
+    wanted: other arcs are not grown, and the second search runs only when none was found."""
     r_min, r_max = radius_range
     area_lo = config.min_area_frac * np.pi * r_min ** 2
     area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
@@ -755,8 +762,10 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
         pts = cnt.reshape(-1, 2).astype(float)
         usable = _off_border(pts, mask.shape)
         detections += _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
-                                          camera_name)
-    if config.residual_pass and detections:
+                                          camera_name, near_px=near_px)
+    wanted_found = near_px is not None and any(
+        np.hypot(*(_processing_ellipse(d, px_scale)[0] - near_px[:2])) <= near_px[2] for d in detections)
+    if config.residual_pass and detections and not wanted_found:
         detections += _residual_detections(mask, detections, px_scale, radius_range, camera, undistort, config,
                                            camera_name)
     return detections

@@ -40,6 +40,8 @@ class TrackConfig:
     radius_range : fruit image radius searched, as factors of the predicted radius.
     gate_radii : a detection is the tracked fruit when its centre lies within this many
         predicted radii of the predicted centre (the nearest such one).
+    right_window_radii, right_gate_radii : the same in the right image, around the point on the
+        left detection's ray at the predicted range (closer than the prediction).
     only_near : search only the fruit blobs reaching into that gate (faster; the others cannot
         hold the tracked fruit's centre… unless a blob's fruit centre lies outside its pixels).
     detector : detector settings (its radius range is replaced by the narrowed one).
@@ -51,6 +53,8 @@ class TrackConfig:
     min_window_px: int = 24
     radius_range: tuple[float, float] = (0.6, 1.6)
     gate_radii: float = 1.0
+    right_window_radii: float = 1.8
+    right_gate_radii: float = 0.6
     only_near: bool = True
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     fruit: FruitModel = field(default_factory=lambda: DEFAULT_FRUIT)
@@ -169,8 +173,14 @@ def track_fruit(left_bgr, right_bgr, rig: StereoRig, p_left: np.ndarray, model=N
         return TrackResult(None, None, None, None, windows)
     right = None
     if rig.right is not None and right_bgr is not None:
-        p_right = rig.R @ p_left + np.asarray(rig.T, float).reshape(3)
-        right, windows["right"] = _find(right_bgr, rig.right, "right", p_right, model, config)
+        # the left detection's ray at the predicted range places the fruit in the right image
+        # better than the prediction alone (its error is then only the range's, along the
+        # epipolar line): a smaller window there
+        ray = rig.left.rays(left.centroid[None])[0]
+        p_pred = ray * float(np.linalg.norm(p_left))
+        right_config = replace(config, window_radii=config.right_window_radii, gate_radii=config.right_gate_radii)
+        p_right = rig.R @ p_pred + np.asarray(rig.T, float).reshape(3)
+        right, windows["right"] = _find(right_bgr, rig.right, "right", p_right, model, right_config)
     if right is not None and match_detections([left], [right], rig, "hungarian", config.gates, config.noise,
                                               config.fruit):
         try:

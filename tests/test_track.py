@@ -75,3 +75,20 @@ def test_window_covers_the_prediction_and_the_fruit():
     assert x0 < uv[0] - cfg.window_radii * r_px + 1 and x1 > uv[0] + cfg.window_radii * r_px - 1
     assert y0 < uv[1] - cfg.window_radii * r_px + 1 and y1 > uv[1] + cfg.window_radii * r_px - 1
     assert 0.9 * cam.fx * 0.0445 / 0.6 < r_px < 1.1 * cam.fx * 0.0445 / 0.6
+
+
+def test_detect_near_a_point_finds_that_fruit_alone_and_the_same(scene):
+    """detect_fruits(near=…) searches only the blobs reaching the disc and grows only the arcs
+    centred in it: the fruit there comes out exactly as in a search of the whole image."""
+    from pipeline.detect import detect_fruits
+
+    rig, left, _, _, _ = scene
+    model = load_model("sim")
+    every = detect_fruits(left, rig.left, model)
+    assert len(every) >= 3
+    for d in every:
+        u, v = d.raw_centroid
+        near = detect_fruits(left, rig.left, model, near=(u, v, 0.5 * d.semi_axes[0]))
+        assert 1 <= len(near) < len(every)
+        (same,) = [e for e in near if np.hypot(*(e.centroid - d.centroid)) < 1e-6]
+        np.testing.assert_allclose(same.semi_axes, d.semi_axes, atol=1e-9)
