@@ -9,10 +9,10 @@ with covariances.  Whole-image rectification (cv2.remap of both images), which t
 does not need, is timed separately for reference.
 
 Then, for visual servoing, ``pipeline.track.track_fruit`` is timed on the same pairs: one known
-fruit (every fruit at least half visible in both images) from a prediction off by
-``--track-sigma`` per axis (seeded), searched in a window of each image; its error is compared
-with the whole-pair pipeline's estimate of the same fruit (the observation nearest the
-prediction within one fruit radius).
+fruit (every fruit at least half visible in both images), searched in windows of both images
+from a prediction — the true centre off by ``--track-sigma`` per axis (seeded), and the real
+chain's, the fused map of these views; its error is compared with the whole-pair pipeline's
+estimate of the same fruit (the observation nearest the prediction within one fruit radius).
 
 Usage:  .venv/bin/python scripts/bench_perception.py [--pairs N] [--scenario canopy] [--write-docs]
 """
@@ -59,52 +59,89 @@ def load_pairs(scenario: str, n: int, seed: int):
     return session.rig, pairs, root
 
 
+def _track_once(rig, left, right, p_true, p_pred, model, observations, times, err_track, err_whole, methods):
+    """Track one fruit from ``p_pred``; record the time, the error and the whole pair's error."""
+    from pipeline.track import track_fruit
+
+    t0 = time.perf_counter()
+    res = track_fruit(left, right, rig, p_pred, model)
+    times.append(1e3 * (time.perf_counter() - t0))
+    methods[res.method] = methods.get(res.method, 0) + 1
+    err_track.append(np.inf if res.estimate is None else float(np.linalg.norm(res.estimate.p - p_true)))
+    uv = rig.left.project(p_pred[None])[0]
+    r_px = rig.left.fx * 0.0445 / np.linalg.norm(p_pred)
+    near = [o for o in observations if np.hypot(*(o.left.raw_centroid - uv)) < r_px]
+    best = min(near, key=lambda o: np.hypot(*(o.left.raw_centroid - uv))) if near else None
+    err_whole.append(np.inf if best is None else float(np.linalg.norm(best.p_left - p_true)))
+
+
 def bench_tracking(rig, pairs, root, model, results, sigma_m: float, seed: int = 0) -> list[str]:
     """Time :func:`pipeline.track.track_fruit` and compare it with the whole-pair estimates
-    (``results``: view id → ViewResult)."""
+    (``results``: view id → ViewResult), from two kinds of prediction: the true centre plus
+    ``sigma_m`` noise per axis, and the real chain's (the map fused from the whole-pair
+    observations of these views, each confirmed map fruit tracked in every view that shows its
+    true fruit at least half in both images)."""
+    import tempfile
+
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
     from pipeline.frames import invert_transform, transform_points
     from pipeline.session import load_session
     from pipeline.sim import read_view_visibility
-    from pipeline.track import track_fruit
 
-    truth = {g.id: g.center for g in load_session(root).ground_truth()}
+    session = load_session(root)
+    truth = {g.id: g.center for g in session.ground_truth()}
     vis = {(r["view"], r["camera"], r["fruit"]): r["visible_fraction"] for r in read_view_visibility(root)}
     rng = np.random.default_rng(seed)
-    times, err_track, err_whole, methods = [], [], [], {}
-    for vid, left, right, pose in pairs:
-        for fid, centre in truth.items():
-            if min(vis.get((vid, "left", fid), 0.0), vis.get((vid, "right", fid), 0.0)) < 0.5:
-                continue
-            p_true = transform_points(invert_transform(pose), centre)
-            p_pred = p_true + rng.normal(0.0, sigma_m, 3)
-            t0 = time.perf_counter()
-            res = track_fruit(left, right, rig, p_pred, model)
-            times.append(1e3 * (time.perf_counter() - t0))
-            methods[res.method] = methods.get(res.method, 0) + 1
-            err_track.append(np.inf if res.estimate is None else float(np.linalg.norm(res.estimate.p - p_true)))
-            uv = rig.left.project(p_pred[None])[0]
-            r_px = rig.left.fx * 0.0445 / np.linalg.norm(p_pred)
-            near = [o for o in results[vid].observations if np.hypot(*(o.left.raw_centroid - uv)) < r_px]
-            best = min(near, key=lambda o: np.hypot(*(o.left.raw_centroid - uv))) if near else None
-            err_whole.append(np.inf if best is None else float(np.linalg.norm(best.p_left - p_true)))
-    times.sort()
+    with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
+        mapper = Mapper(store, rig, session="bench")
+        for view in session.views:
+            mapper.ingest(view, results[view.id].observations)
+        mapped = {}
+        for f in store.fruits(include_tentative=False):
+            fid, centre = min(truth.items(), key=lambda kv: np.linalg.norm(kv[1] - f.position))
+            if np.linalg.norm(centre - f.position) < 0.05:
+                mapped[fid] = f.position
+    lines = []
+    for source in ("truth", "map"):
+        times, err_track, err_whole, methods = [], [], [], {}
+        map_err = []
+        for vid, left, right, pose in pairs:
+            for fid, centre in truth.items():
+                if min(vis.get((vid, "left", fid), 0.0), vis.get((vid, "right", fid), 0.0)) < 0.5:
+                    continue
+                p_true = transform_points(invert_transform(pose), centre)
+                if source == "truth":
+                    p_pred = p_true + rng.normal(0.0, sigma_m, 3)
+                elif fid in mapped:
+                    p_pred = transform_points(invert_transform(pose), mapped[fid])
+                    map_err.append(float(np.linalg.norm(p_pred - p_true)))
+                else:
+                    continue
+                _track_once(rig, left, right, p_true, p_pred, model, results[vid].observations, times,
+                            err_track, err_whole, methods)
+        times.sort()
 
-    def summary(e):
-        e = np.array(e)
-        ok = e[np.isfinite(e)]
-        return (f"found {np.isfinite(e).mean():.3f}, median error {1e3 * np.median(ok):.1f} mm, within 1 / 2 / 5 cm "
-                f"{np.mean(e < 0.01):.3f} / {np.mean(e < 0.02):.3f} / {np.mean(e < 0.05):.3f}")
+        def summary(e):
+            e = np.array(e)
+            ok = e[np.isfinite(e)]
+            return (f"found {np.isfinite(e).mean():.3f}, median error {1e3 * np.median(ok):.1f} mm, within 1 / 2 / 5 cm "
+                    f"{np.mean(e < 0.01):.3f} / {np.mean(e < 0.02):.3f} / {np.mean(e < 0.05):.3f}")
 
-    med = statistics.median(times)
-    found = ", ".join(f"{k or 'not found'} {v}" for k, v in methods.items())
-    return [
-        f"tracking one known fruit (pipeline.track, prediction off by σ {1e3 * sigma_m:.0f} mm per axis, "
-        f"{len(times)} fruit-pairs, fruit ≥ half visible in both images): median {med:.2f} ms, "
-        f"p90 {times[int(0.9 * (len(times) - 1))]:.2f} ms per pair; "
-        f"{found}",
-        f"tracking accuracy: {summary(err_track)}; the whole-pair pipeline on the same fruit: {summary(err_whole)}",
-        f"tracking goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)",
-    ]
+        med = statistics.median(times)
+        found = ", ".join(f"{k or 'not found'} {v}" for k, v in methods.items())
+        what = (f"prediction = truth + σ {1e3 * sigma_m:.0f} mm per axis" if source == "truth" else
+                f"prediction = the fused map's confirmed fruit ({len(mapped)} matched to true fruit, "
+                f"median {1e3 * np.median(map_err):.1f} mm off)")
+        lines += [
+            f"tracking one known fruit (pipeline.track; {what}; {len(times)} fruit-pairs with the fruit ≥ half "
+            f"visible in both images): median {med:.2f} ms, p90 {times[int(0.9 * (len(times) - 1))]:.2f} ms per "
+            f"pair; {found}",
+            f"tracking accuracy: {summary(err_track)}; the whole-pair pipeline on the same fruit: {summary(err_whole)}",
+        ]
+        if source == "truth":
+            lines.append(f"tracking goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)")
+    return lines
 
 
 def main(argv=None) -> int:
