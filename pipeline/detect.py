@@ -505,10 +505,10 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
     sx, sy = W / work.shape[1], H / work.shape[0]  # processing px → input px
     r_min, r_max = r_lo / sx, r_hi / sx
     mask = clean_mask(segment(work, model), r_min, config)
-    if near is not None:
-        mask = _blobs_near(mask, (near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
+    near_px = None if near is None else ((near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
+    if near_px is not None:
+        mask = _blobs_near(mask, *near_px)
     if config.fit == "arcs":
-        near_px = None if near is None else ((near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name, near_px)
         if config.min_quality > 0:
             detections = [d for d in detections if d.quality >= config.min_quality]
@@ -549,7 +549,7 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
 
 def _blobs_near(mask: np.ndarray, u: float, v: float, radius: float) -> np.ndarray:
     """``mask`` with only the blobs that reach into the disc (u, v, radius) (processing pixels)."""
-    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    _, labels = cv2.connectedComponents(mask, connectivity=8)
     disc = np.zeros(mask.shape, np.uint8)
     cv2.circle(disc, (int(round(u)), int(round(v))), max(1, int(round(radius))), 255, -1)
     keep = np.unique(labels[(disc > 0) & (mask > 0)])
