@@ -297,8 +297,10 @@ def train_verifier(samples, candidate_settings: dict, l2: float = 1.0,
     labels = [matched_boxes(b, t) for _, b, t in samples]
     y_all = np.concatenate(labels)
     if len(y_all) < 10 or y_all.all() or not y_all.any():
-        raise CitrusmapError(f"verifier: need both fruit and non-fruit candidates to train "
-                             f"({int(y_all.sum())} fruit, {int((~y_all).sum())} not)")
+        images = ", ".join((training or {}).get("images", [])) or f"{len(samples)} image(s)"
+        raise CitrusmapError(f"verifier: need both fruit and non-fruit candidates to train; the detector's "
+                             f"candidates on {images} gave {int(y_all.sum())} fruit and {int((~y_all).sum())} "
+                             f"other(s) (check the boxes, the fruit radius range and the colour model)")
     held_out = []
     for i, (X, b, t) in enumerate(samples):
         others = [j for j in range(len(samples)) if j != i] or [i]
