@@ -154,6 +154,7 @@ def evaluate(root: Path, method: str) -> dict:
         batch = score_map(store.fruits(include_picked=True, include_lost=False), centres)
     score = score_map(fruits, centres)
     confirmed = score_map([f for f in fruits if f.status != "tentative"], centres)
+    loose = score_map(fruits, centres, max_dist=0.09)  # a fruit diameter: mislocated, not phantoms
     score_plain = score_map(plain, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
     same_fruit = same_fruit_comparison(per_view_errors, {c: float(np.linalg.norm(fruits[r].position - centres[c]))
@@ -176,6 +177,8 @@ def evaluate(root: Path, method: str) -> dict:
         "obs_recall_half_visible": len(half_visible & detected) / max(1, len(half_visible)),  # the ceiling
         "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
         "tentative": sum(f.status == "tentative" for f in fruits),
+        "precision_9cm": loose["precision"],
+        "recall_9cm_half_visible": len(half_visible & {ids[c] for _, c in loose["matched"]}) / max(1, len(half_visible)),
         "recall_confirmed": len(half_visible & {ids[c] for _, c in confirmed["matched"]}) / max(1, len(half_visible)),
         "precision_confirmed": confirmed["precision"],
         "fused_batch_rms_mm": 1000 * batch["rms"],
