@@ -131,6 +131,10 @@ def _fruit_number(fid: str) -> int:
     return int(m.group(1)) if m else 0
 
 
+# one observation per left detection: stereo, else dense stereo of its pixels, else statistical
+_METHOD_RANK = {"stereo": 2, "dense": 1, "statistical": 0}
+
+
 def _record_from_row(row) -> ObsRecord:
     (view_idx, landmark, method, bu, bv, bs, sul, sur, sv, ssul, ssur, ssv, rm, rs) = row
     stereo = None if sul is None else np.array([sul, sur, sv])
@@ -409,7 +413,7 @@ class Mapper:
                 if np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
-        """One valid observation per left detection (stereo when there is a valid one), and the
+        """One valid observation per left detection (stereo, else dense, else statistical), and the
         rejected ones with the reason: degenerate observations never reach the graph."""
         best: dict[int, Observation] = {}
         rejected: dict[int, tuple[Observation, str]] = {}
@@ -419,7 +423,7 @@ class Mapper:
                 rejected.setdefault(o.det_id, (o, why))
                 continue
             cur = best.get(o.det_id)
-            if cur is None or (cur.method != "stereo" and o.method == "stereo"):
+            if cur is None or _METHOD_RANK.get(o.method, 0) > _METHOD_RANK.get(cur.method, 0):
                 best[o.det_id] = o
         return [best[k] for k in sorted(best)], [rejected[k] for k in sorted(rejected) if k not in best]
 

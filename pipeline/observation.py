@@ -57,7 +57,7 @@ class Observation:
     ----------
     view_id : the view.
     det_id : index of the left detection within the view.
-    method : 'stereo' or 'statistical'.
+    method : 'stereo', 'statistical' or 'dense' (opt-in, :mod:`pipeline.dense`).
     left : the left-image detection.
     right : the matched right-image detection (stereo only).
     p_left : (3,) fruit centre in the left-camera frame, metres.

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate,
-                       match_detections, statistical_estimate, stereo_estimate)
+                       match_detections, rectified_rig, statistical_estimate, stereo_estimate)
 from .frames import rotate_covariance, transform_points
 from .observation import Detection, Observation
 from .rig import StereoRig
@@ -44,6 +44,11 @@ class PerceptionConfig:
     fruit, noise, gates : size prior, pixel noise model, matcher gates.
     detect_config : passed to :func:`pipeline.detect.detect_fruits` unchanged.
     keep_masks : also return the segmentation masks (for overlays and the logger).
+    dense : on a stereo rig, a left detection with no stereo observation also gets one from the
+        dense stereo depth of its own pixels, ``method='dense'`` (:mod:`pipeline.dense`), when
+        enough of them have a depth; with ``method='best'`` it takes the statistical one's place.
+        Off by default: its σ is not yet honest (see :mod:`pipeline.dense`); costs ≈ 50 ms a pair.
+    dense_config : :class:`pipeline.dense.DenseConfig`.
     """
 
     method: str = "both"
@@ -56,6 +61,8 @@ class PerceptionConfig:
     gates: MatchGates = field(default_factory=MatchGates)
     detect_config: Any = None
     keep_masks: bool = False
+    dense: bool = False
+    dense_config: Any = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -158,12 +165,47 @@ def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | 
                     world_T_left: np.ndarray, model=None, config: PerceptionConfig = PerceptionConfig()
                     ) -> ViewResult:
     """Detect in both images (BGR uint8, raw pixels), match, estimate."""
-    left, lmask = _detect(left_bgr, rig.left, model, config, "left", config.keep_masks)
+    stereo_pair = right_bgr is not None and rig.right is not None and config.method != "statistical"
+    want_dense = config.dense and stereo_pair and config.method in ("both", "best")
+    left, lmask = _detect(left_bgr, rig.left, model, config, "left", config.keep_masks or want_dense)
     right, rmask = [], None
-    if right_bgr is not None and rig.right is not None and config.method != "statistical":
+    if stereo_pair:
         right, rmask = _detect(right_bgr, rig.right, model, config, "right", config.keep_masks)
     obs, matches = estimate_view(view_id, left, right, rig, world_T_left, config)
-    return ViewResult(view_id, obs, left, right, lmask, rmask, matches)
+    if want_dense and lmask is not None:
+        obs = _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config)
+    return ViewResult(view_id, obs, left, right, lmask if config.keep_masks else None, rmask, matches)
+
+
+def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config) -> list[Observation]:
+    """``obs`` plus a dense-stereo observation for each left detection with no stereo one (in
+    detection order; with method 'best' it replaces that detection's statistical one)."""
+    from .dense import DenseConfig, dense_estimate, depth_for_pair
+
+    stereo = {o.det_id for o in obs if o.method == "stereo"}
+    todo = [i for i in range(len(left)) if i not in stereo]
+    if not todo:
+        return obs
+    dconf = config.dense_config or DenseConfig()
+    rect = rectified_rig(rig)  # cached per rig
+    depth = depth_for_pair(left_bgr, right_bgr, rect, dconf)
+    dense = {}
+    for i in todo:
+        try:
+            est = dense_estimate(left[i], lmask, depth, rect, rig, config.fruit, config.noise, dconf, dconf.scale)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            log.debug("view %s: dense estimate of detection %d failed: %s", view_id, i, exc)
+            continue
+        if est is not None and _valid(est):
+            dense[i] = _observation(view_id, i, "dense", left[i], None, est, world_T_left)
+    out = []
+    for o in obs:
+        d = dense.pop(o.det_id, None) if o.method == "statistical" else None
+        if d is None or config.method != "best":
+            out.append(o)
+        if d is not None:
+            out.append(d)
+    return out + [dense[i] for i in sorted(dense)]  # detections with no other observation
 
 
 def perceive_view(view, rig: StereoRig, model=None, config: PerceptionConfig = PerceptionConfig()) -> ViewResult:

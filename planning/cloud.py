@@ -1,7 +1,7 @@
 """Canopy point cloud from dense stereo, fused over views in the world frame and cleaned.
 
 Per view: rectify the pair, cv2.StereoSGBM disparity over the depth range the planner cares
-about, triangulate in the rectified-left frame, map into the world.  Fused over views with an
+about (``pipeline.dense``, which perception also uses for fruit without a stereo match), triangulate in the rectified-left frame, map into the world.  Fused over views with an
 Open3D voxel grid, then two clean-ups:
 
 * **free-space carving** (the MAGALI/CITRUS principle applied to every pixel: what a camera saw
@@ -19,51 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.dense import disparity_range, rectified_depth, sgbm_matcher
+
 from .obstacles import WorkspaceError, clean_cloud
-
-
-def _disparity_range(fx_baseline: float, min_depth: float) -> tuple[int, int]:
-    """(minDisparity, numDisparities) for SGBM covering depths [min_depth, ∞) metres.
-
-    The search starts at disparity 0 even though far points are dropped afterwards: a far
-    background forced into a shorter range is matched at a wrong, nearer depth.
-    """
-    d_max = int(np.ceil(fx_baseline / min_depth))
-    return 0, int(16 * np.ceil((d_max + 1) / 16))
-
-
-def make_matcher(min_disparity: int, num_disparities: int, block_size: int = 5):
-    """cv2.StereoSGBM with the settings used for canopy clouds (3-way SGBM, speckle filter)."""
-    import cv2
-
-    return cv2.StereoSGBM_create(minDisparity=min_disparity, numDisparities=num_disparities,
-                                 blockSize=block_size, P1=8 * 3 * block_size ** 2, P2=32 * 3 * block_size ** 2,
-                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-
-
-def view_depth(view, rect, matcher, pad: int) -> np.ndarray:
-    """Rectified-left depth map (H, W) of one view, metres (NaN where no match).
-
-    The pair is padded on the left by ``pad`` pixels before matching so that SGBM's invalid
-    band (as wide as the largest disparity) falls on the padding and not on the image.
-    """
-    import cv2
-
-    from pipeline import rig as rigmod
-
-    left, right = rigmod.rectify_images(rect, view.load_left(), view.load_right())
-    gl = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY) if left.ndim == 3 else left
-    gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
-    gl = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
-    gr = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
-    disp = matcher.compute(gl, gr)[:, pad:].astype(np.float32) / 16.0
-    min_d = matcher.getMinDisparity()
-    # SGBM marks failures with minDisparity - 1; padding columns never match real texture
-    ok = disp >= max(min_d, 1)
-    depth = np.full(disp.shape, np.nan, np.float32)
-    depth[ok] = rect.fx * rect.baseline / disp[ok]
-    return depth
 
 
 def depth_to_world(depth: np.ndarray, rect, world_T_left: np.ndarray) -> np.ndarray:
@@ -164,11 +122,11 @@ def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_dept
         except KeyError as e:
             raise WorkspaceError(f"session {session.root}: no view {e.args[0]!r}") from None
     rect = rigmod.rectify(rig)
-    d_min, n_disp = _disparity_range(rect.fx * rect.baseline, min_depth)
-    matcher = make_matcher(d_min, n_disp, block_size)
+    d_min, n_disp = disparity_range(rect.fx * rect.baseline, min_depth)
+    matcher = sgbm_matcher(d_min, n_disp, block_size)
     depths, poses, clouds = [], [], []
     for view in progress(chosen, desc=progress_desc):
-        depth = view_depth(view, rect, matcher, pad=d_min + n_disp)
+        depth = rectified_depth(view.load_left(), view.load_right(), rect, matcher, pad=d_min + n_disp)
         depth[(depth < min_depth) | (depth > max_depth)] = np.nan
         depths.append(depth)
         poses.append(np.asarray(view.world_T_left, float))

@@ -47,13 +47,16 @@ def perceive_all(session, root: Path):
     model = detector_model()
     # the cache is keyed by what made the observations (noise model, detector settings and
     # model): a changed detector or model must not reuse old observations
-    what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()),
+    config = PerceptionConfig(method="both", noise=noise)
+    from pipeline.dense import DenseConfig
+
+    what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()), "dense": config.dense,
+            "dense_config": dataclasses.asdict(config.dense_config or DenseConfig()),
             "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
     key = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
     cache = root / f".fusion_obs-{key}.pkl"
     if cache.exists():
         return pickle.loads(cache.read_bytes())
-    config = PerceptionConfig(method="both", noise=noise)
     out = {v.id: perceive_view(v, session.rig, model, config).observations for v in session.views}
     cache.write_bytes(pickle.dumps(out))
     return out

@@ -1,0 +1,186 @@
+"""Dense stereo (SGBM) depth, and a fruit's depth from the dense depth of its own pixels.
+
+A left detection with no right match (the right camera sees the fruit partly, or its right
+detection failed or was gated out) only gets a statistical estimate, whose range comes from the
+fruit's image size.  For a half-hidden fruit that size is wrong and so is the range: on the
+simulated canopy those estimates are a median 10–17 cm off.  The right camera usually still
+sees *some* of the fruit's surface, and dense stereo measures its depth directly, whatever the
+silhouette looks like.  So, for such a detection:
+
+1. the pair's SGBM depth map (rectified left frame, left–right consistency checked, so pixels
+   the right camera cannot see are invalid rather than wrong);
+2. the detection's fruit pixels (inside its ellipse and the fruit mask) with a valid depth — at
+   least ``min_valid_share`` of them and ``min_valid_px``;
+3. their 3-D points projected on the silhouette cone's axis (the ray through the fruit centre);
+   the visible cap of a sphere of radius R lies ≈ 0.71 R in front of its centre at its median
+   (a sphere seen face-on: depth Z − R√(1 − ρ²), ρ² uniform on the disc, median ρ² = ½), so the
+   centre's range is the median projection plus ``centre_offset`` × R;
+4. two checks, since SGBM's rare mismatches are far off: the points' depth spread (1.4826 ×
+   MAD) must stay under ``max_spread`` × R (one fruit's visible cap is shallower than that; a wider
+   spread mixes a leaf in front or the background through a gap), and the silhouette's size at
+   the range found must not exceed ``max_size_ratio`` × the fruit's radius nor fall under
+   ``min_size_ratio`` × R (partly hidden fruit look smaller, never bigger);
+5. σ of that range: the offset's spread (the visible cap may be a side of the fruit:
+   ``offset_sigma`` × R), the disparity noise (``disparity_sigma_px`` at that range) and the
+   spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ.
+
+**Status: an opt-in** (``PerceptionConfig(dense=True)``), not the default. On canopy seeds 1–4 it
+gives about half of the unmatched detections a depth, a median 15 mm off (82 % within 5 cm,
+against ≈ 30 % for their statistical estimates), and the fused canopy map gains precision
+(0.80 → 0.84) and depth error (0.83 → 0.72 %); but its σ is too small (69 % of errors within 3σ)
+and on exp4 it made one seed's map worse (fused RMS 2.4 → 22.9 mm), so it stays off until both
+are understood (docs/perception.md).
+
+The result is an observation with ``method='dense'``: a bearing and a range, like a statistical
+one, which fusion takes as such (``fusion.graph``).  Functions here are plain: images and
+arrays in, arrays out; the matcher is built by the caller (:func:`depth_for_pair` builds one
+for a rig and the fruit's working range).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .estimate import FruitModel, NoiseModel, PointEstimate, detection_cone, project_ideal, ray_covariance
+from .observation import Detection
+from .rig import Rectification, StereoRig, rectify_images, rectify_points
+
+
+def disparity_range(fx_baseline: float, min_depth: float) -> tuple[int, int]:
+    """(minDisparity, numDisparities) for SGBM covering depths [min_depth, ∞) metres.
+
+    The search starts at disparity 0 even though far points may be dropped afterwards: a far
+    background forced into a shorter range is matched at a wrong, nearer depth.
+    """
+    d_max = int(np.ceil(fx_baseline / min_depth))
+    return 0, int(16 * np.ceil((d_max + 1) / 16))
+
+
+def sgbm_matcher(min_disparity: int, num_disparities: int, block_size: int = 5):
+    """cv2.StereoSGBM with the settings used for canopies (3-way SGBM, speckle filter, left–right
+    check to 1 px)."""
+    return cv2.StereoSGBM_create(minDisparity=min_disparity, numDisparities=num_disparities,
+                                 blockSize=block_size, P1=8 * 3 * block_size ** 2, P2=32 * 3 * block_size ** 2,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+
+
+def rectified_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, rect: Rectification, matcher,
+                    pad: int | None = None, scale: float = 1.0) -> np.ndarray:
+    """Rectified-left depth map of a raw stereo pair, metres (NaN where no match).
+
+    The pair is padded on the left by ``pad`` pixels (default: the matcher's disparity range)
+    before matching, so that SGBM's invalid band falls on the padding and not on the image.
+    With ``scale`` < 1 the rectified pair is resized first (INTER_AREA) and the map has that
+    size (pixel (u, v) of the map is rectified pixel (u, v) / ``scale``): SGBM's cost grows with
+    pixels × disparities, so half scale is 8× cheaper; the matcher's range must be for that scale.
+    """
+    pad = matcher.getNumDisparities() if pad is None else pad
+    left, right = rectify_images(rect, left_bgr, right_bgr)
+    gl = cv2.cvtColor(left, cv2.COLOR_BGR2GRAY) if left.ndim == 3 else left
+    gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
+    if scale != 1.0:
+        size = (max(8, round(gl.shape[1] * scale)), max(8, round(gl.shape[0] * scale)))
+        gl = cv2.resize(gl, size, interpolation=cv2.INTER_AREA)
+        gr = cv2.resize(gr, size, interpolation=cv2.INTER_AREA)
+    gl = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+    gr = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0)
+    disp = matcher.compute(gl, gr)[:, pad:].astype(np.float32) / 16.0
+    # SGBM marks failures with minDisparity - 1; padding columns never match real texture
+    ok = disp >= max(matcher.getMinDisparity(), 1)
+    depth = np.full(disp.shape, np.nan, np.float32)
+    depth[ok] = rect.fx * scale * rect.baseline / disp[ok]
+    return depth
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Settings of :func:`dense_estimate` (see the module docstring)."""
+
+    min_depth_m: float = 0.25
+    min_valid_share: float = 0.2
+    min_valid_px: int = 10
+    centre_offset: float = 0.71
+    offset_sigma: float = 0.3
+    disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
+    max_spread: float = 0.5
+    min_size_ratio: float = 0.5
+    max_size_ratio: float = 1.3
+    scale: float = 0.5  # SGBM at half the rectified size: 8× cheaper, σ(disparity) about doubled
+
+
+def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, rect: Rectification,
+                   rig: StereoRig, fruit: FruitModel, noise: NoiseModel,
+                   config: DenseConfig = DenseConfig(), depth_scale: float = 1.0) -> PointEstimate | None:
+    """A left detection's fruit centre (left camera frame) from the dense depth of its pixels.
+
+    Parameters
+    ----------
+    det : the left detection (raw centroid, axes and angle in raw pixels of the left image).
+    fruit_mask : (H, W) uint8 fruit mask of the raw left image (non-zero = fruit).
+    depth : rectified-left depth map, metres, NaN where unknown (:func:`rectified_depth`), at
+        ``depth_scale`` of the rectified image's size.
+    rect, rig : the rig's rectification and the rig.
+    fruit, noise : the fruit-size prior (its mean semi-axis is R) and the pixel noise model.
+
+    Returns
+    -------
+    :class:`~pipeline.estimate.PointEstimate` with ``range_m`` / ``range_sigma_m``, or None when
+    too few of the fruit's pixels have a depth.
+    """
+    H, W = fruit_mask.shape[:2]
+    disc = np.zeros((H, W), np.uint8)
+    cv2.ellipse(disc, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
+                       float(np.degrees(det.angle))), 255, -1)
+    ys, xs = np.nonzero((disc > 0) & (fruit_mask > 0))
+    if len(xs) < config.min_valid_px:
+        return None
+    uv = rectify_points(rect, np.column_stack([xs, ys]).astype(float), "left")
+    ui = np.rint((uv[:, 0] + 0.5) * depth_scale - 0.5).astype(int)
+    vi = np.rint((uv[:, 1] + 0.5) * depth_scale - 0.5).astype(int)
+    inside = (ui >= 0) & (vi >= 0) & (ui < depth.shape[1]) & (vi < depth.shape[0])
+    z = np.full(len(xs), np.nan)
+    z[inside] = depth[vi[inside], ui[inside]]
+    valid = np.isfinite(z) & (z >= config.min_depth_m)
+    n = int(valid.sum())
+    if n < config.min_valid_px or n < config.min_valid_share * len(xs):
+        return None
+    # the pixels' 3-D points, rectified-left → left frame, projected on the cone's axis
+    P = rect.P1
+    xr = (uv[valid, 0] - P[0, 2]) / P[0, 0]
+    yr = (uv[valid, 1] - P[1, 2]) / P[1, 1]
+    pts = np.column_stack([xr, yr, np.ones(n)]) * z[valid][:, None]
+    pts = pts @ rect.R1  # rows: R1ᵀ · p
+    axis = detection_cone(det, rig.left).axis
+    along = pts @ axis
+    R = float(np.mean(fruit.semi_axes))
+    range_m = float(np.median(along)) + config.centre_offset * R
+    spread = 1.4826 * float(np.median(np.abs(along - np.median(along))))
+    # one fruit's visible cap spans less than its radius in depth; a wider spread mixes surfaces
+    # (a leaf in front, the background through a gap): no single depth to trust
+    if spread > config.max_spread * R:
+        return None
+    # the silhouette at that range must not be bigger than a fruit (a far mismatch makes it so);
+    # it may be smaller (the fruit is partly hidden)
+    f = 0.5 * (rig.left.fx + rig.left.fy)
+    implied = float(det.semi_axes[0]) * range_m / f
+    if not config.min_size_ratio * R <= implied <= config.max_size_ratio * fruit.equatorial_radius:
+        return None
+    f_b = rect.fx * rect.baseline
+    sd_px = config.disparity_sigma_px / min(1.0, depth_scale)
+    range_sigma = math.sqrt((config.offset_sigma * R) ** 2 + (range_m ** 2 / f_b * sd_px) ** 2 + spread ** 2 / n)
+    p = axis * range_m
+    bearing_sigma = float(noise.centroid_sigma(det))
+    cov = ray_covariance(axis, range_sigma, range_m * bearing_sigma / f)
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=bearing_sigma,
+                         range_m=range_m, range_sigma_m=range_sigma)
+
+
+def depth_for_pair(left_bgr: np.ndarray, right_bgr: np.ndarray, rect: Rectification,
+                   config: DenseConfig = DenseConfig()) -> np.ndarray:
+    """The pair's rectified-left depth map at ``config.scale``, for fruit ≥ ``config.min_depth_m``."""
+    d0, nd = disparity_range(rect.fx * config.scale * rect.baseline, config.min_depth_m)
+    return rectified_depth(left_bgr, right_bgr, rect, sgbm_matcher(d0, nd), scale=config.scale)

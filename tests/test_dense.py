@@ -1,0 +1,87 @@
+"""Dense stereo depth of a detection's own pixels (pipeline.dense), an opt-in of perception."""
+import numpy as np
+import pytest
+
+from pipeline.dense import DenseConfig, dense_estimate, depth_for_pair
+from pipeline.estimate import DEFAULT_FRUIT, DEFAULT_NOISE, MatchGates, rectified_rig
+from pipeline.frames import invert_transform, transform_points
+from pipeline.perceive import PerceptionConfig, perceive_images
+from pipeline.segment import load_model
+
+
+@pytest.fixture(scope="module")
+def view(tmp_path_factory):
+    sim = pytest.importorskip("pipeline.sim")
+    from pipeline.session import load_session
+    root = tmp_path_factory.mktemp("sim") / "exp2"
+    sim.simulate_session("exp2", 6, root, n_views=1)
+    session = load_session(root)
+    v = session.views[0]
+    truth = [transform_points(invert_transform(v.world_T_left), g.center) for g in session.ground_truth()]
+    return session.rig, v, v.load_left(), v.load_right(), truth
+
+
+def _nearest(p, truth):
+    return min(truth, key=lambda c: np.linalg.norm(c - p))
+
+
+def test_dense_estimate_of_visible_fruit_is_near_the_truth(view):
+    """Each fruit's centre from the dense depth of its pixels, within 3 cm (0.65–1.45 m away)."""
+    from pipeline.detect import detect_fruits
+
+    rig, v, left, right, truth = view
+    dets, mask = detect_fruits(left, rig.left, load_model("sim"), return_mask=True)
+    rect = rectified_rig(rig)
+    config = DenseConfig()
+    depth = depth_for_pair(left, right, rect, config)
+    found = 0
+    for d in dets:
+        est = dense_estimate(d, mask, depth, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
+        if est is None:
+            continue
+        found += 1
+        assert np.linalg.norm(est.p - _nearest(est.p, truth)) < 0.03
+        assert est.range_sigma_m > 0 and np.isclose(np.linalg.norm(est.p), est.range_m)
+    assert found >= len(truth) - 1
+    # no fruit pixels: no estimate
+    assert dense_estimate(dets[0], np.zeros_like(mask), depth, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE,
+                          config, config.scale) is None
+
+
+def test_perception_adds_dense_observations_where_stereo_failed(view):
+    """With every stereo match refused, `dense` gives each detection a dense observation too
+    ('both') or instead of its statistical one ('best'); off by default."""
+    rig, v, left, right, truth = view
+    model = load_model("sim")
+    no_match = MatchGates(row_px=-1.0)
+    both = perceive_images(v.id, left, right, rig, v.world_T_left, model,
+                           PerceptionConfig(method="both", gates=no_match, dense=True))
+    dense = [o for o in both.observations if o.method == "dense"]
+    stat = [o for o in both.observations if o.method == "statistical"]
+    assert not [o for o in both.observations if o.method == "stereo"]
+    assert len(dense) >= len(truth) - 1 and len(stat) == len(both.left_detections)
+    best = perceive_images(v.id, left, right, rig, v.world_T_left, model,
+                           PerceptionConfig(method="best", gates=no_match, dense=True))
+    assert sorted(o.method for o in best.observations) == sorted(["dense"] * len(dense) + ["statistical"] * (len(stat) - len(dense)))
+    assert len({o.det_id for o in best.observations}) == len(best.observations)  # one per detection
+    off = perceive_images(v.id, left, right, rig, v.world_T_left, model, PerceptionConfig(method="both", gates=no_match))
+    assert not [o for o in off.observations if o.method == "dense"]
+
+
+def test_mapper_takes_dense_over_statistical_for_one_detection(view, tmp_path):
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+
+    rig, v, left, right, truth = view
+    res = perceive_images(v.id, left, right, rig, v.world_T_left, load_model("sim"),
+                          PerceptionConfig(method="both", gates=MatchGates(row_px=-1.0), dense=True))
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig)
+        chosen, _ = mapper._select(res.observations)
+        by_det = {o.det_id: o.method for o in chosen}
+        assert set(by_det.values()) <= {"dense", "statistical"} and "dense" in by_det.values()
+        assert all(by_det[o.det_id] == "dense" for o in res.observations if o.method == "dense")
+        r = mapper.ingest(v, res.observations)
+        assert r.new >= 1
+        rows = store.db.execute("SELECT method FROM observations WHERE landmark IS NOT NULL").fetchall()
+        assert {m for (m,) in rows} <= {"dense", "statistical"}
