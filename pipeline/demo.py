@@ -63,6 +63,9 @@ class DemoConfig:
     n_fruits, n_views : scenario size (None: the scenario's default).
     scale : image scale of the simulated rig (1 = 640×480).
     method : perception method (see ``pipeline.perceive.METHODS``).
+    dense : dense-stereo estimates for left detections without a stereo match
+        (``PerceptionConfig.dense``, :mod:`pipeline.dense`); off: with it, seeds 2 and 7 each
+        failed once (a fruit left, a picked fruit back in the map; docs/demo.md).
     neighbour_radius_m : fruit within this distance of a picked one move when it is picked …
     displacement_m : … by a random offset of this length range (metres).
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
@@ -92,6 +95,7 @@ class DemoConfig:
     n_views: int | None = None
     scale: float = 1.0
     method: str = "best"  # stereo where a fruit is matched in both images, else statistical (as `citrusmap map`)
+    dense: bool = False  # … or first the dense stereo depth of its pixels (pipeline.dense)
     neighbour_radius_m: float = 0.15
     displacement_m: tuple[float, float] = (0.01, 0.03)
     view_distance_m: float | None = None
@@ -396,7 +400,7 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
                    jpeg_quality=config.jpeg_quality)
     for msg in log.messages:
         echo(msg)
-    pconf = PerceptionConfig(method=config.method, keep_masks=True)
+    pconf = PerceptionConfig(method=config.method, keep_masks=True, dense=config.dense)
     from .segment import model_for_session
     model = model_for_session(session_dir, config.detector)
     result = DemoResult(out, 0.0, len(truth0))

@@ -24,12 +24,14 @@ silhouette looks like.  So, for such a detection:
    ``offset_sigma`` × R), the disparity noise (``disparity_sigma_px`` at that range) and the
    spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ.
 
-**Status: an opt-in** (``PerceptionConfig(dense=True)``), not the default. On canopy seeds 1–4 it
-gives about half of the unmatched detections a depth, a median 15 mm off (82 % within 5 cm,
-against ≈ 30 % for their statistical estimates), and the fused canopy map gains precision
-(0.80 → 0.84) and depth error (0.83 → 0.72 %); but its σ is too small (69 % of errors within 3σ)
-and on exp4 it made one seed's map worse (fused RMS 2.4 → 22.9 mm), so it stays off until both
-are understood (docs/perception.md).
+**Status: an experiment, off by default** (``PerceptionConfig(dense=True)``, ``citrusmap map
+--dense``, ``citrusmap detect --dense``). Measured on canopy seeds 1–4 and exp4 seeds 1–5
+(docs/perception.md): about half of the unmatched detections get a depth, a median 16 mm off (85 %
+within 5 cm, 87 % within 3σ, against ≈ 45 % within 5 cm for statistical estimates); the fused
+canopy map gains recall and precision (0.82 / 0.80 → 0.85 / 0.84) and depth error (0.83 → 0.75 %),
+exp4's map loses some accuracy (6.0 → 7.5 mm RMS). But in the demo (five seeds) it cost two
+failures the statistical path does not have: seed 2 left a fruit on the tree and seed 7 had a
+picked fruit come back into the map. Until that is understood it stays off.
 
 The result is an observation with ``method='dense'``: a bearing and a range, like a statistical
 one, which fusion takes as such (``fusion.graph``).  Functions here are plain: images and
@@ -104,7 +106,8 @@ class DenseConfig:
     min_valid_share: float = 0.2
     min_valid_px: int = 10
     centre_offset: float = 0.71
-    offset_sigma: float = 0.3
+    offset_sigma: float = 0.4
+    across_sigma: float = 0.15  # × R: floor of the σ across the ray (the bearing of a partial fit)
     disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
     max_spread: float = 0.5
     min_size_ratio: float = 0.5
@@ -174,8 +177,9 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
     range_sigma = math.sqrt((config.offset_sigma * R) ** 2 + (range_m ** 2 / f_b * sd_px) ** 2 + spread ** 2 / n)
     p = axis * range_m
     bearing_sigma = float(noise.centroid_sigma(det))
-    cov = ray_covariance(axis, range_sigma, range_m * bearing_sigma / f)
-    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=bearing_sigma,
+    across = math.hypot(range_m * bearing_sigma / f, config.across_sigma * R)
+    cov = ray_covariance(axis, range_sigma, across)
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=across * f / range_m,
                          range_m=range_m, range_sigma_m=range_sigma)
 
 

@@ -30,6 +30,7 @@ from pipeline.session import load_session  # noqa: E402
 
 
 NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
+PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
 
 
 def perceive_all(session, root: Path):
@@ -47,7 +48,7 @@ def perceive_all(session, root: Path):
     model = detector_model()
     # the cache is keyed by what made the observations (noise model, detector settings and
     # model): a changed detector or model must not reuse old observations
-    config = PerceptionConfig(method="both", noise=noise)
+    config = PerceptionConfig(method="both", noise=noise, **PERCEPTION_OVERRIDES)
     from pipeline.dense import DenseConfig
 
     what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()), "dense": config.dense,
@@ -204,9 +205,12 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="stereo,statistical,best")
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
+    ap.add_argument("--dense", action="store_true", help="perception with the opt-in dense-stereo estimates")
     args = ap.parse_args(argv)
     import json
     NOISE_OVERRIDES.update(json.loads(args.noise))
+    if args.dense:
+        PERCEPTION_OVERRIDES["dense"] = True
     results = []
     for root in args.sessions:
         for method in args.methods.split(","):

@@ -10,12 +10,17 @@ from pipeline.segment import load_model
 
 
 @pytest.fixture(scope="module")
-def view(tmp_path_factory):
+def scene_root(tmp_path_factory):
     sim = pytest.importorskip("pipeline.sim")
-    from pipeline.session import load_session
     root = tmp_path_factory.mktemp("sim") / "exp2"
     sim.simulate_session("exp2", 6, root, n_views=1)
-    session = load_session(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def view(scene_root):
+    from pipeline.session import load_session
+    session = load_session(scene_root)
     v = session.views[0]
     truth = [transform_points(invert_transform(v.world_T_left), g.center) for g in session.ground_truth()]
     return session.rig, v, v.load_left(), v.load_right(), truth
@@ -85,3 +90,29 @@ def test_mapper_takes_dense_over_statistical_for_one_detection(view, tmp_path):
         assert r.new >= 1
         rows = store.db.execute("SELECT method FROM observations WHERE landmark IS NOT NULL").fetchall()
         assert {m for (m,) in rows} <= {"dense", "statistical"}
+
+
+@pytest.fixture(scope="module")
+def canopy_root(tmp_path_factory):
+    sim = pytest.importorskip("pipeline.sim")
+    root = tmp_path_factory.mktemp("sim") / "canopy"
+    sim.simulate_session("canopy", 3, root, n_views=2)
+    return root
+
+
+def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path):
+    """`citrusmap map --dense` asks perception for dense estimates (canopy fruit the right camera
+    cannot match); without it there are none.  Either way the map holds fruit."""
+    import sqlite3
+
+    from pipeline.cli import main
+
+    root = canopy_root
+    methods = {}
+    for flag in (["--dense"], []):
+        db = tmp_path / f"m{len(flag)}.sqlite"
+        assert main(["map", str(root), "--db", str(db), "--no-cloud", *flag]) == 0
+        with sqlite3.connect(db) as con:
+            methods[bool(flag)] = {m for (m,) in con.execute("SELECT DISTINCT method FROM observations")}
+            assert con.execute("SELECT COUNT(*) FROM fruits").fetchone()[0] >= 3
+    assert "dense" in methods[True] and "dense" not in methods[False]

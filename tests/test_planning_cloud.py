@@ -102,7 +102,7 @@ def test_map_command_stores_canopy_cloud(small_canopy, tmp_path, monkeypatch):
 
     def run(db, views, no_cloud=False):
         args = argparse.Namespace(session=str(session.root), db=str(db), method="both", views=views, batch=False,
-                                  session_name=None, model=None, no_cloud=no_cloud)
+                                  session_name=None, model=None, no_cloud=no_cloud, dense=False)
         assert map_cmd.run(args) == 0
         with MapStore(db) as store:
             return store.get_cloud("canopy")

@@ -23,6 +23,8 @@ def add_arguments(parser) -> None:
                         help="stereo triangulation")
     parser.add_argument("--model", default=None, metavar="PATH",
                         help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
+    parser.add_argument("--dense", action="store_true",
+                        help="also write a 'dense' row (dense stereo depth of its pixels) for each detection without a stereo match")
     parser.add_argument("--no-verify", action="store_true",
                         help="ignore the detector model's verifier (pipeline/verify.py) and use the detector's own gates")
     parser.add_argument("--overlays", action="store_true",
@@ -44,7 +46,7 @@ def run(args) -> int:
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,
                               keep_masks=bool(args.overlays),
-                              detect_config=DetectorConfig(verify=not args.no_verify))
+                              detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     observations = []
