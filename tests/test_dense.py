@@ -9,12 +9,16 @@ from pipeline.perceive import PerceptionConfig, perceive_images
 from pipeline.segment import load_model
 
 
+def _simulated(tmp_path_factory, scenario: str, seed: int, n_views: int):
+    sim = pytest.importorskip("pipeline.sim")
+    root = tmp_path_factory.mktemp("sim") / scenario
+    sim.simulate_session(scenario, seed, root, n_views=n_views)
+    return root
+
+
 @pytest.fixture(scope="module")
 def scene_root(tmp_path_factory):
-    sim = pytest.importorskip("pipeline.sim")
-    root = tmp_path_factory.mktemp("sim") / "exp2"
-    sim.simulate_session("exp2", 6, root, n_views=1)
-    return root
+    return _simulated(tmp_path_factory, "exp2", 6, 1)
 
 
 @pytest.fixture(scope="module")
@@ -94,10 +98,7 @@ def test_mapper_takes_dense_over_statistical_for_one_detection(view, tmp_path):
 
 @pytest.fixture(scope="module")
 def canopy_root(tmp_path_factory):
-    sim = pytest.importorskip("pipeline.sim")
-    root = tmp_path_factory.mktemp("sim") / "canopy"
-    sim.simulate_session("canopy", 3, root, n_views=2)
-    return root
+    return _simulated(tmp_path_factory, "canopy", 3, 2)
 
 
 def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path):
