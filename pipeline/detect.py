@@ -505,7 +505,7 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
     sx, sy = W / work.shape[1], H / work.shape[0]  # processing px → input px
     r_min, r_max = r_lo / sx, r_hi / sx
     mask = clean_mask(segment(work, model), r_min, config)
-    near_px = None if near is None else ((near[0] + 0.5) / sx - 0.5, (near[1] + 0.5) / sy - 0.5, near[2] / sx)
+    near_px = None if near is None else (*_to_processing(near[:2], (sx, sy)), near[2] / sx)
     if near_px is not None:
         mask = _blobs_near(mask, *near_px)
     if config.fit == "arcs":
@@ -577,11 +577,16 @@ def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tup
     return float(model.fruit_z(np.median(pixel_scores(px, model)))), median_green_red(px)
 
 
+def _to_processing(uv, px_scale) -> np.ndarray:
+    """(2,) input-image pixel → processing pixel (pixel centres at integer coordinates)."""
+    return (np.asarray(uv, float) + 0.5) / np.asarray(px_scale, float) - 0.5
+
+
 def _processing_ellipse(det: Detection, px_scale) -> tuple[np.ndarray, np.ndarray]:
     """(centre (2,), semi-axes (2,)) of a detection in processing pixels (its raw centroid and
     axes were reported in input-image pixels)."""
     sx, sy = px_scale
-    return (np.asarray(det.raw_centroid, float) + 0.5) / (sx, sy) - 0.5, np.asarray(det.semi_axes) / (0.5 * (sx + sy))
+    return _to_processing(det.raw_centroid, px_scale), np.asarray(det.semi_axes) / (0.5 * (sx + sy))
 
 
 def _ellipse_roi(shape, centre, axes, angle):

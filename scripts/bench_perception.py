@@ -61,6 +61,7 @@ def load_pairs(scenario: str, n: int, seed: int):
 
 def _track_once(rig, left, right, p_true, p_pred, model, observations, times, err_track, err_whole, methods):
     """Track one fruit from ``p_pred``; record the time, the error and the whole pair's error."""
+    from pipeline.estimate import DEFAULT_FRUIT
     from pipeline.track import track_fruit
 
     t0 = time.perf_counter()
@@ -69,7 +70,7 @@ def _track_once(rig, left, right, p_true, p_pred, model, observations, times, er
     methods[res.method] = methods.get(res.method, 0) + 1
     err_track.append(np.inf if res.estimate is None else float(np.linalg.norm(res.estimate.p - p_true)))
     uv = rig.left.project(p_pred[None])[0]
-    r_px = rig.left.fx * 0.0445 / np.linalg.norm(p_pred)
+    r_px = rig.left.fx * DEFAULT_FRUIT.equatorial_radius / np.linalg.norm(p_pred)
     near = [o for o in observations if np.hypot(*(o.left.raw_centroid - uv)) < r_px]
     best = min(near, key=lambda o: np.hypot(*(o.left.raw_centroid - uv))) if near else None
     err_whole.append(np.inf if best is None else float(np.linalg.norm(best.p_left - p_true)))
