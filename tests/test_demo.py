@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.demo import VERIFY_PREFIX, DemoConfig, DemoError, neighbour_displacements, prepare_output, \
-    run_demo, sweep_poses, verification_pose
+from pipeline.demo import VERIFY_PREFIX, DemoConfig, DemoError, prepare_output, run_demo
+from pipeline.demo_run import neighbour_displacements, sweep_poses, verification_pose
 from pipeline.frames import look_at
 
 SMALL = dict(n_fruits=5, n_views=3)
@@ -166,12 +166,12 @@ def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, dete
     """A run that stops inside a pick (after the map marked the fruit picked, before the step was
     recorded) redoes that pick when continued: no fruit is lost or picked twice, and the report
     counts the whole run."""
-    import pipeline.demo as demo
+    import pipeline.demo_run as demo_run
     from fusion.store import MapStore
 
     out = tmp_path / "out"
     config = DemoConfig(**SMALL, max_sweeps=0, verify_tentative=False, try_unconfirmed=False, detector=detector)
-    real = demo.neighbour_displacements
+    real = demo_run.neighbour_displacements
     calls = []
 
     def stop_on_second_pick(*args, **kw):
@@ -180,7 +180,7 @@ def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, dete
             raise KeyboardInterrupt("stopped mid-pick (injected)")
         return real(*args, **kw)
 
-    monkeypatch.setattr(demo, "neighbour_displacements", stop_on_second_pick)
+    monkeypatch.setattr(demo_run, "neighbour_displacements", stop_on_second_pick)
     with pytest.raises(KeyboardInterrupt):
         run_demo(out, 5, config, echo=lambda line: None)
     stopped = json.loads((out / "run.json").read_text())
@@ -189,7 +189,7 @@ def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, dete
     with MapStore(out / "map.sqlite") as store:  # the map already has it picked
         assert {f.id: f.status for f in store.fruits(include_picked=True)}[pending["map_id"]] == "picked"
 
-    monkeypatch.setattr(demo, "neighbour_displacements", real)
+    monkeypatch.setattr(demo_run, "neighbour_displacements", real)
     result = run_demo(out, 5, config, echo=lambda line: None)
     assert result.status == "done"
     manifest = json.loads((out / "run.json").read_text())
