@@ -33,6 +33,7 @@ through the rectified model ``Z = f·B/d``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -196,20 +197,17 @@ def silhouette_cone(centroid, semi_axes, angle, K: np.ndarray) -> SilhouetteCone
     return SilhouetteCone(axis=axis / np.linalg.norm(axis), half_angles=np.sort(halves)[::-1])
 
 
-_CONE_CACHE: dict[tuple, SilhouetteCone] = {}
-
-
 def detection_cone(det: Detection, camera: Camera) -> SilhouetteCone:
-    """Silhouette cone of a detection (memoised on its geometry: matching, both estimators and
-    the size prior all need it)."""
-    key = (float(det.centroid[0]), float(det.centroid[1]), float(det.semi_axes[0]), float(det.semi_axes[1]),
-           float(det.angle), camera.K.tobytes())
-    cone = _CONE_CACHE.get(key)
-    if cone is None:
-        if len(_CONE_CACHE) > 4096:
-            _CONE_CACHE.clear()
-        cone = _CONE_CACHE[key] = silhouette_cone(det.centroid, det.semi_axes, det.angle, camera.K)
-    return cone
+    """Silhouette cone of a detection (memoised on its geometry and K: matching, both estimators
+    and the size prior all need it)."""
+    return _cone_of(float(det.centroid[0]), float(det.centroid[1]), float(det.semi_axes[0]),
+                    float(det.semi_axes[1]), float(det.angle), camera.K.tobytes())
+
+
+@functools.lru_cache(maxsize=4096)
+def _cone_of(u: float, v: float, a: float, b: float, angle: float, K_bytes: bytes) -> SilhouetteCone:
+    K = np.frombuffer(K_bytes, dtype=float).reshape(3, 3)
+    return silhouette_cone(np.array([u, v]), np.array([a, b]), angle, K)
 
 
 def ray_through(camera: Camera, uv_ideal) -> np.ndarray:
