@@ -66,6 +66,13 @@ class MapperConfig:
     bearing_absorb_frac : an observation that matches no fruit is not a new fruit when its
         left-image centre lies within this fraction of a live map fruit's predicted image radius
         of that fruit's predicted centre: it is that fruit with a range far off (0: off).
+    picked_clear_radius_m : on a stereo rig, an observation without a right-image match
+        (statistical or dense) does not start a new fruit within this distance of a picked fruit.
+        The picked fruit's neighbours have just moved and are seen around its empty place, and a
+        single-camera range of a partly hidden fruit is often 5–10 cm off, so such an estimate
+        there is a neighbour, not a new fruit (demo seed 7 with dense estimates: a statistical
+        estimate 5 cm from a picked fruit started a phantom that a dense one then confirmed).  A
+        stereo observation still can: a fruit that was hidden behind the picked one.  0: off.
     """
 
     association: AssociationConfig = field(default_factory=AssociationConfig)
@@ -84,6 +91,7 @@ class MapperConfig:
     move_min_quality: float = 0.7
     move_only_after_pick: bool = True
     bearing_absorb_frac: float = 0.5
+    picked_clear_radius_m: float = 0.08
 
 
 @dataclass
@@ -312,11 +320,14 @@ class Mapper:
             action[k] = ("absorbed", None, None)
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
+        picked_at = np.array([f.position for f in fruit_list if f.status == "picked"]).reshape(-1, 3)
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
-            # single-camera one is most likely a phantom
-            if k in on_fruit or (stereo_rig and obs[k].method != "stereo"
-                                 and obs[k].quality < cfg.new_statistical_min_quality):
+            # single-camera one is most likely a phantom, and so is one beside a picked fruit
+            single = stereo_rig and obs[k].method != "stereo"
+            if k in on_fruit or (single and obs[k].quality < cfg.new_statistical_min_quality) or (
+                    single and len(picked_at) and np.min(np.linalg.norm(picked_at - obs[k].p_world, axis=1))
+                    < cfg.picked_clear_radius_m):
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
                 continue

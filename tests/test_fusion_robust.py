@@ -122,3 +122,31 @@ def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_p
             obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(10 + k))
             mapper.ingest(views[k][0], obs)
         assert mapper.ingest(view, odd).new == 2
+
+
+def test_single_camera_estimate_beside_a_picked_fruit_starts_no_fruit(tmp_path):
+    """After a pick, the picked fruit's neighbours are seen around its empty place, and a
+    single-camera range is often 5–10 cm off: a statistical estimate 6 cm from the picked fruit
+    starts no fruit (it is stored as ignored).  A stereo estimate there still does (a fruit that
+    was hidden behind the picked one).  With ``picked_clear_radius_m=0`` the statistical one
+    starts a fruit, and the stereo one then measures it."""
+    rig = thesis_rig()
+    views = _views(3)
+    spot = CENTRES[0] + np.array([0.0, 0.06, 0.0])  # 6 cm from the picked fruit, beyond its 4 cm absorb radius
+    for radius, expect_new in ((None, (0, 1)), (0.0, (1, 0))):
+        config = MapperConfig() if radius is None else MapperConfig(picked_clear_radius_m=radius)
+        with MapStore(tmp_path / f"m{radius}.sqlite") as store:
+            mapper = Mapper(store, rig, config)
+            for k in range(2):
+                obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(20 + k))
+                mapper.ingest(views[k][0], obs)
+            picked = min(store.fruits(), key=lambda f: np.linalg.norm(f.position - CENTRES[0]))
+            store.mark_picked(picked.id)
+            view, T = views[2]
+            got = []
+            for method, vid in (("statistical", "after-stat"), ("stereo", "after-stereo")):
+                obs, _ = synthetic_observations(replace(view, id=vid), T, spot[None], rig, np.random.default_rng(4),
+                                                method=method, pixel_sigma=0.1, range_rel_sigma=0.005)
+                assert len(obs) == 1 and obs[0].method == method
+                got.append(mapper.ingest(replace(view, id=vid), obs).new)
+            assert tuple(got) == expect_new, (radius, got)
