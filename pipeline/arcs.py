@@ -185,11 +185,17 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
         return []
 
     def inlier_matrix(pts, use, c, r, loose):
-        # float32: this (hypotheses × points) matrix is the detector's main cost
+        # this (hypotheses × points) matrix is the detector's main cost: float32, and squared
+        # distances against the ring's squared bounds (no square root per entry)
         p32, c32 = pts.astype(np.float32), c.astype(np.float32)
-        d = np.abs(np.hypot(p32[None, :, 0] - c32[:, None, 0], p32[None, :, 1] - c32[:, None, 1]) - r[:, None].astype(np.float32))
+        dx = p32[None, :, 0] - c32[:, None, 0]
+        dy = p32[None, :, 1] - c32[:, None, 1]
+        d2 = dx * dx
+        d2 += dy * dy
         tol = np.maximum(tol_min_px, tol_frac * r) * loose
-        return (d <= tol[:, None]) & use[None, :]
+        lo = np.maximum(r - tol, 0.0) ** 2
+        hi = (r + tol) ** 2
+        return (d2 >= lo[:, None].astype(np.float32)) & (d2 <= hi[:, None].astype(np.float32)) & use[None, :]
 
     # two rounds of refinement: loose inliers, then normal ones
     for loose in (2.0, 1.0):
