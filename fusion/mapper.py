@@ -301,9 +301,9 @@ class Mapper:
             action[k] = ("match", f.landmark, f.id)
             touched[f.id] = f
         moved = []
-        any_picked = any(f.status == "picked" for f in self.fruits.values())
+        picked_at = np.array([f.position for f in fruit_list if f.status == "picked"]).reshape(-1, 3)
         for k, m in assoc.moved:
-            if obs[k].quality < cfg.move_min_quality or (cfg.move_only_after_pick and not any_picked):
+            if obs[k].quality < cfg.move_min_quality or (cfg.move_only_after_pick and not len(picked_at)):
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
                 continue
@@ -320,7 +320,6 @@ class Mapper:
             action[k] = ("absorbed", None, None)
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
-        picked_at = np.array([f.position for f in fruit_list if f.status == "picked"]).reshape(-1, 3)
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit

@@ -158,13 +158,10 @@ class DemoRun:
     """
 
     def __init__(self, out: Path, seed: int, config: DemoConfig, manifest: dict, echo):
-        from .sim.writer import scenario_of_session
-
         self.out, self.seed, self.config, self.manifest, self.echo = out, seed, config, manifest, echo
         self.phases = _Phases()
         self.continuing = manifest.get("stage") != "start"
         self.session_dir = out / "session"
-        self.scenario_of_session = scenario_of_session
         self.detections_by_view: dict[str, np.ndarray] = {}
         self.result: DemoResult | None = None
 
@@ -172,7 +169,7 @@ class DemoRun:
     def simulate_scan(self) -> None:
         """Render the scan (unless there is one), then replay the steps already done (a continued
         run): the scene as it is now."""
-        from .sim.writer import simulate_session
+        from .sim.writer import scenario_of_session, simulate_session
 
         config = self.config
         if not (self.session_dir / "session.yaml").is_file():
@@ -183,7 +180,7 @@ class DemoRun:
             self.echo(f"simulating the {config.scenario} scan (seed {self.seed}) into {self.session_dir}")
             with self.phases("simulate scan"):
                 simulate_session(config.scenario, self.seed, self.session_dir, **overrides)
-        self.spec = self.scenario_of_session(self.session_dir)
+        self.spec = scenario_of_session(self.session_dir)
         self.scene = self.spec.scene
         self.n_scan = len(self.spec.view_ids)
         self.truth0 = list(self.spec.ground_truth)

@@ -304,10 +304,9 @@ def train_verifier(samples, candidate_settings: dict, l2: float = 1.0,
     held_out = []
     for i, (X, b, t) in enumerate(samples):
         others = [j for j in range(len(samples)) if j != i] or [i]
-        m, s, w, c = fit_logistic(np.vstack([samples[j][0] for j in others]),
-                                  np.concatenate([labels[j] for j in others]), l2)
-        prob = 1.0 / (1.0 + np.exp(-np.clip(c + ((X - m) / s) @ w, -50, 50)))
-        held_out.append((prob, b, t))
+        fold = Verifier(FEATURES, *fit_logistic(np.vstack([samples[j][0] for j in others]),
+                                                np.concatenate([labels[j] for j in others]), l2), threshold=0.5)
+        held_out.append((fold.probability(X), b, t))
     table = [(float(th), *_pooled_scores(held_out, th)) for th in thresholds]
     best = max(table, key=lambda r: (min(r[1], r[2]), r[1] + r[2]))
     m, s, w, c = fit_logistic(np.vstack([X for X, _, _ in samples]), y_all, l2)

@@ -149,7 +149,7 @@ def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scal
 
     from ..detect import detection_boxes, detection_candidates
     from ..segment import read_boxes
-    from ..verify import CANDIDATE_GATES, train_verifier
+    from ..verify import CANDIDATE_GATES, IOU_MIN, train_verifier
 
     config = replace(config, **CANDIDATE_GATES, verify=False)
     samples = []
@@ -161,7 +161,7 @@ def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scal
         dets, X = detection_candidates(img, None, model, config)
         samples.append((X, detection_boxes(dets, scale=box_scale), truth))
     model.verifier = train_verifier(samples, CANDIDATE_GATES, l2=l2, training={
-        "images": [Path(p).stem for p in images], "box_scale": box_scale, "iou_min": 0.3,
+        "images": [Path(p).stem for p in images], "box_scale": box_scale, "iou_min": IOU_MIN,
         "detector": {k: (list(v) if isinstance(v, tuple) else v) for k, v in
                      (("scale", config.scale), ("radius_px", config.radius_px))}})
     return model
