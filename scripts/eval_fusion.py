@@ -7,7 +7,13 @@ Usage::
 For each session and method: perceives every view once (method 'both', cached in the session
 folder as ``.fusion_obs-<hash of noise model, detector settings and model>.pkl``), builds a map from the stereo / statistical / best observations,
 and prints single-view vs fused errors, depth error %, recall/precision, 3-σ consistency, and
-the reported vs fused pose errors against ``ground_truth_poses.csv``.
+the reported vs fused pose errors against ``ground_truth_poses.csv``.  The map is compared with
+single views on the same fruit: the best view (chosen with the truth) and the view of the
+smallest reported σ (the one a user would choose).
+
+``--exact-measurements`` replaces perception by perfect measurements in each view's true frame
+(:func:`exact_observations`), so only the pose error is left: the ceiling of any fusion of these
+pose priors (docs/fusion.md, "Fused against the best single view").
 """
 from __future__ import annotations
 
@@ -29,6 +35,7 @@ from pipeline.frames import invert_transform, transform_points  # noqa: E402
 from pipeline.session import load_session  # noqa: E402
 
 
+EXACT_MEASUREMENTS = False  # --exact-measurements: every observation snapped to its true fruit
 NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
 PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
 
@@ -73,6 +80,39 @@ def detector_model():
     return model
 
 
+def exact_observations(obs_by_view, session, true_poses, centres, gate_m: float = 0.05):
+    """The observations as perfect perception would make them: each one within ``gate_m`` of a
+    true fruit measures that fruit exactly in its view's *true* left-camera frame (centre,
+    rectified stereo pixels, bearing and range), keeps its σ's, and is placed in the world
+    through the view's *reported* pose; the rest (phantoms) are dropped.  What is left of the
+    error is the pose error alone, so a map of these shows how far any fusion of these views'
+    pose priors can go (docs/fusion.md, "Fused against the best single view")."""
+    from dataclasses import replace as _replace
+
+    from pipeline.estimate import project_ideal, rectified_rig
+    from pipeline.rig import project_rectified
+
+    rect = rectified_rig(session.rig) if session.rig.is_stereo else None
+    out = {}
+    for v in session.views:
+        kept = []
+        for o in obs_by_view[v.id]:
+            d = np.linalg.norm(centres - o.p_world, axis=1)
+            k = int(np.argmin(d))
+            if d[k] >= gate_m:
+                continue
+            p_left = transform_points(invert_transform(true_poses[v.id]), centres[k])
+            kw = {"p_left": p_left, "p_world": transform_points(v.world_T_left, p_left),
+                  "bearing_px": project_ideal(session.rig.left, p_left)}
+            if o.stereo_px is not None and rect is not None:
+                kw["stereo_px"] = project_rectified(rect, p_left[None])[0]
+            if o.range_m is not None:
+                kw["range_m"] = float(np.linalg.norm(p_left))
+            kept.append(_replace(o, **kw))
+        out[v.id] = kept
+    return out
+
+
 def select(observations, method):
     if method == "best":
         return observations
@@ -84,16 +124,19 @@ def rotation_deg(A, B):
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
-def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict) -> dict:
+def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict, view_sigmas=None) -> dict:
     """Fused map against single views on the *same* fruit.
 
     ``per_view_errors``: per view, {true fruit index: error (m)} of its observations;
-    ``fused_errors``: {true fruit index: error (m)} of the matched map fruit.  A view's RMS over
-    the fruit it saw is compared with the map's RMS over those fruit (a view that saw only its
-    easiest fruit is not compared with the map's hardest).  Returns the best view's pair
-    (``best_view_same_rms_mm`` / ``fused_on_best_view_rms_mm``, best = the lowest view RMS;
-    a fruit the map lacks counts with the view's own error, i.e. no gain) and the share of views
-    the map beats (``views_beaten``).
+    ``fused_errors``: {true fruit index: error (m)} of the matched map fruit; ``view_sigmas``:
+    per view, the mean reported 1-σ (m) of its observations.  A view's RMS over the fruit it saw
+    is compared with the map's RMS over those fruit (a view that saw only its easiest fruit is
+    not compared with the map's hardest).  Returns the best view's pair
+    (``best_view_same_rms_mm`` / ``fused_on_best_view_rms_mm``, best = the lowest view RMS, an
+    oracle's choice; a fruit the map lacks counts with the view's own error, i.e. no gain), the
+    same pair for the view a user without the truth would pick, the one with the smallest
+    reported σ (``chosen_view_same_rms_mm`` / ``fused_on_chosen_view_rms_mm``), and the share
+    of views the map beats (``views_beaten``).
     """
     rows = []
     for by_fruit in per_view_errors:
@@ -103,9 +146,12 @@ def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict) -> di
         rows.append((view_rms, fused_rms))
     if not rows:
         return {"best_view_same_rms_mm": float("nan"), "fused_on_best_view_rms_mm": float("nan"),
+                "chosen_view_same_rms_mm": float("nan"), "fused_on_chosen_view_rms_mm": float("nan"),
                 "views_beaten": float("nan")}
     best = min(rows)
+    chosen = rows[int(np.argmin(view_sigmas))] if view_sigmas is not None else (float("nan"),) * 2
     return {"best_view_same_rms_mm": 1000 * best[0], "fused_on_best_view_rms_mm": 1000 * best[1],
+            "chosen_view_same_rms_mm": 1000 * chosen[0], "fused_on_chosen_view_rms_mm": 1000 * chosen[1],
             "views_beaten": float(np.mean([f < v for v, f in rows]))}
 
 
@@ -120,9 +166,12 @@ def evaluate(root: Path, method: str) -> dict:
     vis = read_view_visibility(root)
     half_visible = {r["fruit"] for r in vis if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
     obs_by_view = perceive_all(session, root)
+    if EXACT_MEASUREMENTS:
+        obs_by_view = exact_observations(obs_by_view, session, true_poses, centres)
 
     single_err, single_depth, per_view_rms, detected = [], [], [], set()
     per_view_errors = []  # per view: {true fruit index: that view's error}
+    view_sigmas = []  # per view: the mean reported 1-σ of its observations (what a user can see)
     for v in session.views:
         errs, by_fruit = [], {}
         for o in select(obs_by_view[v.id], method):
@@ -139,6 +188,8 @@ def evaluate(root: Path, method: str) -> dict:
         if errs:
             per_view_rms.append(float(np.sqrt(np.mean(np.square(errs)))))
             per_view_errors.append(by_fruit)
+            view_sigmas.append(float(np.mean([np.sqrt(np.trace(o.cov_world))
+                                              for o in select(obs_by_view[v.id], method)])))
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
@@ -162,7 +213,7 @@ def evaluate(root: Path, method: str) -> dict:
     score_plain = score_map(plain, centres)
     matched_true = {ids[c] for _, c in score["matched"]}
     same_fruit = same_fruit_comparison(per_view_errors, {c: float(np.linalg.norm(fruits[r].position - centres[c]))
-                                                         for r, c in score["matched"]})
+                                                         for r, c in score["matched"]}, view_sigmas)
     depth = []
     for r, c in score["matched"]:
         for v in session.views:  # depth error of the fused centre in every view that saw the fruit
@@ -206,8 +257,12 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
     ap.add_argument("--dense", action="store_true", help="perception with the opt-in dense-stereo estimates")
+    ap.add_argument("--exact-measurements", action="store_true",
+                    help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
     import json
+    global EXACT_MEASUREMENTS
+    EXACT_MEASUREMENTS = args.exact_measurements
     NOISE_OVERRIDES.update(json.loads(args.noise))
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
@@ -231,21 +286,22 @@ def summary_table(results: list[dict]) -> str:
         scenario = re.sub(r"-s\d+.*$", "", m["session"])
         groups.setdefault((scenario, m["method"]), []).append(m)
     lines = ["| scenario, method | seeds | single view mean / RMS | best single view / fused on its fruit | fused < best "
-             "| views beaten | fused RMS | single depth % | fused depth % | recall ½-visible (ceiling) | precision "
+             "| fused < least-σ view | views beaten | fused RMS | single depth % | fused depth % | recall ½-visible (ceiling) | precision "
              "| confirmed only: recall / precision (tentative) "
              "| fused within 3σ plain (as reported) | pose error reported → fused |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (scenario, method), ms in groups.items():
         def mean(key):
             vals = [m[key] for m in ms if np.isfinite(m[key])]
             return float(np.mean(vals)) if vals else float("nan")
         beats = sum(m["fused_on_best_view_rms_mm"] < m["best_view_same_rms_mm"] for m in ms)
+        beats_chosen = sum(m["fused_on_chosen_view_rms_mm"] < m["chosen_view_same_rms_mm"] for m in ms)
         exact = mean("pose_t_reported_mm") < 1e-6
         pose = "exact" if exact else f"{mean('pose_t_reported_mm'):.2f} → {mean('pose_t_fused_mm'):.2f}"
         lines.append(
             f"| {scenario} {method} | {len(ms)} | {mean('single_mean_mm'):.1f} / {mean('single_rms_mm'):.1f} "
             f"| {mean('best_view_same_rms_mm'):.1f} / {mean('fused_on_best_view_rms_mm'):.1f} | {beats}/{len(ms)} "
-            f"| {mean('views_beaten'):.2f} | {mean('fused_rms_mm'):.1f} | {mean('single_depth_pct'):.2f} "
+            f"| {beats_chosen}/{len(ms)} | {mean('views_beaten'):.2f} | {mean('fused_rms_mm'):.1f} | {mean('single_depth_pct'):.2f} "
             f"| **{mean('fused_depth_pct'):.2f}** | {mean('recall_half_visible'):.2f} ({mean('obs_recall_half_visible'):.2f}) "
             f"| {mean('precision'):.2f} | {mean('recall_confirmed'):.2f} / {mean('precision_confirmed'):.2f} "
             f"({mean('tentative'):.1f}) "

@@ -1,0 +1,57 @@
+"""The evaluation scripts' own arithmetic: perfect-measurement observations (scripts/eval_fusion.py)
+and the oracle-view odds (scripts/oracle_view_odds.py)."""
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+
+from eval_fusion import exact_observations  # noqa: E402
+from fusion.synthetic import synthetic_scenario  # noqa: E402
+from oracle_view_odds import odds, rms_error  # noqa: E402
+from pipeline.estimate import project_ideal, rectified_rig  # noqa: E402
+from pipeline.frames import invert_transform, transform_points  # noqa: E402
+from pipeline.rig import triangulate_rectified  # noqa: E402
+
+
+def test_exact_observations_keep_only_the_pose_error_and_drop_phantoms():
+    rig, centres, views = synthetic_scenario(seed=3, n_fruits=6, n_views=3, pixel_sigma=1.5)
+    session = SimpleNamespace(rig=rig, views=[v for v, _, _, _ in views])
+    true_poses = {v.id: true for v, true, _, _ in views}
+    obs_by_view = {v.id: list(obs) for v, _, obs, _ in views}
+    first = session.views[0].id
+    phantom = replace(obs_by_view[first][0], p_world=obs_by_view[first][0].p_world + [0.0, 0.0, 0.3])
+    obs_by_view[first].append(phantom)
+
+    exact = exact_observations(obs_by_view, session, true_poses, centres)
+
+    rect = rectified_rig(rig)
+    assert len(exact[first]) == len(obs_by_view[first]) - 1  # the phantom is gone
+    for (v, true, obs, truth) in views:
+        assert len(exact[v.id]) == len(obs)
+        for o, k in zip(exact[v.id], truth):
+            p_left = transform_points(invert_transform(true), centres[k])
+            np.testing.assert_allclose(o.p_left, p_left, atol=1e-12)
+            np.testing.assert_allclose(o.p_world, transform_points(v.world_T_left, p_left), atol=1e-12)
+            np.testing.assert_allclose(o.bearing_px, project_ideal(rig.left, p_left), atol=1e-9)
+            np.testing.assert_allclose(triangulate_rectified(rect, o.stereo_px[None])[0], p_left, atol=1e-9)
+            # what is left is the reported pose's error, nothing of the noisy measurement
+            pose_error = transform_points(v.world_T_left @ invert_transform(true), centres[k]) - centres[k]
+            np.testing.assert_allclose(o.p_world - centres[k], pose_error, atol=1e-12)
+    assert any(np.linalg.norm(o.p_left - e.p_left) > 1e-4 for o, e in zip(obs_by_view[first], exact[first]))
+
+
+def test_oracle_view_odds():
+    rng = np.random.default_rng(0)
+    assert rms_error(np.zeros(3), np.zeros(3)) == 0.0
+    assert rms_error(np.array([0.003, 0.0, 0.0]), np.zeros(3)) == 0.003
+    # one view: the fusion is that view, never strictly better
+    assert odds(1, 50, 0.003, np.radians(0.1), rng) == (0.0, 1.0)
+    # many views: the mean of the pose errors usually beats even the luckiest view, not always
+    share, ratio = odds(15, 400, 0.003, np.radians(0.1), rng)
+    assert 0.6 < share < 0.9 and ratio < 1.0
