@@ -87,6 +87,7 @@ class ObsRecord:
     landmark : integer index ``j`` of the landmark (point ``L(j)``).
     method : 'stereo' or 'statistical'.
     stereo_px, stereo_sigma_px : (3,) rectified ``(u_left, u_right, v)`` and 1-σ, pixels.
+    stereo_rho : correlation of the u_left and u_right errors (None: independent).
     bearing_px : (2,) ideal left pixels; bearing_sigma_px its 1-σ.
     range_m, range_sigma_m : distance left optical centre → fruit centre and 1-σ, metres.
     """
@@ -100,6 +101,18 @@ class ObsRecord:
     stereo_sigma_px: np.ndarray | None = None
     range_m: float | None = None
     range_sigma_m: float | None = None
+    stereo_rho: float | None = None
+
+
+def _stereo_noise(rec: ObsRecord) -> gtsam.noiseModel.Base:
+    """The stereo measurement's noise: independent columns, or (an edge-disparity estimate,
+    ``stereo_rho`` set) a full covariance whose two columns share the left column's error."""
+    sigma = np.asarray(rec.stereo_sigma_px, float)
+    if not rec.stereo_rho:
+        return gtsam.noiseModel.Diagonal.Sigmas(sigma)
+    cov = np.diag(sigma ** 2)
+    cov[0, 1] = cov[1, 0] = float(rec.stereo_rho) * sigma[0] * sigma[1]
+    return gtsam.noiseModel.Gaussian.Covariance(cov)
 
 
 def _robust(base: gtsam.noiseModel.Base, huber_k: float) -> gtsam.noiseModel.Base:
@@ -119,7 +132,7 @@ def pose_prior_factor(i: int, world_T_left: np.ndarray, sigma_t: float | None, s
 def observation_factors(rec: ObsRecord, model: RigModel, huber_k: float = 1.345) -> list:
     """Measurement factors of one observation (see module docstring)."""
     if rec.method == "stereo" and rec.stereo_px is not None and model.K_stereo is not None:
-        stereo_noise = _robust(gtsam.noiseModel.Diagonal.Sigmas(np.asarray(rec.stereo_sigma_px, float)), huber_k)
+        stereo_noise = _robust(_stereo_noise(rec), huber_k)
         u_l, u_r, v = (float(x) for x in rec.stereo_px)
         return [gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(u_l, u_r, v), stereo_noise, X(rec.view_index),
                                             L(rec.landmark), model.K_stereo, False, False, model.body_P_sensor)]

@@ -144,10 +144,10 @@ _METHOD_RANK = {"stereo": 2, "dense": 1, "statistical": 0}
 
 
 def _record_from_row(row) -> ObsRecord:
-    (view_idx, landmark, method, bu, bv, bs, sul, sur, sv, ssul, ssur, ssv, rm, rs) = row
+    (view_idx, landmark, method, bu, bv, bs, sul, sur, sv, ssul, ssur, ssv, rm, rs, rho) = row
     stereo = None if sul is None else np.array([sul, sur, sv])
     stereo_sigma = None if ssul is None else np.array([ssul, ssur, ssv])
-    return ObsRecord(view_idx, landmark, method, np.array([bu, bv]), bs, stereo, stereo_sigma, rm, rs)
+    return ObsRecord(view_idx, landmark, method, np.array([bu, bv]), bs, stereo, stereo_sigma, rm, rs, rho)
 
 
 class FusionError(CitrusmapError):
@@ -200,7 +200,7 @@ class Mapper:
             model = self._model(session)
             records = [_record_from_row(r) for r in db.execute(
                 "SELECT view_idx, landmark, method, bearing_u, bearing_v, bearing_sigma, stereo_ul, stereo_ur, "
-                "stereo_v, stereo_sul, stereo_sur, stereo_sv, range_m, range_sigma FROM observations "
+                "stereo_v, stereo_sul, stereo_sur, stereo_sv, range_m, range_sigma, stereo_rho FROM observations "
                 "WHERE view_idx=? AND landmark IS NOT NULL ORDER BY id", (idx,))]
             new_points = {j: np.array([x, y, z]) for j, x, y, z in db.execute(
                 "SELECT idx, x, y, z FROM landmarks WHERE created_view=? ORDER BY idx", (idx,))}
@@ -341,7 +341,7 @@ class Mapper:
             action[k] = ("new", j, fid)
             touched[fid] = f
         records = [ObsRecord(idx, action[k][1], o.method, o.bearing_px, o.bearing_sigma_px, o.stereo_px,
-                             o.stereo_sigma_px, o.range_m, o.range_sigma_m)
+                             o.stereo_sigma_px, o.range_m, o.range_sigma_m, o.stereo_rho)
                    for k, o in enumerate(obs) if action[k][1] is not None]
 
         # Work on copies so a failure before COMMIT leaves the in-memory state untouched.
@@ -453,6 +453,8 @@ class Mapper:
                 return "stereo pixels or σ not finite/positive"
             if float(o.stereo_px[0] - o.stereo_px[1]) <= 0:
                 return "non-positive disparity"
+            if o.stereo_rho is not None and not (np.isfinite(o.stereo_rho) and abs(o.stereo_rho) < 1.0):
+                return "stereo column correlation not in (−1, 1)"
         else:
             if o.range_m is not None:
                 if not finite(o.range_m, o.range_sigma_m) or o.range_m <= 0 or o.range_sigma_m <= 0:
@@ -552,15 +554,16 @@ class Mapper:
                 db.execute(
                     "INSERT INTO observations(view_idx, det_id, method, action, landmark, fruit_id, bearing_u, "
                     "bearing_v, bearing_sigma, stereo_ul, stereo_ur, stereo_v, stereo_sul, stereo_sur, stereo_sv, "
-                    "range_m, range_sigma, px, py, pz, cov, quality, radius) "
-                    "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    "range_m, range_sigma, px, py, pz, cov, quality, radius, stereo_rho) "
+                    "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (idx, int(o.det_id), o.method, kind, j, fid, float(o.bearing_px[0]), float(o.bearing_px[1]),
                      float(o.bearing_sigma_px), *(None if x is None else float(x) for x in st),
                      *(None if x is None else float(x) for x in ss),
                      None if o.range_m is None else float(o.range_m),
                      None if o.range_sigma_m is None else float(o.range_sigma_m),
                      *(float(x) for x in o.p_world), cov_to_json(o.cov_world), float(o.quality),
-                     self._radius(o) if j is not None else None))
+                     self._radius(o) if j is not None else None,
+                     None if o.stereo_rho is None else float(o.stereo_rho)))
             rows = []
             for f in self.fruits.values():
                 radius = f.radius if f.radius_n else self.config.default_radius_m

@@ -33,7 +33,7 @@ from pipeline.rig import Camera, StereoRig
 
 from .model import CENTRE_BIAS_SIGMA_M, STATUSES, MapFruit
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class MapStoreError(CitrusmapError):
@@ -58,7 +58,7 @@ CREATE TABLE observations(
     bearing_u REAL NOT NULL, bearing_v REAL NOT NULL, bearing_sigma REAL NOT NULL,
     stereo_ul REAL, stereo_ur REAL, stereo_v REAL, stereo_sul REAL, stereo_sur REAL, stereo_sv REAL,
     range_m REAL, range_sigma REAL, px REAL NOT NULL, py REAL NOT NULL, pz REAL NOT NULL,
-    cov TEXT NOT NULL, quality REAL NOT NULL, radius REAL);
+    cov TEXT NOT NULL, quality REAL NOT NULL, radius REAL, stereo_rho REAL);
 CREATE INDEX observations_view ON observations(view_idx);
 CREATE INDEX observations_landmark ON observations(landmark);
 CREATE TABLE fruits(
@@ -71,7 +71,10 @@ CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
 # Migrations from version v to v+1, applied in order when an older map is opened.
-_MIGRATIONS: dict[int, str] = {}
+_MIGRATIONS: dict[int, str] = {
+    # 2: the correlation of an edge-disparity stereo observation's two columns (NULL: independent)
+    1: "ALTER TABLE observations ADD COLUMN stereo_rho REAL",
+}
 
 
 @dataclass

@@ -106,6 +106,13 @@ class NoiseModel:
     axis_residual_power: float = 0.75
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
     pair_gain: float = 0.5  # stereo: disparity σ grows by this × the left/right size disagreement
+    # a stereo pair's disparity from its shared silhouette edges (pipeline.edge_disparity) is
+    # used when their column differences agree within edge_max_spread_px (1.4826 MAD); its σ
+    # is hypot(edge_base_px, edge_spread_gain × spread). Calibrated on simulated canopy seeds
+    # 31–36 (68 % / 96 % of disparity errors within 1σ / 3σ; docs/perception.md)
+    edge_max_spread_px: float = 1.5
+    edge_base_px: float = 0.2
+    edge_spread_gain: float = 0.3
 
     RESIDUAL_REF_PX = 0.5
     RESIDUAL_FLOOR_PX = 0.25  # the occlusion term never vanishes (an exact outline with half of it hidden)
@@ -236,7 +243,9 @@ class PointEstimate:
     p : (3,) metres.  cov : (3, 3) m².  bearing_px : (2,) ideal pixel of p.
     bearing_sigma_px : 1-σ of ``bearing_px``.  range_m / range_sigma_m : distance from the
     optical centre and its 1-σ (statistical only).  stereo_px / stereo_sigma_px : rectified
-    (u_left, u_right, v) and 1-σ (stereo only).
+    (u_left, u_right, v) and 1-σ (stereo only).  stereo_rho : correlation of the u_left and
+    u_right errors (None: independent; an edge-disparity estimate's right column is its left
+    column minus the disparity, so the two share the left column's error).
     """
 
     p: np.ndarray
@@ -247,6 +256,7 @@ class PointEstimate:
     range_sigma_m: float | None = None
     stereo_px: np.ndarray | None = None
     stereo_sigma_px: np.ndarray | None = None
+    stereo_rho: float | None = None
 
 
 STATISTICAL_MODES = ("spheroid", "cone", "thesis")
@@ -555,8 +565,19 @@ def rectified_point(stereo_px, rect: Rectification) -> np.ndarray:
     return X[:3] / X[3]
 
 
-def rectified_covariance(stereo_px, stereo_sigma_px, rect: Rectification) -> np.ndarray:
-    """First-order covariance (3×3, rectified left frame) of the point from (u_left, u_right, v).
+def stereo_pixel_covariance(stereo_sigma_px, rho: float | None = None) -> np.ndarray:
+    """(3, 3) covariance of rectified ``(u_left, u_right, v)`` from their 1-σ and the
+    correlation ``rho`` of the two columns' errors (None or 0: independent)."""
+    s = np.asarray(stereo_sigma_px, float)
+    S = np.diag(s ** 2)
+    if rho:
+        S[0, 1] = S[1, 0] = float(rho) * s[0] * s[1]
+    return S
+
+
+def rectified_covariance(stereo_px, stereo_sigma_px, rect: Rectification, rho: float | None = None) -> np.ndarray:
+    """First-order covariance (3×3, rectified left frame) of the point from (u_left, u_right, v)
+    with 1-σ ``stereo_sigma_px`` and column correlation ``rho`` (:func:`stereo_pixel_covariance`).
 
     ``X_h = Q [u, v, d, 1]ᵀ``, ``p = X_h[:3] / X_h[3]``, ``d = u_left − u_right``.
     """
@@ -569,17 +590,18 @@ def rectified_covariance(stereo_px, stereo_sigma_px, rect: Rectification) -> np.
     Jp = (Jh[:3] - np.outer(p, Jh[3])) / W
     A = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, -1.0, 0.0]])  # (u, v, d) from (uL, uR, v)
     J = Jp @ A
-    S = np.diag(np.asarray(stereo_sigma_px, float) ** 2)
-    return J @ S @ J.T
+    return J @ stereo_pixel_covariance(stereo_sigma_px, rho) @ J.T
 
 
 STEREO_CENTRES = ("cone", "centroid")
 TRIANGULATIONS = ("midpoint", "opencv", "rectified")
+STEREO_DISPARITIES = ("edges", "centres")
 
 
 def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
                     triangulation: str = "midpoint", centre: str = "cone",
-                    noise: NoiseModel = DEFAULT_NOISE) -> PointEstimate:
+                    noise: NoiseModel = DEFAULT_NOISE, disparity: str = "edges",
+                    fruit: FruitModel = DEFAULT_FRUIT) -> PointEstimate:
     """Fruit centre in the left frame from a matched pair of detections.
 
     Parameters
@@ -588,7 +610,17 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
         (Q matrix on rectified (u_left, u_right, v)).
     centre : 'cone' (default: triangulate the silhouette-cone axes, which pass through a
         sphere's centre) or 'centroid' (the ellipse centres, as in the thesis).
+    disparity : 'edges' (default): the disparity of the silhouette edges both images share
+        (:mod:`pipeline.edge_disparity`; leaves hide different parts of a fruit in each image,
+        so the two fitted centres disagree, while the shared edges do not), when they agree
+        within ``noise.edge_max_spread_px``, else the centres'. With the edges the point lies
+        on the left centre's rectified ray at their disparity, whatever ``triangulation``
+        says. 'centres': always the disparity of the two centres (the thesis's way).
+    fruit : the size prior (its radius corrects the edges' disparity for the silhouette's
+        different width in the two cameras).
     """
+    if disparity not in STEREO_DISPARITIES:
+        raise ValueError(f"stereo disparity must be one of {STEREO_DISPARITIES}, got {disparity!r}")
     rect = rectified_rig(rig)
     if centre == "cone":
         ray_l = detection_cone(det_left, rig.left).axis
@@ -605,8 +637,15 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
     sl, sr = noise.centroid_sigma(det_left), noise.centroid_sigma(det_right)
     # row: the mean of two rows plus rectification error
     sv = math.sqrt(0.25 * (sl ** 2 + sr ** 2) + noise.row_base_px ** 2)
+    disagreement = size_disagreement_px(det_left, det_right, rig, p_mid)
     # disparity: split the pair's size disagreement between the two columns
-    s_pair = noise.pair_sigma(size_disagreement_px(det_left, det_right, rig, p_mid)) / math.sqrt(2.0)
+    s_pair = noise.pair_sigma(disagreement) / math.sqrt(2.0)
+    if disparity == "edges":
+        # the left centre keeps the pair term: when the sizes disagree, either fit may be the wrong one
+        edge = _edge_estimate(det_left, det_right, rect, p_mid, uvL, stereo_px[2], math.hypot(sl, s_pair), sv,
+                              noise, fruit)
+        if edge is not None:
+            return edge
     stereo_sigma = np.array([math.hypot(sl, s_pair), math.hypot(sr, s_pair), sv])
     if triangulation == "midpoint":
         p = p_mid
@@ -620,6 +659,37 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
     cov = rect.R1.T @ cov_rect @ rect.R1
     return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=float(stereo_sigma[0]),
                          stereo_px=stereo_px, stereo_sigma_px=stereo_sigma)
+
+
+def _edge_estimate(det_left, det_right, rect: Rectification, p_guess, uv_left_rect, row, sigma_left, sigma_row,
+                   noise: NoiseModel, fruit: FruitModel) -> PointEstimate | None:
+    """The stereo estimate at the silhouette edges' disparity, or None when the two outlines
+    share too little edge or their edges disagree (spread above ``noise.edge_max_spread_px``).
+
+    The left centre's column and the row fix the ray; the right column is that column minus
+    the edge disparity. Errors: the left column's is the left centre's (σ_u), the disparity's
+    its own (σ_d, from the edges' spread), independent; so the right column's σ is
+    √(σ_u² + σ_d²) and the two columns' correlation σ_u / √(σ_u² + σ_d²)."""
+    from .edge_disparity import silhouette_edge_disparity
+
+    offset = float(rect.P1[0, 2] - rect.P2[0, 2])
+    near = rect.R1 @ np.asarray(p_guess, float)
+    # the limb correction wants the centre roughly (0.3 px per 4 % of range): a second pass
+    # from the first pass's point brings that under 0.02 px
+    for _ in range(2):
+        edge = silhouette_edge_disparity(det_left, det_right, rect, near, fruit.equatorial_radius)
+        if edge is None or not edge.spread_px <= noise.edge_max_spread_px or edge.disparity_px <= 0.0:
+            return None
+        stereo_px = np.array([uv_left_rect[0], uv_left_rect[0] - offset - edge.disparity_px, row])
+        near = rectified_point(stereo_px, rect)
+    sigma_d = math.hypot(noise.edge_base_px, noise.edge_spread_gain * edge.spread_px)
+    sigma_right = math.hypot(sigma_left, sigma_d)
+    stereo_sigma = np.array([sigma_left, sigma_right, sigma_row])
+    rho = sigma_left / sigma_right
+    p = rect.R1.T @ rectified_point(stereo_px, rect)
+    cov = rect.R1.T @ rectified_covariance(stereo_px, stereo_sigma, rect, rho) @ rect.R1
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rect.rig.left, p), bearing_sigma_px=float(sigma_left),
+                         stereo_px=stereo_px, stereo_sigma_px=stereo_sigma, stereo_rho=rho)
 
 
 def size_disagreement_px(det_left: Detection, det_right: Detection, rig: StereoRig, p_left: np.ndarray) -> float:

@@ -67,6 +67,8 @@ class Observation:
     stereo_px : (3,) ``(u_left, u_right, v)`` rectified pixels of the fruit centre (stereo
         only), for a GenericStereoFactor3D on the rectified rig.
     stereo_sigma_px : (3,) 1-σ of ``stereo_px``, pixels.
+    stereo_rho : correlation of the u_left and u_right errors (None: independent; set for
+        edge-disparity estimates, :mod:`pipeline.edge_disparity`).
     bearing_px : (2,) ideal left pixels of the fruit centre (both methods).
     bearing_sigma_px : 1-σ of ``bearing_px``, pixels.
     range_m : distance from the left optical centre to the fruit centre, metres
@@ -89,5 +91,6 @@ class Observation:
     right: Detection | None = None
     stereo_px: np.ndarray | None = None
     stereo_sigma_px: np.ndarray | None = None
+    stereo_rho: float | None = None
     range_m: float | None = None
     range_sigma_m: float | None = None

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate,
+from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate, STEREO_DISPARITIES,
                        match_detections, rectified_rig, statistical_estimate, stereo_estimate)
 from .frames import rotate_covariance, transform_points
 from .observation import Detection, Observation
@@ -41,6 +41,9 @@ class PerceptionConfig:
         or 'greedy' (the thesis's: row distance in pixels, each left detection in turn).
     triangulation : 'midpoint' (default, Bouguet), 'opencv' or 'rectified'.
     stereo_centre : 'cone' (default: silhouette-cone axes) or 'centroid' (ellipse centres).
+    stereo_disparity : 'edges' (default: pairs whose silhouette sizes disagree take the
+        disparity of their shared silhouette edges, :mod:`pipeline.edge_disparity`) or
+        'centres' (always the two centres' disparity).
     fruit, noise, gates : size prior, pixel noise model, matcher gates.
     detect_config : passed to :func:`pipeline.detect.detect_fruits` unchanged.
     keep_masks : also return the segmentation masks (for overlays and the logger).
@@ -58,6 +61,7 @@ class PerceptionConfig:
     matching: str = "hungarian"
     triangulation: str = "midpoint"
     stereo_centre: str = "cone"
+    stereo_disparity: str = "edges"
     fruit: FruitModel = field(default_factory=lambda: DEFAULT_FRUIT)
     noise: NoiseModel = field(default_factory=lambda: DEFAULT_NOISE)
     gates: MatchGates = field(default_factory=MatchGates)
@@ -69,6 +73,8 @@ class PerceptionConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.stereo_disparity not in STEREO_DISPARITIES:
+            raise ValueError(f"stereo_disparity must be one of {STEREO_DISPARITIES}, got {self.stereo_disparity!r}")
 
 
 @dataclass
@@ -101,6 +107,7 @@ def _observation(view_id: str, det_id: int, method: str, left: Detection, right:
         p_world=transform_points(world_T_left, est.p), cov_world=rotate_covariance(world_T_left, est.cov),
         bearing_px=np.asarray(est.bearing_px, float), bearing_sigma_px=float(est.bearing_sigma_px),
         quality=float(left.quality), stereo_px=est.stereo_px, stereo_sigma_px=est.stereo_sigma_px,
+        stereo_rho=est.stereo_rho,
         range_m=est.range_m, range_sigma_m=est.range_sigma_m)
 
 
@@ -125,7 +132,8 @@ def estimate_view(view_id: str, left: list[Detection], right: list[Detection] | 
         matches = match_detections(left, right, rig, config.matching, config.gates, noise, config.fruit)
         for i, j in matches:
             try:
-                est = stereo_estimate(left[i], right[j], rig, config.triangulation, config.stereo_centre, config.noise)
+                est = stereo_estimate(left[i], right[j], rig, config.triangulation, config.stereo_centre, config.noise,
+                                      config.stereo_disparity, config.fruit)
             except (ValueError, np.linalg.LinAlgError) as exc:
                 log.debug("view %s: stereo estimate of detection %d failed: %s", view_id, i, exc)
                 continue

@@ -184,7 +184,7 @@ def track_fruit(left_bgr, right_bgr, rig: StereoRig, p_left: np.ndarray, model=N
     if right is not None and match_detections([left], [right], rig, "hungarian", config.gates, config.noise,
                                               config.fruit):
         try:
-            est = stereo_estimate(left, right, rig, noise=config.noise)
+            est = stereo_estimate(left, right, rig, noise=config.noise, fruit=config.fruit)
         except (ValueError, np.linalg.LinAlgError):
             est = None
         if est is not None and np.all(np.isfinite(est.p)) and est.p[2] > 0:

@@ -59,6 +59,7 @@ def perceive_all(session, root: Path):
     from pipeline.dense import DenseConfig
 
     what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()), "dense": config.dense,
+            "perception": {k: v for k, v in PERCEPTION_OVERRIDES.items() if k != "dense"},
             "dense_config": dataclasses.asdict(config.dense_config or DenseConfig()),
             "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
     key = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
@@ -257,6 +258,8 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
     ap.add_argument("--dense", action="store_true", help="perception with the opt-in dense-stereo estimates")
+    ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
+                    "'{\"stereo_disparity\": \"centres\"}'")
     ap.add_argument("--exact-measurements", action="store_true",
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
@@ -264,6 +267,7 @@ def main(argv=None) -> int:
     global EXACT_MEASUREMENTS
     EXACT_MEASUREMENTS = args.exact_measurements
     NOISE_OVERRIDES.update(json.loads(args.noise))
+    PERCEPTION_OVERRIDES.update(json.loads(args.perception))
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []

@@ -48,8 +48,10 @@ FRUIT_METHODS = {
     "statistical, thesis (Z = f·P_o/P_i)": (PerceptionConfig(method="statistical", statistical_mode="thesis"), "statistical"),
     "statistical, cone (major axis)": (PerceptionConfig(method="statistical", statistical_mode="cone"), "statistical"),
     "statistical, spheroid (default)": (PerceptionConfig(method="statistical"), "statistical"),
-    "stereo, thesis (greedy, centroids)": (PerceptionConfig(method="stereo", matching="greedy", stereo_centre="centroid"), "stereo"),
-    "stereo (default: Hungarian, cone axes)": (PerceptionConfig(method="stereo"), "stereo"),
+    "stereo, thesis (greedy, centroids)": (PerceptionConfig(method="stereo", matching="greedy", stereo_centre="centroid",
+                                                            stereo_disparity="centres"), "stereo"),
+    "stereo, cone axes' disparity only": (PerceptionConfig(method="stereo", stereo_disparity="centres"), "stereo"),
+    "stereo (default: Hungarian, cone axes, edges)": (PerceptionConfig(method="stereo"), "stereo"),
 }
 BLOCK_METHODS = {"thesis": "statistical, thesis (Z = f·P_o/P_i)", "pnp": "statistical, PnP of the known rectangle",
                  "stereo": "stereo (corners triangulated)"}
@@ -148,7 +150,9 @@ def stereo_variants(model, seeds) -> None:
                 ("Hungarian + size prior, ellipse centroids, midpoint", PerceptionConfig(method="stereo", stereo_centre="centroid")),
                 ("Hungarian, no size prior, cone axes", PerceptionConfig(method="stereo", gates=MatchGates(use_size_prior=False))),
                 ("greedy (thesis cost), cone axes", PerceptionConfig(method="stereo", matching="greedy")),
-                ("greedy (thesis cost), ellipse centroids (thesis)", PerceptionConfig(method="stereo", matching="greedy", stereo_centre="centroid"))]
+                ("greedy (thesis cost), ellipse centroids (thesis)", PerceptionConfig(method="stereo", matching="greedy", stereo_centre="centroid",
+                                                                                       stereo_disparity="centres")),
+                ("Hungarian + size prior, cone axes, no edge disparity", PerceptionConfig(method="stereo", stereo_disparity="centres"))]
     for label, config in variants:
         cells = []
         for name in ("exp2", "exp4", "canopy"):
@@ -263,7 +267,7 @@ def figures(block_rows, fruit_rows, out_dir: Path) -> None:
     plt.close(fig)
 
     fig, axes = plt.subplots(3, 3, figsize=(13, 12))
-    keep = ["statistical, thesis (Z = f·P_o/P_i)", "statistical, spheroid (default)", "stereo (default: Hungarian, cone axes)"]
+    keep = ["statistical, thesis (Z = f·P_o/P_i)", "statistical, spheroid (default)", "stereo (default: Hungarian, cone axes, edges)"]
     for row, name in enumerate(("exp2", "exp3", "exp4")):
         for k, axis in enumerate("XYZ"):
             ax = axes[row, k]

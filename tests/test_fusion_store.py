@@ -49,6 +49,62 @@ def test_clouds_roundtrip_and_schema_checks(tmp_path):
         MapStore(bad)
 
 
+def _correlated(obs):
+    """Stereo observations made to look like edge-disparity ones: the right column carries the
+    left column's error plus the disparity's, correlated (``stereo_rho``)."""
+    import dataclasses
+    out = []
+    for o in obs:
+        if o.method == "stereo":
+            s_left, s_d = o.stereo_sigma_px[0], o.stereo_sigma_px[1]
+            s_right = float(np.hypot(s_left, s_d))
+            o = dataclasses.replace(o, stereo_sigma_px=np.array([s_left, s_right, o.stereo_sigma_px[2]]),
+                                    stereo_rho=s_left / s_right)
+        out.append(o)
+    return out
+
+
+def test_column_correlation_is_stored_replayed_and_older_maps_migrate(tmp_path):
+    rig, _, views = synthetic_scenario(seed=7, n_fruits=10, n_views=4)
+    with MapStore(tmp_path / "one.sqlite") as store:
+        mapper = Mapper(store, rig)
+        for v, _, obs, _ in views:
+            mapper.ingest(v, _correlated(obs))
+        one_run = {f.id: f.position for f in store.fruits()}
+        rhos = [r for (r,) in store.db.execute("SELECT stereo_rho FROM observations")]
+    assert rhos and all(0.0 < r < 1.0 for r in rhos)
+    path = tmp_path / "resumed.sqlite"
+    with MapStore(path) as store:
+        mapper = Mapper(store, rig)
+        for v, _, obs, _ in views[:2]:
+            mapper.ingest(v, _correlated(obs))
+    with MapStore(path) as store:  # the reopened map replays the correlated factors, then goes on
+        mapper = Mapper(store, rig)
+        for v, _, obs, _ in views[2:]:
+            mapper.ingest(v, _correlated(obs))
+        resumed = {f.id: f.position for f in store.fruits()}
+    assert resumed.keys() == one_run.keys()
+    assert max(np.linalg.norm(resumed[k] - one_run[k]) for k in one_run) < 1e-9
+    # a version-1 map (no stereo_rho column, independent columns) opens, migrates and replays
+    old = tmp_path / "old.sqlite"
+    _small_map(old)
+    with MapStore(old) as store:
+        Mapper(store, rig).optimize_batch()
+        before = {f.id: f.position for f in store.fruits()}
+    con = sqlite3.connect(old)
+    con.execute("ALTER TABLE observations DROP COLUMN stereo_rho")
+    con.execute("PRAGMA user_version=1")
+    con.commit()
+    con.close()
+    with MapStore(old) as store:
+        assert store.db.execute("PRAGMA user_version").fetchone()[0] == 2
+        assert {r[0] for r in store.db.execute("SELECT stereo_rho FROM observations")} == {None}
+        Mapper(store, rig).optimize_batch()  # replays the old observations, then re-solves them
+        after = {f.id: f.position for f in store.fruits()}
+    assert after.keys() == before.keys()
+    assert max(np.linalg.norm(after[k] - before[k]) for k in before) < 1e-9
+
+
 def test_export_and_cli(tmp_path, capsys):
     db = tmp_path / "m.sqlite"
     _small_map(db)

@@ -1,0 +1,169 @@
+"""Stereo disparity of a fruit from the silhouette edges both images share.
+
+A fruit partly hidden by leaves is fitted from the part of its outline each camera sees, and
+the two cameras, 15 cm apart, see different parts: the two fitted centres then sit off the
+fruit's centre by different amounts, and their difference, the disparity, is off by as much.
+At 1.2 m one pixel of disparity is about a centimetre of depth, and on simulated canopy views
+pairs whose two silhouette sizes disagree by 2–4 px have centre disparities a median 4 px off.
+
+The visible edges themselves do not have this problem. In rectified images a stretch of
+silhouette edge seen by both cameras lies on the same rows in both, shifted by the fruit's
+disparity. So for each side of the fruit (left limb, right limb) the left image's edge points
+are paired with the right image's edge on the same row, and the median of the column
+differences is the disparity; its spread (MAD) says whether the edges really are the same.
+
+Row by row the two silhouettes of a sphere do not differ by the centre's disparity exactly:
+the limbs are nearer the cameras than the centre (their midpoint sits (1 + r²/(D² − r²)) times
+further from the principal point, 0.14 % of the disparity at 1.2 m), and an off-axis fruit's
+silhouette is stretched along its radial direction by different amounts in the two cameras (the
+farther camera sees it wider: ≈ 1 px at 0.3 m off-axis and 1.2 m). Given a rough centre and the
+fruit radius, each paired edge point is corrected by what a sphere there would give on its row
+and side, from the two exact silhouette conics (:func:`sphere_row_offsets`); checked against
+exact outlines in tests/test_edge_disparity.py. Without the correction both limbs' biases
+cancel only when both limbs are seen.
+
+Only the detections' ``boundary`` points are used: the outline points the detector's final
+ellipse fit accepted, i.e. silhouette, not occluder edges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .observation import Detection
+from .rig import Rectification, ideal_to_rectified
+
+# the pair rows must lie within this much of each other (rectified pixels)
+ROW_MATCH_PX = 1.0
+# edge points farther from the fitted centre's row than this share of the semi-minor axis are
+# left out: near the top and bottom the edge runs along the rows and a row pairs poorly
+ROW_SPAN_FRAC = 0.8
+
+
+@dataclass(frozen=True)
+class EdgeDisparity:
+    """Disparity from shared silhouette edges.
+
+    Attributes
+    ----------
+    disparity_px : median ``u_left − u_right`` over the paired edge points, rectified pixels.
+    spread_px : 1.4826 × their median absolute deviation, pixels.
+    n_points : paired edge points.
+    """
+
+    disparity_px: float
+    spread_px: float
+    n_points: int
+
+
+def row_width_change_px(p_rect: np.ndarray, radius_m: float, fx: float, baseline_m: float) -> float:
+    """Half-width along the rows of a sphere's silhouette in the left rectified image minus
+    that in the right, pixels: f·r·(D_left − D_right) / Z², D the distance from each camera
+    centre in the x–z plane, for a sphere of radius ``radius_m`` centred at ``p_rect`` (3,)
+    in the rectified left frame, metres (the right camera at +``baseline_m`` along x)."""
+    x, z = float(p_rect[0]), float(p_rect[2])
+    if z <= 0.0:
+        return 0.0
+    return fx * radius_m * (np.hypot(x, z) - np.hypot(x - baseline_m, z)) / (z * z)
+
+
+def sphere_conics(near: np.ndarray, radius_m: float, rect: Rectification):
+    """The silhouette conics of a sphere in both rectified images and its centre's column in
+    each: ((3, 3) C_left, (3, 3) C_right, u_left, u_right), ``x̃ᵀ C x̃ = 0`` on the outline.
+
+    ``near`` (3,) is the sphere's centre in the rectified left frame, metres."""
+    from .silhouette import ellipsoid_dual_quadric
+
+    Q = ellipsoid_dual_quadric(near, [radius_m] * 3)
+    h = np.append(np.asarray(near, float), 1.0)
+    out = []
+    for P in (rect.P1, rect.P2):
+        p = P @ h
+        out.append((np.linalg.inv(P @ Q @ P.T), p[0] / p[2]))
+    return out[0][0], out[1][0], out[0][1], out[1][1]
+
+
+def sphere_row_offsets(conics, rows: np.ndarray, side: int) -> np.ndarray:
+    """How far the column difference of a sphere's two silhouettes on each row (one side:
+    −1 the left limb, +1 the right) exceeds that of its centre's two columns, pixels.
+
+    ``conics`` from :func:`sphere_conics`; ``rows`` (N,) rectified rows. Returns (N,) offsets,
+    NaN on rows the predicted silhouettes do not reach."""
+    C_left, C_right, u_left, u_right = conics
+    cols = []
+    for C in (C_left, C_right):
+        a = C[0, 0]
+        b = C[0, 1] * rows + C[0, 2]
+        c = C[1, 1] * rows ** 2 + 2.0 * C[1, 2] * rows + C[2, 2]
+        with np.errstate(invalid="ignore"):
+            root = np.sqrt(b * b - a * c)
+        x1, x2 = (-b - root) / a, (-b + root) / a
+        cols.append(np.minimum(x1, x2) if side < 0 else np.maximum(x1, x2))
+    return (cols[0] - cols[1]) - (u_left - u_right)
+
+
+def _side_points(pts: np.ndarray, centre: np.ndarray, semi_minor: float, side: int) -> np.ndarray:
+    """Edge points on one side (−1 left, +1 right) of ``centre``, away from top and bottom."""
+    sel = (np.sign(pts[:, 0] - centre[0]) == side) & (np.abs(pts[:, 1] - centre[1]) < ROW_SPAN_FRAC * semi_minor)
+    return pts[sel]
+
+
+def _paired_differences(left_pts: np.ndarray, right_pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column differences of left edge points and the right edge on the same rows (interpolated
+    between right points, and only where a right point lies within ``ROW_MATCH_PX``), and
+    their rows."""
+    empty = (np.zeros(0), np.zeros(0))
+    if len(left_pts) < 3 or len(right_pts) < 3:
+        return empty
+    order = np.argsort(right_pts[:, 1], kind="stable")
+    rv, ru = right_pts[order, 1], right_pts[order, 0]
+    inside = (left_pts[:, 1] >= rv[0]) & (left_pts[:, 1] <= rv[-1])
+    lv, lu = left_pts[inside, 1], left_pts[inside, 0]
+    if len(lv) == 0:
+        return empty
+    idx = np.clip(np.searchsorted(rv, lv), 1, len(rv) - 1)
+    gap = np.minimum(np.abs(rv[idx] - lv), np.abs(rv[idx - 1] - lv))
+    keep = gap <= ROW_MATCH_PX
+    return (lu - np.interp(lv, rv, ru))[keep], lv[keep]
+
+
+def silhouette_edge_disparity(det_left: Detection, det_right: Detection, rect: Rectification,
+                              near: np.ndarray | None = None, radius_m: float = 0.0,
+                              min_points: int = 8) -> EdgeDisparity | None:
+    """Disparity of a matched pair from the silhouette edges both detections share.
+
+    Parameters
+    ----------
+    det_left, det_right : the pair; their ``boundary`` (N, 2) ideal pixels and ``centroid``.
+    rect : the rig's rectification (an offset between the rectified principal points is
+        allowed for, as in :func:`pipeline.estimate.match_costs`).
+    near, radius_m : a rough fruit centre (3,) in the rectified left frame and the fruit
+        radius, metres, for the limb corrections (module docstring); None: no correction.
+    min_points : fewest paired edge points for an answer.
+
+    Returns
+    -------
+    :class:`EdgeDisparity`, or None when the two outlines share too little edge.
+    """
+    bl = np.asarray(det_left.boundary, float).reshape(-1, 2)
+    br = np.asarray(det_right.boundary, float).reshape(-1, 2)
+    if len(bl) < min_points or len(br) < min_points:
+        return None
+    left = ideal_to_rectified(rect, bl, "left")
+    right = ideal_to_rectified(rect, br, "right")
+    c_left = ideal_to_rectified(rect, np.asarray(det_left.centroid, float)[None], "left")[0]
+    c_right = ideal_to_rectified(rect, np.asarray(det_right.centroid, float)[None], "right")[0]
+    sides = [_paired_differences(_side_points(left, c_left, float(det_left.semi_axes[1]), side),
+                                 _side_points(right, c_right, float(det_right.semi_axes[1]), side))
+             for side in (-1, 1)]
+    if near is not None and radius_m > 0.0 and near[2] > radius_m:
+        conics = sphere_conics(near, radius_m, rect)
+        sides = [(d - sphere_row_offsets(conics, rows, side), rows) for side, (d, rows) in zip((-1, 1), sides)]
+    d = np.concatenate([d for d, _ in sides])
+    d = d[np.isfinite(d)] - float(rect.P1[0, 2] - rect.P2[0, 2])
+    if len(d) < min_points:
+        return None
+    median = float(np.median(d))
+    spread = 1.4826 * float(np.median(np.abs(d - median)))
+    return EdgeDisparity(median, spread, int(len(d)))
