@@ -128,10 +128,71 @@ def _paired_differences(left_pts: np.ndarray, right_pts: np.ndarray) -> tuple[np
     return (lu - np.interp(lv, rv, ru))[keep], lv[keep]
 
 
+@dataclass(frozen=True)
+class SharedEdges:
+    """The paired edge points of a stereo pair, before any sphere correction.
+
+    Attributes
+    ----------
+    differences : per side (left limb, right limb), (N,) column differences
+        ``u_left − u_right`` minus the rectified principal points' offset, pixels.
+    rows : per side, (N,) their rectified rows.
+    """
+
+    differences: tuple[np.ndarray, np.ndarray]
+    rows: tuple[np.ndarray, np.ndarray]
+
+
+def _rectified(det: Detection, rect: Rectification, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """(outline points (N, 2), centre (2,)) of a detection in rectified pixels, one call."""
+    pts = np.vstack([np.asarray(det.boundary, float).reshape(-1, 2), np.asarray(det.centroid, float)[None]])
+    out = ideal_to_rectified(rect, pts, camera)
+    return out[:-1], out[-1]
+
+
+def shared_edges(det_left: Detection, det_right: Detection, rect: Rectification,
+                 min_points: int = 8) -> SharedEdges | None:
+    """The left detection's outline points paired with the right detection's edge on the same
+    rows and side, or None when fewer than ``min_points`` pair up.
+
+    Both detections' ``boundary`` (N, 2) ideal pixels are used, split into sides by their own
+    ``centroid``; points near the top and bottom are left out (``ROW_SPAN_FRAC``)."""
+    if len(det_left.boundary) < min_points or len(det_right.boundary) < min_points:
+        return None
+    left, c_left = _rectified(det_left, rect, "left")
+    right, c_right = _rectified(det_right, rect, "right")
+    offset = float(rect.P1[0, 2] - rect.P2[0, 2])
+    pairs = [_paired_differences(_side_points(left, c_left, float(det_left.semi_axes[1]), side),
+                                 _side_points(right, c_right, float(det_right.semi_axes[1]), side))
+             for side in (-1, 1)]
+    if sum(len(d) for d, _ in pairs) < min_points:
+        return None
+    return SharedEdges((pairs[0][0] - offset, pairs[1][0] - offset), (pairs[0][1], pairs[1][1]))
+
+
+def edge_disparity(edges: SharedEdges, rect: Rectification, near: np.ndarray | None = None,
+                   radius_m: float = 0.0, min_points: int = 8) -> EdgeDisparity | None:
+    """The disparity of :func:`shared_edges`: their median, each corrected first by what a sphere
+    of ``radius_m`` at ``near`` ((3,) rectified left frame, metres) would give on its row and side
+    (module docstring); ``near`` None: uncorrected. None when fewer than ``min_points`` remain
+    (rows the sphere's silhouettes do not reach are dropped)."""
+    d = list(edges.differences)
+    if near is not None and radius_m > 0.0 and near[2] > radius_m:
+        conics = sphere_conics(near, radius_m, rect)
+        d = [d[k] - sphere_row_offsets(conics, edges.rows[k], side) for k, side in enumerate((-1, 1))]
+    d = np.concatenate(d)
+    d = d[np.isfinite(d)]
+    if len(d) < min_points:
+        return None
+    median = float(np.median(d))
+    return EdgeDisparity(median, 1.4826 * float(np.median(np.abs(d - median))), int(len(d)))
+
+
 def silhouette_edge_disparity(det_left: Detection, det_right: Detection, rect: Rectification,
                               near: np.ndarray | None = None, radius_m: float = 0.0,
                               min_points: int = 8) -> EdgeDisparity | None:
-    """Disparity of a matched pair from the silhouette edges both detections share.
+    """Disparity of a matched pair from the silhouette edges both detections share
+    (:func:`shared_edges` then :func:`edge_disparity`).
 
     Parameters
     ----------
@@ -139,31 +200,12 @@ def silhouette_edge_disparity(det_left: Detection, det_right: Detection, rect: R
     rect : the rig's rectification (an offset between the rectified principal points is
         allowed for, as in :func:`pipeline.estimate.match_costs`).
     near, radius_m : a rough fruit centre (3,) in the rectified left frame and the fruit
-        radius, metres, for the limb corrections (module docstring); None: no correction.
+        radius, metres, for the sphere correction (module docstring); None: no correction.
     min_points : fewest paired edge points for an answer.
 
     Returns
     -------
     :class:`EdgeDisparity`, or None when the two outlines share too little edge.
     """
-    bl = np.asarray(det_left.boundary, float).reshape(-1, 2)
-    br = np.asarray(det_right.boundary, float).reshape(-1, 2)
-    if len(bl) < min_points or len(br) < min_points:
-        return None
-    left = ideal_to_rectified(rect, bl, "left")
-    right = ideal_to_rectified(rect, br, "right")
-    c_left = ideal_to_rectified(rect, np.asarray(det_left.centroid, float)[None], "left")[0]
-    c_right = ideal_to_rectified(rect, np.asarray(det_right.centroid, float)[None], "right")[0]
-    sides = [_paired_differences(_side_points(left, c_left, float(det_left.semi_axes[1]), side),
-                                 _side_points(right, c_right, float(det_right.semi_axes[1]), side))
-             for side in (-1, 1)]
-    if near is not None and radius_m > 0.0 and near[2] > radius_m:
-        conics = sphere_conics(near, radius_m, rect)
-        sides = [(d - sphere_row_offsets(conics, rows, side), rows) for side, (d, rows) in zip((-1, 1), sides)]
-    d = np.concatenate([d for d, _ in sides])
-    d = d[np.isfinite(d)] - float(rect.P1[0, 2] - rect.P2[0, 2])
-    if len(d) < min_points:
-        return None
-    median = float(np.median(d))
-    spread = 1.4826 * float(np.median(np.abs(d - median)))
-    return EdgeDisparity(median, spread, int(len(d)))
+    edges = shared_edges(det_left, det_right, rect, min_points)
+    return None if edges is None else edge_disparity(edges, rect, near, radius_m, min_points)

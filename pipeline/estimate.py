@@ -670,18 +670,25 @@ def _edge_estimate(det_left, det_right, rect: Rectification, p_guess, uv_left_re
     the edge disparity. Errors: the left column's is the left centre's (σ_u), the disparity's
     its own (σ_d, from the edges' spread), independent; so the right column's σ is
     √(σ_u² + σ_d²) and the two columns' correlation σ_u / √(σ_u² + σ_d²)."""
-    from .edge_disparity import silhouette_edge_disparity
+    from .edge_disparity import edge_disparity, shared_edges
 
+    edges = shared_edges(det_left, det_right, rect)
+    if edges is None:
+        return None
     offset = float(rect.P1[0, 2] - rect.P2[0, 2])
     near = rect.R1 @ np.asarray(p_guess, float)
-    # the limb correction wants the centre roughly (0.3 px per 4 % of range): a second pass
-    # from the first pass's point brings that under 0.02 px
+    guess_disparity = rect.fx * rect.baseline / near[2] if near[2] > 0 else np.inf
+    # the sphere correction wants the centre roughly (≈ 0.05 px per px of disparity off): a second
+    # pass from the first pass's point when that moved the disparity by more than a pixel
     for _ in range(2):
-        edge = silhouette_edge_disparity(det_left, det_right, rect, near, fruit.equatorial_radius)
+        edge = edge_disparity(edges, rect, near, fruit.equatorial_radius)
         if edge is None or not edge.spread_px <= noise.edge_max_spread_px or edge.disparity_px <= 0.0:
             return None
         stereo_px = np.array([uv_left_rect[0], uv_left_rect[0] - offset - edge.disparity_px, row])
         near = rectified_point(stereo_px, rect)
+        if abs(edge.disparity_px - guess_disparity) <= 1.0:
+            break
+        guess_disparity = edge.disparity_px
     sigma_d = math.hypot(noise.edge_base_px, noise.edge_spread_gain * edge.spread_px)
     sigma_right = math.hypot(sigma_left, sigma_d)
     stereo_sigma = np.array([sigma_left, sigma_right, sigma_row])
