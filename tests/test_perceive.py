@@ -164,3 +164,26 @@ def test_detect_command_end_to_end(small_session, tmp_path):
                 bound = max(tol * np.linalg.norm(c - cam_pos), 3 * np.linalg.norm(r.sigma))
                 assert np.linalg.norm(r.xyz - c) < bound, (view.id, method, r)
                 assert np.all(r.sigma > 0)
+
+
+def test_detect_command_stereo_disparity_choice(small_session, tmp_path):
+    """--stereo-disparity centres gives the thesis's centre disparity; on these whole fruit both
+    sources agree to a few mm, and the edges' estimates are within 1 % of the distance (or their
+    3σ for a fruit cut by the image border) as the default's are above."""
+    from pipeline.cli import main
+    from pipeline.session import load_session
+    session = load_session(small_session)
+    truth = [g.center for g in session.ground_truth()]
+    rows = {}
+    for choice in ("edges", "centres"):
+        out = tmp_path / choice
+        assert main(["detect", str(small_session), "--out", str(out), "--method", "stereo", "--model", "sim",
+                     "--stereo-disparity", choice]) == 0
+        rows[choice] = {(r.view, r.det): r for r in read_observations(out / "observations.csv")}
+    assert rows["edges"] and rows["edges"].keys() == rows["centres"].keys()
+    gaps = [np.linalg.norm(rows["edges"][k].xyz - rows["centres"][k].xyz) for k in rows["edges"]]
+    assert 0.0 < np.median(gaps) < 0.003
+    cam = {v.id: v.world_T_left[:3, 3] for v in session.views}
+    for (view, _), r in rows["edges"].items():
+        c = min(truth, key=lambda c: np.linalg.norm(r.xyz - c))
+        assert np.linalg.norm(r.xyz - c) < max(0.01 * np.linalg.norm(c - cam[view]), 3 * np.linalg.norm(r.sigma))

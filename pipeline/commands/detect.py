@@ -21,6 +21,9 @@ def add_arguments(parser) -> None:
                         help="stereo matching: global Hungarian or the thesis's greedy minimum distance")
     parser.add_argument("--triangulation", default="midpoint", choices=["midpoint", "opencv", "rectified"],
                         help="stereo triangulation")
+    parser.add_argument("--stereo-disparity", default="edges", choices=["edges", "centres"],
+                        help="stereo disparity: of the silhouette edges both images share (default) or of the two "
+                             "fitted centres, as the thesis")
     parser.add_argument("--model", default=None, metavar="PATH",
                         help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
     parser.add_argument("--dense", action="store_true",
@@ -45,6 +48,7 @@ def run(args) -> int:
     model = model_for_session(session.root, args.model)
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,
+                              stereo_disparity=args.stereo_disparity,
                               keep_masks=bool(args.overlays),
                               detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
     out = Path(args.out)
