@@ -57,17 +57,6 @@ class EdgeDisparity:
     n_points: int
 
 
-def row_width_change_px(p_rect: np.ndarray, radius_m: float, fx: float, baseline_m: float) -> float:
-    """Half-width along the rows of a sphere's silhouette in the left rectified image minus
-    that in the right, pixels: f·r·(D_left − D_right) / Z², D the distance from each camera
-    centre in the x–z plane, for a sphere of radius ``radius_m`` centred at ``p_rect`` (3,)
-    in the rectified left frame, metres (the right camera at +``baseline_m`` along x)."""
-    x, z = float(p_rect[0]), float(p_rect[2])
-    if z <= 0.0:
-        return 0.0
-    return fx * radius_m * (np.hypot(x, z) - np.hypot(x - baseline_m, z)) / (z * z)
-
-
 def sphere_conics(near: np.ndarray, radius_m: float, rect: Rectification):
     """The silhouette conics of a sphere in both rectified images and its centre's column in
     each: ((3, 3) C_left, (3, 3) C_right, u_left, u_right), ``x̃ᵀ C x̃ = 0`` on the outline.

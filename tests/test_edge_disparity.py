@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.edge_disparity import row_width_change_px, silhouette_edge_disparity
+from pipeline.edge_disparity import silhouette_edge_disparity
 from pipeline.estimate import FruitModel, rectified_rig, size_disagreement_px, stereo_estimate
 from pipeline.perceive import PerceptionConfig
 from pipeline.rig import thesis_rig
@@ -42,18 +42,6 @@ def sphere_pair(rig, centre):
 
 def true_disparity(rect, centre):
     return rect.fx * rect.baseline / (rect.R1 @ centre)[2]
-
-
-def test_width_change_is_the_exact_limb_geometry():
-    f, r, B, Z = 876.0, 0.041, 0.152, 1.2
-    for X in (-0.3, 0.0, 0.3):
-        def half_width(x):  # the row through the centre: tangents from the camera at angle ± asin(r / D)
-            a, d = np.arctan2(x, Z), np.arcsin(r / np.hypot(x, Z))
-            return f * (np.tan(a + d) - np.tan(a - d)) / 2
-        exact = half_width(X) - half_width(X - B)
-        assert row_width_change_px(np.array([X, 0.0, Z]), r, f, B) == pytest.approx(exact, abs=0.01)
-    # the camera farther from the fruit sees it wider: a fruit to the right is wider on the left
-    assert row_width_change_px(np.array([0.3, 0.0, Z]), r, f, B) > 0.5
 
 
 @pytest.mark.parametrize("centre", [[0.0, 0.0, 0.6], [0.25, -0.15, 0.9], [-0.3, 0.2, 1.4]])
