@@ -57,45 +57,52 @@ class EdgeDisparity:
     n_points: int
 
 
-def sphere_conics(near: np.ndarray, radius_m: float, rect: Rectification):
-    """The silhouette conics of a sphere in both rectified images and its centre's column in
-    each: ((3, 3) C_left, (3, 3) C_right, u_left, u_right), ``x̃ᵀ C x̃ = 0`` on the outline.
+def sphere_conics(near: np.ndarray, radius_m: float, rect: Rectification) -> tuple[np.ndarray, np.ndarray]:
+    """The silhouette conics of a sphere in both rectified images, ``x̃ᵀ C x̃ = 0`` on the
+    outline, and its centre's column in each: ((2, 3, 3) C, (2,) u), left then right.
 
-    ``near`` (3,) is the sphere's centre in the rectified left frame, metres."""
-    from .silhouette import ellipsoid_dual_quadric
+    ``near`` (3,) is the sphere's centre in the rectified left frame, metres. The dual quadric
+    of a sphere is ``[[r² I − c cᵀ, −c], [−cᵀ, −1]]``; each image's dual conic is ``P Q* Pᵀ``."""
+    c = np.asarray(near, float)
+    dual = np.empty((4, 4))
+    dual[:3, :3] = radius_m ** 2 * np.eye(3) - np.outer(c, c)
+    dual[:3, 3] = dual[3, :3] = -c
+    dual[3, 3] = -1.0
+    P = np.stack([rect.P1, rect.P2])
+    conics = np.linalg.inv(P @ dual @ P.transpose(0, 2, 1))
+    centre = P @ np.append(c, 1.0)
+    return conics, centre[:, 0] / centre[:, 2]
 
-    Q = ellipsoid_dual_quadric(near, [radius_m] * 3)
-    h = np.append(np.asarray(near, float), 1.0)
-    out = []
-    for P in (rect.P1, rect.P2):
-        p = P @ h
-        out.append((np.linalg.inv(P @ Q @ P.T), p[0] / p[2]))
-    return out[0][0], out[1][0], out[0][1], out[1][1]
 
-
-def sphere_row_offsets(conics, rows: np.ndarray, side: int) -> np.ndarray:
-    """How far the column difference of a sphere's two silhouettes on each row (one side:
+def sphere_row_offsets(conics, rows: np.ndarray, sides: np.ndarray) -> np.ndarray:
+    """How far the column difference of a sphere's two silhouettes on each row (on its side:
     −1 the left limb, +1 the right) exceeds that of its centre's two columns, pixels.
 
-    ``conics`` from :func:`sphere_conics`; ``rows`` (N,) rectified rows. Returns (N,) offsets,
-    NaN on rows the predicted silhouettes do not reach."""
-    C_left, C_right, u_left, u_right = conics
-    cols = []
-    for C in (C_left, C_right):
-        a = C[0, 0]
-        b = C[0, 1] * rows + C[0, 2]
-        c = C[1, 1] * rows ** 2 + 2.0 * C[1, 2] * rows + C[2, 2]
-        with np.errstate(invalid="ignore"):
-            root = np.sqrt(b * b - a * c)
-        x1, x2 = (-b - root) / a, (-b + root) / a
-        cols.append(np.minimum(x1, x2) if side < 0 else np.maximum(x1, x2))
-    return (cols[0] - cols[1]) - (u_left - u_right)
+    ``conics`` from :func:`sphere_conics`; ``rows`` (N,) rectified rows and ``sides`` (N,) ±1.
+    Returns (N,) offsets, NaN on rows the predicted silhouettes do not reach."""
+    C, u = conics
+    a = C[:, 0, 0][:, None]
+    b = C[:, 0, 1][:, None] * rows + C[:, 0, 2][:, None]
+    c = C[:, 1, 1][:, None] * rows ** 2 + 2.0 * C[:, 1, 2][:, None] * rows + C[:, 2, 2][:, None]
+    with np.errstate(invalid="ignore"):
+        root = np.sqrt(b * b - a * c)
+    # the row's two outline columns are (−b ± root) / a; the left limb is the smaller one
+    cols = (-b + sides * np.sign(a) * root) / a
+    return (cols[0] - cols[1]) - (u[0] - u[1])
 
 
-def _side_points(pts: np.ndarray, centre: np.ndarray, semi_minor: float, side: int) -> np.ndarray:
-    """Edge points on one side (−1 left, +1 right) of ``centre``, away from top and bottom."""
-    sel = (np.sign(pts[:, 0] - centre[0]) == side) & (np.abs(pts[:, 1] - centre[1]) < ROW_SPAN_FRAC * semi_minor)
-    return pts[sel]
+def _sides(pts: np.ndarray, centre: np.ndarray, semi_minor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Edge points left and right of ``centre``, away from the top and bottom."""
+    near_rows = np.abs(pts[:, 1] - centre[1]) < ROW_SPAN_FRAC * semi_minor
+    right = pts[:, 0] > centre[0]
+    return pts[near_rows & (pts[:, 0] < centre[0])], pts[near_rows & right]
+
+
+def _median(v: np.ndarray) -> float:
+    """Median of a 1-D array (``np.median`` without its overhead on short arrays)."""
+    v = np.sort(v)
+    n = len(v)
+    return 0.5 * float(v[(n - 1) // 2] + v[n // 2])
 
 
 def _paired_differences(left_pts: np.ndarray, right_pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,13 +130,15 @@ class SharedEdges:
 
     Attributes
     ----------
-    differences : per side (left limb, right limb), (N,) column differences
-        ``u_left − u_right`` minus the rectified principal points' offset, pixels.
-    rows : per side, (N,) their rectified rows.
+    differences : (N,) column differences ``u_left − u_right`` minus the rectified principal
+        points' offset, pixels.
+    rows : (N,) their rectified rows.
+    sides : (N,) −1 for the left limb, +1 for the right.
     """
 
-    differences: tuple[np.ndarray, np.ndarray]
-    rows: tuple[np.ndarray, np.ndarray]
+    differences: np.ndarray
+    rows: np.ndarray
+    sides: np.ndarray
 
 
 def _rectified(det: Detection, rect: Rectification, camera: str) -> tuple[np.ndarray, np.ndarray]:
@@ -151,12 +160,13 @@ def shared_edges(det_left: Detection, det_right: Detection, rect: Rectification,
     left, c_left = _rectified(det_left, rect, "left")
     right, c_right = _rectified(det_right, rect, "right")
     offset = float(rect.P1[0, 2] - rect.P2[0, 2])
-    pairs = [_paired_differences(_side_points(left, c_left, float(det_left.semi_axes[1]), side),
-                                 _side_points(right, c_right, float(det_right.semi_axes[1]), side))
-             for side in (-1, 1)]
-    if sum(len(d) for d, _ in pairs) < min_points:
+    pairs = [_paired_differences(a, b) for a, b in zip(_sides(left, c_left, float(det_left.semi_axes[1])),
+                                                         _sides(right, c_right, float(det_right.semi_axes[1])))]
+    n_left, n_right = len(pairs[0][0]), len(pairs[1][0])
+    if n_left + n_right < min_points:
         return None
-    return SharedEdges((pairs[0][0] - offset, pairs[1][0] - offset), (pairs[0][1], pairs[1][1]))
+    return SharedEdges(np.concatenate([pairs[0][0], pairs[1][0]]) - offset, np.concatenate([pairs[0][1], pairs[1][1]]),
+                       np.concatenate([np.full(n_left, -1.0), np.full(n_right, 1.0)]))
 
 
 def edge_disparity(edges: SharedEdges, rect: Rectification, near: np.ndarray | None = None,
@@ -165,16 +175,14 @@ def edge_disparity(edges: SharedEdges, rect: Rectification, near: np.ndarray | N
     of ``radius_m`` at ``near`` ((3,) rectified left frame, metres) would give on its row and side
     (module docstring); ``near`` None: uncorrected. None when fewer than ``min_points`` remain
     (rows the sphere's silhouettes do not reach are dropped)."""
-    d = list(edges.differences)
+    d = edges.differences
     if near is not None and radius_m > 0.0 and near[2] > radius_m:
-        conics = sphere_conics(near, radius_m, rect)
-        d = [d[k] - sphere_row_offsets(conics, edges.rows[k], side) for k, side in enumerate((-1, 1))]
-    d = np.concatenate(d)
-    d = d[np.isfinite(d)]
+        d = d - sphere_row_offsets(sphere_conics(near, radius_m, rect), edges.rows, edges.sides)
+        d = d[np.isfinite(d)]
     if len(d) < min_points:
         return None
-    median = float(np.median(d))
-    return EdgeDisparity(median, 1.4826 * float(np.median(np.abs(d - median))), int(len(d)))
+    median = _median(d)
+    return EdgeDisparity(median, 1.4826 * _median(np.abs(d - median)), int(len(d)))
 
 
 def silhouette_edge_disparity(det_left: Detection, det_right: Detection, rect: Rectification,
