@@ -33,6 +33,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
+from pipeline.estimate import stereo_pixel_covariance
 from pipeline.rig import StereoRig, rectify
 
 EXACT_POSE_SIGMA = (1e-6, 1e-6)  # (metres, radians) for views reported without pose_sigma
@@ -107,12 +108,9 @@ class ObsRecord:
 def _stereo_noise(rec: ObsRecord) -> gtsam.noiseModel.Base:
     """The stereo measurement's noise: independent columns, or (an edge-disparity estimate,
     ``stereo_rho`` set) a full covariance whose two columns share the left column's error."""
-    sigma = np.asarray(rec.stereo_sigma_px, float)
     if not rec.stereo_rho:
-        return gtsam.noiseModel.Diagonal.Sigmas(sigma)
-    cov = np.diag(sigma ** 2)
-    cov[0, 1] = cov[1, 0] = float(rec.stereo_rho) * sigma[0] * sigma[1]
-    return gtsam.noiseModel.Gaussian.Covariance(cov)
+        return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(rec.stereo_sigma_px, float))
+    return gtsam.noiseModel.Gaussian.Covariance(stereo_pixel_covariance(rec.stereo_sigma_px, rec.stereo_rho))
 
 
 def _robust(base: gtsam.noiseModel.Base, huber_k: float) -> gtsam.noiseModel.Base:

@@ -61,16 +61,13 @@ def sphere_conics(near: np.ndarray, radius_m: float, rect: Rectification) -> tup
     """The silhouette conics of a sphere in both rectified images, ``x̃ᵀ C x̃ = 0`` on the
     outline, and its centre's column in each: ((2, 3, 3) C, (2,) u), left then right.
 
-    ``near`` (3,) is the sphere's centre in the rectified left frame, metres. The dual quadric
-    of a sphere is ``[[r² I − c cᵀ, −c], [−cᵀ, −1]]``; each image's dual conic is ``P Q* Pᵀ``."""
-    c = np.asarray(near, float)
-    dual = np.empty((4, 4))
-    dual[:3, :3] = radius_m ** 2 * np.eye(3) - np.outer(c, c)
-    dual[:3, 3] = dual[3, :3] = -c
-    dual[3, 3] = -1.0
+    ``near`` (3,) is the sphere's centre in the rectified left frame, metres; each image's dual
+    conic is ``P Q* Pᵀ`` of the sphere's dual quadric ``Q*``."""
+    from .silhouette import ellipsoid_dual_quadric
+
     P = np.stack([rect.P1, rect.P2])
-    conics = np.linalg.inv(P @ dual @ P.transpose(0, 2, 1))
-    centre = P @ np.append(c, 1.0)
+    conics = np.linalg.inv(P @ ellipsoid_dual_quadric(near, [radius_m] * 3) @ P.transpose(0, 2, 1))
+    centre = P @ np.append(np.asarray(near, float), 1.0)
     return conics, centre[:, 0] / centre[:, 2]
 
 
@@ -94,8 +91,7 @@ def sphere_row_offsets(conics, rows: np.ndarray, sides: np.ndarray) -> np.ndarra
 def _sides(pts: np.ndarray, centre: np.ndarray, semi_minor: float) -> tuple[np.ndarray, np.ndarray]:
     """Edge points left and right of ``centre``, away from the top and bottom."""
     near_rows = np.abs(pts[:, 1] - centre[1]) < ROW_SPAN_FRAC * semi_minor
-    right = pts[:, 0] > centre[0]
-    return pts[near_rows & (pts[:, 0] < centre[0])], pts[near_rows & right]
+    return pts[near_rows & (pts[:, 0] < centre[0])], pts[near_rows & (pts[:, 0] > centre[0])]
 
 
 def _median(v: np.ndarray) -> float:

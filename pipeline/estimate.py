@@ -637,9 +637,8 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
     sl, sr = noise.centroid_sigma(det_left), noise.centroid_sigma(det_right)
     # row: the mean of two rows plus rectification error
     sv = math.sqrt(0.25 * (sl ** 2 + sr ** 2) + noise.row_base_px ** 2)
-    disagreement = size_disagreement_px(det_left, det_right, rig, p_mid)
     # disparity: split the pair's size disagreement between the two columns
-    s_pair = noise.pair_sigma(disagreement) / math.sqrt(2.0)
+    s_pair = noise.pair_sigma(size_disagreement_px(det_left, det_right, rig, p_mid)) / math.sqrt(2.0)
     if disparity == "edges":
         # the left centre keeps the pair term: when the sizes disagree, either fit may be the wrong one
         edge = _edge_estimate(det_left, det_right, rect, p_mid, uvL, stereo_px[2], math.hypot(sl, s_pair), sv,

@@ -41,9 +41,9 @@ class PerceptionConfig:
         or 'greedy' (the thesis's: row distance in pixels, each left detection in turn).
     triangulation : 'midpoint' (default, Bouguet), 'opencv' or 'rectified'.
     stereo_centre : 'cone' (default: silhouette-cone axes) or 'centroid' (ellipse centres).
-    stereo_disparity : 'edges' (default: pairs whose silhouette sizes disagree take the
-        disparity of their shared silhouette edges, :mod:`pipeline.edge_disparity`) or
-        'centres' (always the two centres' disparity).
+    stereo_disparity : 'edges' (default: the disparity of the silhouette edges both images
+        share when they agree, else the centres', :mod:`pipeline.edge_disparity`) or 'centres'
+        (always the two centres' disparity, as the thesis).
     fruit, noise, gates : size prior, pixel noise model, matcher gates.
     detect_config : passed to :func:`pipeline.detect.detect_fruits` unchanged.
     keep_masks : also return the segmentation masks (for overlays and the logger).

@@ -1,8 +1,9 @@
 """Canopy point cloud from dense stereo, fused over views in the world frame and cleaned.
 
 Per view: rectify the pair, cv2.StereoSGBM disparity over the depth range the planner cares
-about (``pipeline.dense``, which perception also uses for fruit without a stereo match), triangulate in the rectified-left frame, map into the world.  Fused over views with an
-Open3D voxel grid, then two clean-ups:
+about (``pipeline.dense``, which perception also uses for fruit without a stereo match),
+triangulate in the rectified-left frame, map into the world.  Fused over views with an Open3D
+voxel grid, then two clean-ups:
 
 * **free-space carving** (the MAGALI/CITRUS principle applied to every pixel: what a camera saw
   through is empty): a fused point is dropped when other views looked *through* it — their

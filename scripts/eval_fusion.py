@@ -35,7 +35,6 @@ from pipeline.frames import invert_transform, transform_points  # noqa: E402
 from pipeline.session import load_session  # noqa: E402
 
 
-EXACT_MEASUREMENTS = False  # --exact-measurements: every observation snapped to its true fruit
 NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
 PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
 
@@ -156,7 +155,9 @@ def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict, view_
             "views_beaten": float(np.mean([f < v for v, f in rows]))}
 
 
-def evaluate(root: Path, method: str) -> dict:
+def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
+    """Acceptance figures of one session and method (``exact_measurements``: perception replaced
+    by :func:`exact_observations`)."""
     from pipeline.sim import read_true_poses, read_view_visibility
 
     session = load_session(root)
@@ -167,7 +168,7 @@ def evaluate(root: Path, method: str) -> dict:
     vis = read_view_visibility(root)
     half_visible = {r["fruit"] for r in vis if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
     obs_by_view = perceive_all(session, root)
-    if EXACT_MEASUREMENTS:
+    if exact_measurements:
         obs_by_view = exact_observations(obs_by_view, session, true_poses, centres)
 
     single_err, single_depth, per_view_rms, detected = [], [], [], set()
@@ -175,7 +176,8 @@ def evaluate(root: Path, method: str) -> dict:
     view_sigmas = []  # per view: the mean reported 1-σ of its observations (what a user can see)
     for v in session.views:
         errs, by_fruit = [], {}
-        for o in select(obs_by_view[v.id], method):
+        selected = select(obs_by_view[v.id], method)
+        for o in selected:
             d = np.linalg.norm(centres - o.p_world, axis=1)
             k = int(np.argmin(d))
             if d[k] < 0.05:
@@ -189,8 +191,7 @@ def evaluate(root: Path, method: str) -> dict:
         if errs:
             per_view_rms.append(float(np.sqrt(np.mean(np.square(errs)))))
             per_view_errors.append(by_fruit)
-            view_sigmas.append(float(np.mean([np.sqrt(np.trace(o.cov_world))
-                                              for o in select(obs_by_view[v.id], method)])))
+            view_sigmas.append(float(np.mean([np.sqrt(np.trace(o.cov_world)) for o in selected])))
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
@@ -264,8 +265,6 @@ def main(argv=None) -> int:
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
     import json
-    global EXACT_MEASUREMENTS
-    EXACT_MEASUREMENTS = args.exact_measurements
     NOISE_OVERRIDES.update(json.loads(args.noise))
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
     if args.dense:
@@ -273,7 +272,7 @@ def main(argv=None) -> int:
     results = []
     for root in args.sessions:
         for method in args.methods.split(","):
-            m = evaluate(root, method)
+            m = evaluate(root, method, args.exact_measurements)
             results.append(m)
             print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in m.items()), flush=True)
     print()
