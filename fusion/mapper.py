@@ -31,6 +31,28 @@ from .graph import LANDMARK_PRIOR_SIGMA, FruitGraph, GraphConfig, GraphError, Ob
     landmark_link_factor, landmark_prior_factor, observation_factors, pose_prior_factor, rig_model
 from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
 
+#: Why an observation was left out of the graph: the code stored in ``observations.reason`` (before
+#: a colon; details may follow) and counted in :attr:`IngestResult.reasons`.
+REASONS = {
+    # action 'rejected' (never associated)
+    "not_finite": "a position, covariance or bearing is not finite",
+    "too_close": "behind the camera or nearer than min_depth_m",
+    "bad_stereo": "stereo pixels, σ, disparity or column correlation invalid",
+    "bad_range": "range or its σ not finite/positive",
+    "range_too_uncertain": "single-camera range σ above max_range_rel_sigma of the range",
+    # action 'ignored' (associated, then not used)
+    "move_low_quality": "would move a map fruit, but its quality is below move_min_quality",
+    "move_before_pick": "would move a map fruit, but nothing has been picked yet (move_only_after_pick)",
+    "on_map_fruit_image": "gates with no fruit but lies on a map fruit's image (bearing_absorb_frac): "
+                          "that fruit with its range off",
+    "single_low_quality": "single-camera on a stereo rig, gates with no fruit, quality below "
+                          "new_statistical_min_quality",
+    "single_near_picked": "single-camera on a stereo rig, gates with no fruit, within "
+                          "picked_clear_radius_m of a picked fruit",
+    # action 'absorbed'
+    "at_picked_fruit": "within the association's absorb_radius_m of a picked fruit (its empty place)",
+}
+
 
 @dataclass
 class MapperConfig:
@@ -110,6 +132,7 @@ class IngestResult:
     ignored: int = 0
     seconds: float = 0.0
     update_seconds: float = 0.0
+    reasons: dict[str, int] = field(default_factory=dict)  # REASONS code → observations left out for it
 
 
 @dataclass
@@ -291,6 +314,7 @@ class Mapper:
 
         # Decisions → landmarks, links, records (in observation order, the replay order).
         action: dict[int, tuple[str, int | None, str | None]] = {}
+        why: dict[int, str] = {}  # observation index → REASONS code (and details) when left out
         new_points: dict[int, np.ndarray] = {}
         new_landmarks: list[tuple[int, str, int]] = []   # (idx, fruit id, epoch)
         epoch_links: list[tuple[int, int, float]] = []
@@ -305,6 +329,7 @@ class Mapper:
         for k, m in assoc.moved:
             if obs[k].quality < cfg.move_min_quality or (cfg.move_only_after_pick and not len(picked_at)):
                 action[k] = ("ignored", None, None)
+                why[k] = "move_low_quality" if obs[k].quality < cfg.move_min_quality else "move_before_pick"
                 result.ignored += 1
                 continue
             moved.append((k, m))
@@ -318,15 +343,21 @@ class Mapper:
             touched[f.id] = f
         for k in assoc.absorbed:
             action[k] = ("absorbed", None, None)
+            why[k] = "at_picked_fruit"
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit
             single = stereo_rig and obs[k].method != "stereo"
-            if k in on_fruit or (single and obs[k].quality < cfg.new_statistical_min_quality) or (
-                    single and len(picked_at) and np.min(np.linalg.norm(picked_at - obs[k].p_world, axis=1))
-                    < cfg.picked_clear_radius_m):
+            if k in on_fruit:
+                why[k] = "on_map_fruit_image"
+            elif single and obs[k].quality < cfg.new_statistical_min_quality:
+                why[k] = "single_low_quality"
+            elif single and len(picked_at) and np.min(np.linalg.norm(picked_at - obs[k].p_world, axis=1)) \
+                    < cfg.picked_clear_radius_m:
+                why[k] = "single_near_picked"
+            if k in why:
                 action[k] = ("ignored", None, None)
                 result.ignored += 1
                 continue
@@ -385,12 +416,16 @@ class Mapper:
             result.matched, result.moved = len(assoc.matches), len(moved)
             result.absorbed = len(assoc.absorbed)
             result.new = sum(1 for k in assoc.new if action[k][0] == "new")
-            for o, why in rejected:  # kept for the record (a non-finite one cannot be stored)
-                if why == "not finite":
+            for o, reason in rejected:  # kept for the record (a non-finite one cannot be stored)
+                if reason.startswith("not_finite"):
                     continue
                 action[len(obs)] = ("rejected", None, None)
+                why[len(obs)] = reason
                 obs.append(o)
-            self._write(idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,
+            for reason in list(why.values()) + [r for _, r in rejected if r.startswith("not_finite")]:
+                code = reason.split(":")[0]
+                result.reasons[code] = result.reasons.get(code, 0) + 1
+            self._write(idx, view, world_T_left, sigma_t, sigma_r, obs, action, why, new_landmarks, new_points,
                         epoch_links, merge_links, merged, on_before_commit)
         except BaseException as exc:
             # The graph or the fruit state may hold this view while the store does not: rebuild.
@@ -438,29 +473,29 @@ class Mapper:
         return [best[k] for k in sorted(best)], [rejected[k] for k in sorted(rejected) if k not in best]
 
     def _invalid(self, o: Observation) -> str | None:
-        """Why ``o`` must not enter the graph, or None."""
+        """Why ``o`` must not enter the graph (a :data:`REASONS` code, details after a colon), or None."""
         cfg = self.config
 
         def finite(*xs):
             return all(x is not None and np.all(np.isfinite(np.asarray(x, float))) for x in xs)
 
         if not finite(o.p_world, o.cov_world, o.p_left, o.bearing_px, o.bearing_sigma_px) or o.bearing_sigma_px <= 0:
-            return "not finite"
+            return "not_finite"
         if float(o.p_left[2]) < cfg.min_depth_m:
-            return "behind or too close to the camera"
+            return "too_close: behind or nearer than min_depth_m"
         if o.method == "stereo":
             if not finite(o.stereo_px, o.stereo_sigma_px) or np.any(np.asarray(o.stereo_sigma_px) <= 0):
-                return "stereo pixels or σ not finite/positive"
+                return "bad_stereo: pixels or σ not finite/positive"
             if float(o.stereo_px[0] - o.stereo_px[1]) <= 0:
-                return "non-positive disparity"
+                return "bad_stereo: non-positive disparity"
             if o.stereo_rho is not None and not (np.isfinite(o.stereo_rho) and abs(o.stereo_rho) < 1.0):
-                return "stereo column correlation not in (−1, 1)"
+                return "bad_stereo: column correlation not in (−1, 1)"
         else:
             if o.range_m is not None:
                 if not finite(o.range_m, o.range_sigma_m) or o.range_m <= 0 or o.range_sigma_m <= 0:
-                    return "range or σ not finite/positive"
+                    return "bad_range: range or σ not finite/positive"
                 if o.range_sigma_m > cfg.max_range_rel_sigma * o.range_m:
-                    return f"range σ {o.range_sigma_m:.3f} m > {cfg.max_range_rel_sigma:.0%} of range"
+                    return f"range_too_uncertain: σ {o.range_sigma_m:.3f} m > {cfg.max_range_rel_sigma:.0%} of {o.range_m:.3f} m"
         return None
 
     def _radius(self, o: Observation) -> float | None:
@@ -520,7 +555,7 @@ class Mapper:
         return merged, links
 
     # -- store ----------------------------------------------------------------------------
-    def _write(self, idx, view, world_T_left, sigma_t, sigma_r, obs, action, new_landmarks, new_points,
+    def _write(self, idx, view, world_T_left, sigma_t, sigma_r, obs, action, why, new_landmarks, new_points,
                epoch_links, merge_links, merged, on_before_commit) -> None:
         db = self.store.db
         now = time.time()
@@ -554,8 +589,8 @@ class Mapper:
                 db.execute(
                     "INSERT INTO observations(view_idx, det_id, method, action, landmark, fruit_id, bearing_u, "
                     "bearing_v, bearing_sigma, stereo_ul, stereo_ur, stereo_v, stereo_sul, stereo_sur, stereo_sv, "
-                    "range_m, range_sigma, px, py, pz, cov, quality, radius, stereo_rho) "
-                    "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+                    "range_m, range_sigma, px, py, pz, cov, quality, radius, stereo_rho, reason) "
+                    "VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
                     (idx, int(o.det_id), o.method, kind, j, fid, float(o.bearing_px[0]), float(o.bearing_px[1]),
                      float(o.bearing_sigma_px), *(None if x is None else float(x) for x in st),
                      *(None if x is None else float(x) for x in ss),
@@ -563,7 +598,7 @@ class Mapper:
                      None if o.range_sigma_m is None else float(o.range_sigma_m),
                      *(float(x) for x in o.p_world), cov_to_json(o.cov_world), float(o.quality),
                      self._radius(o) if j is not None else None,
-                     None if o.stereo_rho is None else float(o.stereo_rho)))
+                     None if o.stereo_rho is None else float(o.stereo_rho), why.get(k)))
             rows = []
             for f in self.fruits.values():
                 radius = f.radius if f.radius_n else self.config.default_radius_m

@@ -5,8 +5,10 @@ Tables
 ``sessions``      name, rig (JSON calibration, so a map can be rebuilt without the session folder)
 ``views``         ingest order ``idx`` (= pose key ``X(idx)``), session, view id, reported and fused
                   pose (JSON 4×4), pose σ, stamp, ingested_at
-``observations``  every field a factor needs, the association decision (``action``) and the
-                  landmark it was attached to — enough to rebuild the graph exactly
+``observations``  every field a factor needs, the association decision (``action``), the
+                  landmark it was attached to — enough to rebuild the graph exactly — and, for an
+                  observation left out of the graph, why (``reason``, see
+                  :data:`fusion.mapper.REASONS`)
 ``landmarks``     ``idx`` (= point key ``L(idx)``), fruit, epoch, view that created it, initial value
 ``links``         Point3 between factors (epoch links, duplicate merges) and the view that added them
 ``fruits``        current state: position, covariance, status, first/last seen, n_views, epoch …
@@ -33,7 +35,7 @@ from pipeline.rig import Camera, StereoRig
 
 from .model import CENTRE_BIAS_SIGMA_M, STATUSES, MapFruit
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 
 class MapStoreError(CitrusmapError):
@@ -58,7 +60,7 @@ CREATE TABLE observations(
     bearing_u REAL NOT NULL, bearing_v REAL NOT NULL, bearing_sigma REAL NOT NULL,
     stereo_ul REAL, stereo_ur REAL, stereo_v REAL, stereo_sul REAL, stereo_sur REAL, stereo_sv REAL,
     range_m REAL, range_sigma REAL, px REAL NOT NULL, py REAL NOT NULL, pz REAL NOT NULL,
-    cov TEXT NOT NULL, quality REAL NOT NULL, radius REAL, stereo_rho REAL);
+    cov TEXT NOT NULL, quality REAL NOT NULL, radius REAL, stereo_rho REAL, reason TEXT);
 CREATE INDEX observations_view ON observations(view_idx);
 CREATE INDEX observations_landmark ON observations(landmark);
 CREATE TABLE fruits(
@@ -74,6 +76,9 @@ CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
 _MIGRATIONS: dict[int, str] = {
     # 2: the correlation of an edge-disparity stereo observation's two columns (NULL: independent)
     1: "ALTER TABLE observations ADD COLUMN stereo_rho REAL",
+    # 3: why an observation was ignored, rejected or absorbed (NULL: it is in the graph, or the
+    # view was ingested before reasons were kept)
+    2: "ALTER TABLE observations ADD COLUMN reason TEXT",
 }
 
 

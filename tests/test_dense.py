@@ -101,9 +101,10 @@ def canopy_root(tmp_path_factory):
     return _simulated(tmp_path_factory, "canopy", 3, 2)
 
 
-def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path):
+def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path, capsys):
     """`citrusmap map --dense` asks perception for dense estimates (canopy fruit the right camera
-    cannot match); without it there are none.  Either way the map holds fruit."""
+    cannot match); without it there are none.  Either way the map holds fruit, and the summary
+    says how many observations were left out and why, as the map records them."""
     import sqlite3
 
     from pipeline.cli import main
@@ -112,8 +113,23 @@ def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path):
     methods = {}
     for flag in (["--dense"], []):
         db = tmp_path / f"m{len(flag)}.sqlite"
+        capsys.readouterr()
         assert main(["map", str(root), "--db", str(db), "--no-cloud", *flag]) == 0
+        printed = capsys.readouterr().out
         with sqlite3.connect(db) as con:
             methods[bool(flag)] = {m for (m,) in con.execute("SELECT DISTINCT method FROM observations")}
             assert con.execute("SELECT COUNT(*) FROM fruits").fetchone()[0] >= 3
+            stored = {}
+            for (reason,) in con.execute("SELECT reason FROM observations WHERE reason IS NOT NULL"):
+                stored[reason.split(":")[0]] = stored.get(reason.split(":")[0], 0) + 1
+            left_out = con.execute("SELECT COUNT(*) FROM observations WHERE action != 'new' AND action != 'match' "
+                                   "AND action != 'move'").fetchone()[0]
+        assert sum(stored.values()) == left_out  # every observation left out has its reason
+        lines = [ln for ln in printed.splitlines() if ln.startswith("left out: ")]
+        if stored:
+            shown = {code: int(n) for n, code in (item.split() for item in lines[0][len("left out: "):].split(", "))}
+            shown.pop("not_finite", None)  # counted, but a non-finite observation cannot be stored
+            assert shown == stored
+        else:
+            assert not lines
     assert "dense" in methods[True] and "dense" not in methods[False]

@@ -69,9 +69,13 @@ def test_degenerate_observations_are_rejected(tmp_path):
     with MapStore(tmp_path / "m.sqlite") as store:
         r = Mapper(store, rig).ingest(v0, bad)
         assert (r.n_observations, r.rejected, r.new) == (0, 3, 0)
+        assert r.reasons == {"bad_stereo": 1, "range_too_uncertain": 1, "not_finite": 1}
         assert store.fruits() == []
-        rows = store.db.execute("SELECT action, landmark FROM observations").fetchall()
-        assert rows == [("rejected", None), ("rejected", None)]  # the non-finite one cannot be stored
+        rows = store.db.execute("SELECT action, landmark, reason FROM observations").fetchall()
+        # the non-finite one cannot be stored; the others keep why they were left out
+        assert [row[:2] for row in rows] == [("rejected", None), ("rejected", None)]
+        assert rows[0][2] == "bad_stereo: non-positive disparity"
+        assert rows[1][2].startswith("range_too_uncertain: σ ") and rows[1][2].endswith(" m")
 
 
 def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp_path):
@@ -84,6 +88,7 @@ def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp
         mapper = Mapper(store, rig)
         r = mapper.ingest(views[0][0], stat)
         assert (r.new, r.ignored) == (1, 2)
+        assert r.reasons == {"single_low_quality": 2}
         assert len(store.fruits()) == 1
         # … but such an observation still measures a fruit the map has.
         stereo, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
@@ -114,6 +119,9 @@ def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_p
                                         pixel_sigma=0.1, range_rel_sigma=0.005)
         r = mapper.ingest(view, odd)
         assert (r.matched, r.new, r.ignored) == (0, 1, 1)
+        assert r.reasons == {"on_map_fruit_image": 1}
+        assert store.db.execute("SELECT reason FROM observations WHERE action='ignored'").fetchall() == [
+            ("on_map_fruit_image",)]
         assert len(store.fruits()) == 4
     # with the rule off, the far one is a second fruit
     with MapStore(tmp_path / "off.sqlite") as store:
@@ -148,5 +156,8 @@ def test_single_camera_estimate_beside_a_picked_fruit_starts_no_fruit(tmp_path):
                 obs, _ = synthetic_observations(replace(view, id=vid), T, spot[None], rig, np.random.default_rng(4),
                                                 method=method, pixel_sigma=0.1, range_rel_sigma=0.005)
                 assert len(obs) == 1 and obs[0].method == method
-                got.append(mapper.ingest(replace(view, id=vid), obs).new)
+                r = mapper.ingest(replace(view, id=vid), obs)
+                got.append(r.new)
+                if radius is None and method == "statistical":
+                    assert r.reasons == {"single_near_picked": 1}
             assert tuple(got) == expect_new, (radius, got)

@@ -13,7 +13,7 @@ import pytest
 
 from fusion.export import CSV_HEADER, read_fruits_csv
 from fusion.mapper import Mapper
-from fusion.store import MapStore, MapStoreError
+from fusion.store import SCHEMA_VERSION, MapStore, MapStoreError
 from fusion.synthetic import synthetic_scenario
 from pipeline.cli import main
 
@@ -85,24 +85,28 @@ def test_column_correlation_is_stored_replayed_and_older_maps_migrate(tmp_path):
         resumed = {f.id: f.position for f in store.fruits()}
     assert resumed.keys() == one_run.keys()
     assert max(np.linalg.norm(resumed[k] - one_run[k]) for k in one_run) < 1e-9
-    # a version-1 map (no stereo_rho column, independent columns) opens, migrates and replays
-    old = tmp_path / "old.sqlite"
-    _small_map(old)
-    with MapStore(old) as store:
-        Mapper(store, rig).optimize_batch()
-        before = {f.id: f.position for f in store.fruits()}
-    con = sqlite3.connect(old)
-    con.execute("ALTER TABLE observations DROP COLUMN stereo_rho")
-    con.execute("PRAGMA user_version=1")
-    con.commit()
-    con.close()
-    with MapStore(old) as store:
-        assert store.db.execute("PRAGMA user_version").fetchone()[0] == 2
-        assert {r[0] for r in store.db.execute("SELECT stereo_rho FROM observations")} == {None}
-        Mapper(store, rig).optimize_batch()  # replays the old observations, then re-solves them
-        after = {f.id: f.position for f in store.fruits()}
-    assert after.keys() == before.keys()
-    assert max(np.linalg.norm(after[k] - before[k]) for k in before) < 1e-9
+    # a version-1 map (no stereo_rho column, independent columns; no reasons) and a version-2 map
+    # (no reasons) open, migrate and replay
+    for version, dropped in ((1, ("stereo_rho", "reason")), (2, ("reason",))):
+        old = tmp_path / f"v{version}.sqlite"
+        _small_map(old)
+        with MapStore(old) as store:
+            Mapper(store, rig).optimize_batch()
+            before = {f.id: f.position for f in store.fruits()}
+        con = sqlite3.connect(old)
+        for column in dropped:
+            con.execute(f"ALTER TABLE observations DROP COLUMN {column}")
+        con.execute(f"PRAGMA user_version={version}")
+        con.commit()
+        con.close()
+        with MapStore(old) as store:
+            assert store.db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+            for column in dropped:
+                assert {r[0] for r in store.db.execute(f"SELECT {column} FROM observations")} == {None}
+            Mapper(store, rig).optimize_batch()  # replays the old observations, then re-solves them
+            after = {f.id: f.position for f in store.fruits()}
+        assert after.keys() == before.keys()
+        assert max(np.linalg.norm(after[k] - before[k]) for k in before) < 1e-9
 
 
 def test_export_and_cli(tmp_path, capsys):

@@ -72,7 +72,8 @@ def run(args) -> int:
     config = PerceptionConfig(method=perception_method, dense=args.dense)
     model = model_for_session(session.root, args.model)
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
-              "absorbed": 0, "merged": 0}
+              "absorbed": 0, "merged": 0, "ignored": 0, "rejected": 0}
+    reasons: dict[str, int] = {}
     update_s = []
     ingested_ids = []
     with MapStore(args.db) as store:
@@ -86,8 +87,10 @@ def run(args) -> int:
             ingested_ids.append(view.id)
             totals["ingested"] += 1
             totals["observations"] += r.n_observations
-            for key in ("new", "matched", "moved", "absorbed", "merged"):
+            for key in ("new", "matched", "moved", "absorbed", "merged", "ignored", "rejected"):
                 totals[key] += getattr(r, key)
+            for code, n in r.reasons.items():
+                reasons[code] = reasons.get(code, 0) + n
             update_s.append(r.update_seconds)
         if args.batch:
             mapper.optimize_batch()
@@ -98,7 +101,10 @@ def run(args) -> int:
     mean_ms = 1000 * sum(update_s) / len(update_s) if update_s else 0.0
     print(f"{args.db}: ingested {totals['ingested']} views ({totals['skipped']} already in the map), "
           f"{totals['observations']} observations: {totals['matched']} matched, {totals['new']} new, "
-          f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged")
+          f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged, "
+          f"{totals['ignored']} ignored, {totals['rejected']} rejected")
+    if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
+        print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
           + f"); mean ISAM2 update {mean_ms:.1f} ms" + (", batch LM re-optimised" if args.batch else ""))
     if cloud_note:
