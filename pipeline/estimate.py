@@ -89,7 +89,8 @@ class NoiseModel:
     the true silhouette's) at τ = 0.683, so σ is the conditional 68th percentile.  The
     remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel rather than
     folded into σ.  ``base_px`` is a floor (exact detections have no residual).  A stereo pair
-    adds :meth:`pair_sigma` to its disparity.  Held-out seeds:
+    adds :meth:`pair_sigma` to its disparity, and (opt-in, ``fallback_gain``) a term for a
+    disparity that comes from the centres, not from shared edges.  Held-out seeds:
     71–75 % of centre and size errors within 1σ, 96 % within 3σ (per coordinate); exp4's
     leaf-covered fruit are the worst (centre / size 83 % / 77 % within 3σ); docs/perception.md has the table.
     """
@@ -106,6 +107,14 @@ class NoiseModel:
     axis_residual_power: float = 0.75
     row_base_px: float = 0.2  # rectification / calibration error in the row direction
     pair_gain: float = 0.5  # stereo: disparity σ grows by this × the left/right size disagreement
+    # a pair whose shared edges are missing or disagree falls back to the centres' disparity; on
+    # simulated canopy seeds 31–36 that is 18 % of the pairs, mostly partial fits of the same fruit,
+    # and their centres' disparity is off by 8–14 px (median), beyond its σ (41 % / 70 % within
+    # 1σ / 3σ). fallback_gain > 0 adds (in quadrature) fallback_gain × the mean semi-major axis ×
+    # the hidden share of the less visible outline; 1.0 gives 72 % / 95 % there (dev seeds 21–26:
+    # 84 % / 99 %). Off by default: with it the demo left fruit on the tree on seeds 7 and 2
+    # (docs/fusion.md, "Honest σ for stereo pairs without usable edges")
+    fallback_gain: float = 0.0
     # a stereo pair's disparity from its shared silhouette edges (pipeline.edge_disparity) is
     # used when their column differences agree within edge_max_spread_px (1.4826 MAD); its σ
     # is hypot(edge_base_px, edge_spread_gain × spread). Calibrated on simulated canopy seeds
@@ -137,6 +146,13 @@ class NoiseModel:
     def axis_sigma(self, det: Detection) -> float:
         return self._sigma(det, self.axis_base_px, self.axis_residual_gain, self.axis_occlusion_gain,
                            self.axis_occlusion_power, self.axis_residual_power)
+
+    def fallback_sigma(self, det_left: Detection, det_right: Detection) -> float:
+        """Extra disparity σ (pixels) of a pair whose disparity comes from its two centres, not
+        from shared edges: ``fallback_gain`` × mean semi-major axis × (1 − the smaller visible
+        fraction)."""
+        hidden = max(self._terms(det_left)[0], self._terms(det_right)[0])
+        return self.fallback_gain * 0.5 * float(det_left.semi_axes[0] + det_right.semi_axes[0]) * hidden
 
     def pair_sigma(self, size_disagreement_px: float) -> float:
         """Extra disparity σ (pixels) of a stereo pair whose two silhouettes disagree in size.
@@ -645,6 +661,9 @@ def stereo_estimate(det_left: Detection, det_right: Detection, rig: StereoRig,
                               noise, fruit)
         if edge is not None:
             return edge
+        # no usable edges: the centres' disparity carries the two fits' errors, the more so the
+        # more of an outline is hidden (fallback_gain), split between the columns like the pair term
+        s_pair = math.hypot(s_pair, noise.fallback_sigma(det_left, det_right) / math.sqrt(2.0))
     stereo_sigma = np.array([math.hypot(sl, s_pair), math.hypot(sr, s_pair), sv])
     if triangulation == "midpoint":
         p = p_mid

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pipeline.edge_disparity import silhouette_edge_disparity
-from pipeline.estimate import FruitModel, rectified_rig, size_disagreement_px, stereo_estimate
+from pipeline.estimate import FruitModel, NoiseModel, rectified_rig, size_disagreement_px, stereo_estimate
 from pipeline.perceive import PerceptionConfig
 from pipeline.rig import thesis_rig
 from pipeline.silhouette import ellipsoid_detection
@@ -98,9 +98,27 @@ def test_exact_pair_gives_the_centre_either_way(rig):
     assert np.linalg.norm(by_edges.p - centre) < 1e-5 and np.linalg.norm(by_centres.p - centre) < 1e-6
     # edges that agree exactly: the disparity's σ is the floor, the right column adds the left's
     assert by_edges.stereo_sigma_px[1] == pytest.approx(np.hypot(by_edges.stereo_sigma_px[0], 0.2))
-    # without outline points (or edges that disagree) the centres' disparity is used
+    # without outline points (or edges that disagree) the centres' disparity is used; with
+    # NoiseModel.fallback_gain its σ carries the two fits' errors
     no_outline = [dataclasses.replace(d, boundary=np.zeros((0, 2))) for d in (dl, dr)]
-    assert stereo_estimate(*no_outline, rig, fruit=SPHERE).stereo_rho is None
+    fallback = stereo_estimate(*no_outline, rig, fruit=SPHERE, noise=NoiseModel(fallback_gain=1.0))
+    assert fallback.stereo_rho is None and np.linalg.norm(fallback.p - centre) < 1e-6
+    plain = stereo_estimate(*no_outline, rig, fruit=SPHERE, noise=NoiseModel(fallback_gain=0.0))
+    np.testing.assert_allclose(plain.stereo_sigma_px, by_centres.stereo_sigma_px)
+    extra = np.hypot(fallback.stereo_sigma_px[0], fallback.stereo_sigma_px[1]) ** 2 - np.hypot(
+        plain.stereo_sigma_px[0], plain.stereo_sigma_px[1]) ** 2
+    # … in proportion to the hidden share of the less visible outline: none for these whole fruit
+    assert extra == pytest.approx(0.0, abs=1e-9)
+    half_hidden = [dataclasses.replace(d, visible_fraction=v) for d, v in zip(no_outline, (0.8, 0.5))]
+    plain = stereo_estimate(*half_hidden, rig, fruit=SPHERE, noise=NoiseModel(fallback_gain=0.0))
+    fallback = stereo_estimate(*half_hidden, rig, fruit=SPHERE, noise=NoiseModel(fallback_gain=1.0))
+    extra = np.hypot(*fallback.stereo_sigma_px[:2]) ** 2 - np.hypot(*plain.stereo_sigma_px[:2]) ** 2
+    mean_major = 0.5 * (dl.semi_axes[0] + dr.semi_axes[0])
+    assert np.sqrt(extra) == pytest.approx(1.0 * mean_major * 0.5)
+    assert np.linalg.norm(fallback.p - plain.p) == 0.0  # only σ changes
+    # off by default
+    np.testing.assert_allclose(stereo_estimate(*half_hidden, rig, fruit=SPHERE).stereo_sigma_px, plain.stereo_sigma_px)
+    assert fallback.stereo_sigma_px[2] == plain.stereo_sigma_px[2]  # the row is measured as before
 
 
 def test_outlines_without_shared_rows_give_none(rig):
