@@ -93,24 +93,31 @@ def refine_circles(points: np.ndarray, weights: np.ndarray):
     -------
     centres (H, 2), radii (H,); NaN where fewer than 3 points or degenerate.
     """
-    x, y = points[:, 0], points[:, 1]
+    # centred coordinates keep the normal equations well conditioned (pixel coordinates in the
+    # hundreds square to sums that nearly cancel)
+    mean = points.mean(axis=0) if len(points) else np.zeros(2)
+    x, y = points[:, 0] - mean[0], points[:, 1] - mean[1]
     z = x * x + y * y
     feats = np.column_stack([x * x, x * y, x, y * y, y, np.ones_like(x), x * z, y * z, z])
     s = weights @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
-    A = np.empty((len(weights), 3, 3))
-    A[:, 0] = s[:, [0, 1, 2]]
-    A[:, 1] = s[:, [1, 3, 4]]
-    A[:, 2] = s[:, [2, 4, 5]]
-    b = -s[:, [6, 7, 8]]
-    ok = (s[:, 5] >= 3) & (np.abs(np.linalg.det(A)) > 1e-9)
-    sol = np.full((len(weights), 3), np.nan)
-    if ok.any():
-        sol[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
+    a, b, c, d, e, n = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4], s[:, 5]
+    r0, r1, r2 = -s[:, 6], -s[:, 7], -s[:, 8]
+    # the symmetric 3 × 3 normal equations [[a b c] [b d e] [c e n]] solved by cofactors: one
+    # pass of elementwise arithmetic over all hypotheses, cheaper than batched LAPACK calls
+    c00, c01, c02 = d * n - e * e, c * e - b * n, b * e - c * d
+    c11, c12, c22 = a * n - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    ok = (n >= 3) & (np.abs(det) > 1e-9)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
+        sol = np.column_stack([(c00 * r0 + c01 * r1 + c02 * r2) * inv,
+                               (c01 * r0 + c11 * r1 + c12 * r2) * inv,
+                               (c02 * r0 + c12 * r1 + c22 * r2) * inv])
     D, E, F = sol.T
     centres = np.column_stack([-D / 2, -E / 2])
     with np.errstate(invalid="ignore"):
         radii = np.sqrt(centres[:, 0] ** 2 + centres[:, 1] ** 2 - F)
-    return centres, radii
+    return centres + mean, radii
 
 
 def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:

@@ -242,7 +242,7 @@ def _angular_coverage(points, centre, axes, angle) -> float:
     v = (-p[:, 0] * s + p[:, 1] * c) / axes[1]
     t = np.arctan2(v, u)
     bins = np.floor((t + np.pi) / (2 * np.pi) * _ANGLE_BINS).astype(int) % _ANGLE_BINS
-    return float(len(np.unique(bins)) / _ANGLE_BINS)
+    return float(np.count_nonzero(np.bincount(bins, minlength=_ANGLE_BINS)) / _ANGLE_BINS)
 
 
 def _robust_fit(points: np.ndarray, free: np.ndarray, tol: float, radius_range, iters: int, rng):
@@ -549,12 +549,14 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
 
 def _blobs_near(mask: np.ndarray, u: float, v: float, radius: float) -> np.ndarray:
     """``mask`` with only the blobs that reach into the disc (u, v, radius) (processing pixels)."""
-    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    n_labels, labels = cv2.connectedComponents(mask, connectivity=8)
     disc = np.zeros(mask.shape, np.uint8)
     cv2.circle(disc, (int(round(u)), int(round(v))), max(1, int(round(radius))), 255, -1)
-    keep = np.unique(labels[(disc > 0) & (mask > 0)])
-    keep = keep[keep > 0]
-    return np.where(np.isin(labels, keep), 255, 0).astype(np.uint8)
+    # a lookup table over the labels is much cheaper than np.isin on the whole window
+    wanted = np.zeros(n_labels, np.uint8)
+    wanted[labels[(disc > 0) & (mask > 0)]] = 255
+    wanted[0] = 0
+    return wanted[labels]
 
 
 def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:
