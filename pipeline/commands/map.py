@@ -102,7 +102,7 @@ def run(args) -> int:
     print(f"{args.db}: ingested {totals['ingested']} views ({totals['skipped']} already in the map), "
           f"{totals['observations']} observations: {totals['matched']} matched, {totals['new']} new, "
           f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged, "
-          f"{totals['ignored']} ignored, {totals['rejected']} rejected")
+          f"{totals['ignored']} ignored; {totals['rejected']} more rejected before association")
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
         print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
