@@ -53,7 +53,7 @@ def perceive_all(session, root: Path):
     noise = NoiseModel(**NOISE_OVERRIDES)
     model = detector_model()
     # the cache is keyed by what made the observations (noise model, detector settings and
-    # model): a changed detector or model must not reuse old observations
+    # model, perception's source): a changed detector or model must not reuse old observations
     config = PerceptionConfig(method="both", noise=noise, **PERCEPTION_OVERRIDES)
     from pipeline.dense import DenseConfig
 
@@ -61,6 +61,9 @@ def perceive_all(session, root: Path):
             "perception": {k: v for k, v in PERCEPTION_OVERRIDES.items() if k != "dense"},
             "dense_config": dataclasses.asdict(config.dense_config or DenseConfig()),
             "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
+    # … and by perception's code: a change that moves estimates must not reuse old ones either
+    source = Path(__file__).resolve().parents[1] / "pipeline"
+    what["code"] = hashlib.sha1(b"".join(f.read_bytes() for f in sorted(source.rglob("*.py")))).hexdigest()
     key = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
     cache = root / f".fusion_obs-{key}.pkl"
     if cache.exists():
