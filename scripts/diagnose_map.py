@@ -62,11 +62,11 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
     truth_of_fruit = {live[f].id: c for f, c in score["matched"]}
     rows = store.db.execute("SELECT action, fruit_id, reason, px, py, pz FROM observations").fetchall()
     obs_pos = np.array([r[3:] for r in rows], float).reshape(-1, 3)
-    from fusion.store import pose_from_json
-
-    cameras = {i: pose_from_json(p)[:3, 3] for i, p in store.db.execute("SELECT idx, reported_pose FROM views")}
-    used = store.db.execute("SELECT fruit_id, method, view_idx, px, py, pz FROM observations "
-                            "WHERE action IN ('new', 'match', 'move')").fetchall()
+    cameras = {v.index: v.reported_pose[:3, 3] for v in store.views()}
+    used_by = {}  # map fruit → [(method, camera centre, estimate)] of the estimates it took
+    for fid, method, view_idx, *p in store.db.execute(
+            "SELECT fruit_id, method, view_idx, px, py, pz FROM observations WHERE action IN ('new', 'match', 'move')"):
+        used_by.setdefault(fid, []).append((method, cameras[view_idx], np.array(p, float)))
 
     missed = {}
     for c, fid in enumerate(ids):
@@ -100,10 +100,9 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
         elif d[k] < OFF_M:
             cause = "mislocated real fruit"
         else:
-            own = [u for u in used if u[0] == f.id]
-            across = [_ray_distance(cameras[u[2]], np.array(u[3:], float), centres) for u in own]
+            across = [_ray_distance(camera, p, centres) for _, camera, p in used_by.get(f.id, [])]
             cause = "nothing within 9 cm, " + ("range off" if across and min(across) < 0.02 else "no fruit on its rays")
-        methods = "+".join(sorted({u[1] for u in used if u[0] == f.id})) or "none"
+        methods = "+".join(sorted({m for m, _, _ in used_by.get(f.id, [])})) or "none"
         phantoms[f.id] = f"{cause} ({methods}, {f.status})"
     n_half = len(half_visible & set(ids))
     recall = sum(1 for c in fruit_of_truth if ids[c] in half_visible) / n_half if n_half else float("nan")

@@ -53,7 +53,7 @@ def perceive_all(session, root: Path):
     noise = NoiseModel(**NOISE_OVERRIDES)
     model = detector_model()
     # the cache is keyed by what made the observations (noise model, detector settings and
-    # model, perception's source): a changed detector or model must not reuse old observations
+    # model): a changed detector or model must not reuse old observations
     config = PerceptionConfig(method="both", noise=noise, **PERCEPTION_OVERRIDES)
     from pipeline.dense import DenseConfig
 

@@ -107,6 +107,7 @@ def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path, caps
     says how many observations were left out and why, as the map records them."""
     import sqlite3
 
+    from fusion.mapper import REASONS
     from pipeline.cli import main
 
     root = canopy_root
@@ -124,7 +125,8 @@ def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path, caps
                 stored[reason.split(":")[0]] = stored.get(reason.split(":")[0], 0) + 1
             left_out = con.execute("SELECT COUNT(*) FROM observations WHERE action != 'new' AND action != 'match' "
                                    "AND action != 'move'").fetchone()[0]
-        assert sum(stored.values()) == left_out  # every observation left out has its reason
+        assert sum(stored.values()) == left_out  # every observation left out has its reason …
+        assert set(stored) <= set(REASONS)        # … and it is a documented code
         lines = [ln for ln in printed.splitlines() if ln.startswith("left out: ")]
         if stored:
             shown = {code: int(n) for n, code in (item.split() for item in lines[0][len("left out: "):].split(", "))}
