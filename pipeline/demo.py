@@ -64,8 +64,7 @@ class DemoConfig:
     scale : image scale of the simulated rig (1 = 640×480).
     method : perception method (see ``pipeline.perceive.METHODS``).
     dense : dense-stereo estimates for left detections without a stereo match
-        (``PerceptionConfig.dense``, :mod:`pipeline.dense`); off: with it, seeds 2 and 7 each
-        failed once (a fruit left, a picked fruit back in the map; docs/demo.md).
+        (``PerceptionConfig.dense``, :mod:`pipeline.dense`), as ``citrusmap map`` makes them.
     neighbour_radius_m : fruit within this distance of a picked one move when it is picked …
     displacement_m : … by a random offset of this length range (metres).
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
@@ -95,7 +94,7 @@ class DemoConfig:
     n_views: int | None = None
     scale: float = 1.0
     method: str = "best"  # stereo where a fruit is matched in both images, else statistical (as `citrusmap map`)
-    dense: bool = False  # … or first the dense stereo depth of its pixels (pipeline.dense)
+    dense: bool = True  # … or first the dense stereo depth of its pixels (pipeline.dense)
     neighbour_radius_m: float = 0.15
     displacement_m: tuple[float, float] = (0.01, 0.03)
     view_distance_m: float | None = None

@@ -22,16 +22,17 @@ silhouette looks like.  So, for such a detection:
    ``min_size_ratio`` × R (partly hidden fruit look smaller, never bigger);
 5. σ of that range: the offset's spread (the visible cap may be a side of the fruit:
    ``offset_sigma`` × R), the disparity noise (``disparity_sigma_px`` at that range) and the
-   spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ.
+   spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ
+   and a partial fit's centre error (``across_hidden_gain`` × the hidden share × R).
 
-**Status: an experiment, off by default** (``PerceptionConfig(dense=True)``, ``citrusmap map
---dense``, ``citrusmap detect --dense``). Measured on canopy seeds 1–4 and exp4 seeds 1–5
-(docs/perception.md): about half of the unmatched detections get a depth, a median 16 mm off (85 %
-within 5 cm, 87 % within 3σ, against ≈ 45 % within 5 cm for statistical estimates); the fused
-canopy map gains recall and precision (0.82 / 0.80 → 0.85 / 0.84) and depth error (0.83 → 0.75 %),
-exp4's map loses some accuracy (6.0 → 7.5 mm RMS). But in the demo (five seeds) it cost two
-failures the statistical path does not have: seed 2 left a fruit on the tree and seed 7 had a
-picked fruit come back into the map. Until that is understood it stays off.
+**Status: on in ``citrusmap map`` and the demo** (since 2026-12-13 20:30; ``--no-dense`` turns it
+off; ``PerceptionConfig(dense=True)`` in the library, ``citrusmap detect --dense`` for the CSV).
+Measured (docs/fusion.md, "Dense estimates on by default"): the fused canopy map (`best`) gains
+recall and precision (reported seeds 1–4: 0.87 / 0.84 → 0.90 / 0.88; development seeds 21–26,
+31–36: 0.831 / 0.844 → 0.853 / 0.860); exp4's map, three leaf-covered fruit, loses accuracy
+(RMS 4.3 → 6.3 mm, depth 0.23 → 0.41 %); the demo picked every fruit on five seeds with it. It
+was off before because of two demo failures (seed 2 left a fruit, seed 7 had a picked fruit come
+back) that no longer happen with the code of now.
 
 The result is an observation with ``method='dense'``: a bearing and a range, like a statistical
 one, which fusion takes as such (``fusion.graph``).  Functions here are plain: images and
@@ -108,6 +109,12 @@ class DenseConfig:
     centre_offset: float = 0.71
     offset_sigma: float = 0.4
     across_sigma: float = 0.15  # × R: floor of the σ across the ray (the bearing of a partial fit)
+    # × R × the hidden share of the outline: a partial fit's centre is off by about that much
+    # (simulated canopy seeds 21–26, 31–36: 176 dense estimates, median lateral error
+    # ≈ 0.5 × hidden × R; 0.6 puts 92 % within 3σ, the floor alone 85 %). Off (0.0) by default:
+    # it left the fused maps as they were and with it the demo left a fruit on seed 2
+    # (docs/fusion.md, "Dense estimates on by default")
+    across_hidden_gain: float = 0.0
     disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
     max_spread: float = 0.5
     min_size_ratio: float = 0.5
@@ -177,7 +184,9 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
     range_sigma = math.sqrt((config.offset_sigma * R) ** 2 + (range_m ** 2 / f_b * sd_px) ** 2 + spread ** 2 / n)
     p = axis * range_m
     bearing_sigma = float(noise.centroid_sigma(det))
-    across = math.hypot(range_m * bearing_sigma / f, config.across_sigma * R)
+    vis = float(det.visible_fraction) if math.isfinite(det.visible_fraction) else 0.0
+    hidden = 1.0 - min(1.0, max(0.0, vis))
+    across = math.hypot(range_m * bearing_sigma / f, max(config.across_sigma, config.across_hidden_gain * hidden) * R)
     cov = ray_covariance(axis, range_sigma, across)
     return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=across * f / range_m,
                          range_m=range_m, range_sigma_m=range_sigma)

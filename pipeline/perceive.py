@@ -50,9 +50,9 @@ class PerceptionConfig:
     dense : on a stereo rig, a left detection with no stereo observation also gets one from the
         dense stereo depth of its own pixels, ``method='dense'`` (:mod:`pipeline.dense`), when
         enough of them have a depth; with ``method='best'`` it takes the statistical one's place.
-        Off by default (an experiment: better canopy maps, but two demo failures; see
-        :mod:`pipeline.dense`); ``--dense`` of ``citrusmap map`` / ``detect`` turns it on. Costs
-        ≈ 50 ms a pair (half-scale SGBM).
+        Off here by default (plain perception); ``citrusmap map`` and the demo turn it on (their
+        ``--no-dense`` / ``DemoConfig.dense`` turn it off), ``citrusmap detect --dense`` writes
+        such rows. Costs ≈ 50 ms a pair (half-scale SGBM).
     dense_config : :class:`pipeline.dense.DenseConfig`.
     """
 

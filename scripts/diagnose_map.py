@@ -143,7 +143,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--method", default="best", choices=("best", "stereo", "statistical"))
-    ap.add_argument("--dense", action="store_true", help="perception with the opt-in dense-stereo estimates")
+    ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per missed fruit and phantom")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))

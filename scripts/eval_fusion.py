@@ -261,7 +261,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="stereo,statistical,best")
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
-    ap.add_argument("--dense", action="store_true", help="perception with the opt-in dense-stereo estimates")
+    ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
     ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
                     "'{\"stereo_disparity\": \"centres\"}'")
     ap.add_argument("--exact-measurements", action="store_true",

@@ -1,4 +1,4 @@
-"""Dense stereo depth of a detection's own pixels (pipeline.dense), an opt-in of perception."""
+"""Dense stereo depth of a detection's own pixels (pipeline.dense): on in `citrusmap map` and the demo."""
 import numpy as np
 import pytest
 
@@ -57,9 +57,43 @@ def test_dense_estimate_of_visible_fruit_is_near_the_truth(view):
                           config, config.scale) is None
 
 
+def test_dense_sigma_across_the_ray_grows_with_the_hidden_outline(view):
+    """A partly hidden fruit's fitted centre is off by about half the hidden share × R, whatever
+    its depth: with ``across_hidden_gain`` (opt-in) the dense estimate's σ across the ray says so,
+    its range and centre stay."""
+    from dataclasses import replace
+
+    from pipeline.detect import detect_fruits
+
+    rig, v, left, right, truth = view
+    dets, mask = detect_fruits(left, rig.left, load_model("sim"), return_mask=True)
+    rect = rectified_rig(rig)
+    config = DenseConfig(across_hidden_gain=0.6)
+    depth = depth_for_pair(left, right, rect, config)
+    R = float(np.mean(DEFAULT_FRUIT.semi_axes))
+
+    def across(est):
+        u = est.p / np.linalg.norm(est.p)
+        return float(np.sqrt((np.trace(est.cov) - u @ est.cov @ u) / 2))
+
+    checked = 0
+    for d in dets:
+        half = replace(d, visible_fraction=0.4)
+        plain = dense_estimate(half, mask, depth, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE,
+                               replace(config, across_hidden_gain=0.0), config.scale)
+        wide = dense_estimate(half, mask, depth, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
+        if plain is None:
+            continue
+        checked += 1
+        assert np.allclose(wide.p, plain.p) and wide.range_sigma_m == plain.range_sigma_m
+        assert across(wide) >= config.across_hidden_gain * 0.6 * R - 1e-9  # 60 % of the outline hidden
+        assert across(plain) < across(wide)
+    assert checked >= 1
+
+
 def test_perception_adds_dense_observations_where_stereo_failed(view):
     """With every stereo match refused, `dense` gives each detection a dense observation too
-    ('both') or instead of its statistical one ('best'); off by default."""
+    ('both') or instead of its statistical one ('best'); off by default in the library."""
     rig, v, left, right, truth = view
     model = load_model("sim")
     no_match = MatchGates(row_px=-1.0)
@@ -101,9 +135,9 @@ def canopy_root(tmp_path_factory):
     return _simulated(tmp_path_factory, "canopy", 3, 2)
 
 
-def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path, capsys):
-    """`citrusmap map --dense` asks perception for dense estimates (canopy fruit the right camera
-    cannot match); without it there are none.  Either way the map holds fruit, and the summary
+def test_map_command_uses_dense_estimates_unless_told_not_to(canopy_root, tmp_path, capsys):
+    """`citrusmap map` asks perception for dense estimates (canopy fruit the right camera cannot
+    match); with `--no-dense` there are none.  Either way the map holds fruit, and the summary
     says how many observations were left out and why, as the map records them."""
     import sqlite3
 
@@ -112,13 +146,13 @@ def test_map_command_uses_dense_estimates_when_asked(canopy_root, tmp_path, caps
 
     root = canopy_root
     methods = {}
-    for flag in (["--dense"], []):
+    for flag in ([], ["--no-dense"]):
         db = tmp_path / f"m{len(flag)}.sqlite"
         capsys.readouterr()
         assert main(["map", str(root), "--db", str(db), "--no-cloud", *flag]) == 0
         printed = capsys.readouterr().out
         with sqlite3.connect(db) as con:
-            methods[bool(flag)] = {m for (m,) in con.execute("SELECT DISTINCT method FROM observations")}
+            methods[not flag] = {m for (m,) in con.execute("SELECT DISTINCT method FROM observations")}
             assert con.execute("SELECT COUNT(*) FROM fruits").fetchone()[0] >= 3
             stored = {}
             for (reason,) in con.execute("SELECT reason FROM observations WHERE reason IS NOT NULL"):

@@ -12,13 +12,15 @@ DESCRIPTION = (
 
 
 def add_arguments(parser) -> None:
+    import argparse
+
     parser.add_argument("session", metavar="SESSION", help="session folder (with session.yaml)")
     parser.add_argument("--db", required=True, metavar="FILE", help="map file (SQLite), created if absent")
     parser.add_argument("--method", default="both", choices=["stereo", "statistical", "both"],
                         help="per-view 3D estimate fed to the graph")
-    parser.add_argument("--dense", action="store_true",
+    parser.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
                         help="dense-stereo estimates for detections without a stereo match, before the statistical "
-                             "ones (pipeline.dense; experimental)")
+                             "ones (pipeline.dense; --no-dense: the statistical estimate alone)")
     parser.add_argument("--views", default=None, metavar="FIRST:LAST",
                         help="only views FIRST..LAST (0-based positions in session.yaml, LAST included; "
                              "either side may be empty)")
@@ -67,8 +69,8 @@ def run(args) -> int:
     name = args.session_name or Path(args.session).resolve().name
     views = [session.views[i] for i in parse_view_range(args.views, len(session.views))]
     perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
-    # with --dense, a detection without a stereo match gets the dense stereo depth of its own
-    # pixels where the right image has it, before the statistical estimate (pipeline.dense)
+    # a detection without a stereo match gets the dense stereo depth of its own pixels where the
+    # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
     config = PerceptionConfig(method=perception_method, dense=args.dense)
     model = model_for_session(session.root, args.model)
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
