@@ -52,7 +52,7 @@ class PerceptionConfig:
         enough of them have a depth; with ``method='best'`` it takes the statistical one's place.
         Off here by default (plain perception); ``citrusmap map`` and the demo turn it on (their
         ``--no-dense`` / ``DemoConfig.dense`` turn it off), ``citrusmap detect --dense`` writes
-        such rows. Costs ≈ 50 ms a pair (half-scale SGBM).
+        such rows. Costs ≈ 80 ms a pair (half-scale SGBM; docs/benchmarks.md).
     dense_config : :class:`pipeline.dense.DenseConfig`.
     """
 
