@@ -159,13 +159,20 @@ def test_map_command_uses_dense_estimates_unless_told_not_to(canopy_root, tmp_pa
                 stored[reason.split(":")[0]] = stored.get(reason.split(":")[0], 0) + 1
             left_out = con.execute("SELECT COUNT(*) FROM observations WHERE action != 'new' AND action != 'match' "
                                    "AND action != 'move'").fetchone()[0]
+            n_stored = con.execute("SELECT COUNT(*) FROM observations").fetchone()[0]
         assert sum(stored.values()) == left_out  # every observation left out has its reason …
         assert set(stored) <= set(REASONS)        # … and it is a documented code
         lines = [ln for ln in printed.splitlines() if ln.startswith("left out: ")]
+        not_finite = 0
         if stored:
             shown = {code: int(n) for n, code in (item.split() for item in lines[0][len("left out: "):].split(", "))}
-            shown.pop("not_finite", None)  # counted, but a non-finite observation cannot be stored
+            not_finite = shown.pop("not_finite", 0)  # counted, but a non-finite observation cannot be stored
             assert shown == stored
         else:
             assert not lines
+        # the estimators' counts add up to what the map stored (and the non-finite ones it could not)
+        line = next(ln for ln in printed.splitlines() if ln.startswith("estimates: "))
+        estimates = {m: int(n) for n, m in (item.split() for item in line[len("estimates: "):].split(", "))}
+        assert sum(estimates.values()) == n_stored + not_finite
+        assert ("dense" in estimates) == (not flag)
     assert "dense" in methods[True] and "dense" not in methods[False]

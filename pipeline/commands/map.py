@@ -76,6 +76,7 @@ def run(args) -> int:
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
               "absorbed": 0, "merged": 0, "ignored": 0, "rejected": 0}
     reasons: dict[str, int] = {}
+    methods: dict[str, int] = {}  # which estimator made each observation perception gave fusion
     update_s = []
     ingested_ids = []
     with MapStore(args.db) as store:
@@ -85,6 +86,8 @@ def run(args) -> int:
                 totals["skipped"] += 1
                 continue
             observations = perceive_view(view, session.rig, model, config).observations
+            for o in observations:
+                methods[o.method] = methods.get(o.method, 0) + 1
             r = mapper.ingest(view, observations)
             ingested_ids.append(view.id)
             totals["ingested"] += 1
@@ -105,6 +108,8 @@ def run(args) -> int:
           f"{totals['observations']} observations: {totals['matched']} matched, {totals['new']} new, "
           f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged, "
           f"{totals['ignored']} ignored; {totals['rejected']} more rejected before association")
+    if methods:
+        print("estimates: " + ", ".join(f"{methods[m]} {m}" for m in ("stereo", "dense", "statistical") if m in methods))
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
         print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
