@@ -18,6 +18,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate, STEREO_DISPARITIES,
@@ -198,7 +199,11 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
         return obs
     dconf = config.dense_config or DenseConfig()
     rect = rectified_rig(rig)  # cached per rig
-    depth = depth_for_pair(left_bgr, right_bgr, rect, dconf)
+    try:
+        depth = depth_for_pair(left_bgr, right_bgr, rect, dconf)
+    except cv2.error as exc:  # images SGBM cannot take (types or sizes that differ): no dense estimates
+        log.debug("view %s: no dense depth: %s", view_id, exc)
+        return obs
     dense = {}
     for i in todo:
         try:

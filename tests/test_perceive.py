@@ -133,6 +133,19 @@ def test_bad_images_give_empty_results(rig, orange_model, kind):
     assert res.observations == []
 
 
+@pytest.mark.parametrize("kind", ["float", "smaller"])
+def test_dense_estimates_skip_a_right_image_sgbm_cannot_take(rig, orange_model, kind):
+    """A right image of another type or size than the left: the left's estimates still come, with
+    no dense ones and no exception."""
+    left, _ = draw_pair(rig, FRUITS)
+    _, right = draw_pair(rig, FRUITS[:2])  # the third fruit has no right match: a dense estimate is tried
+    right = right.astype(np.float32) if kind == "float" else right[:240, :320].copy()
+    res = perceive_images("v", left, right, rig, np.eye(4), orange_model,
+                          PerceptionConfig(method="best", fruit=SPHERE, dense=True))
+    assert len(res.observations) == len(res.left_detections) == 3
+    assert all(o.method != "dense" for o in res.observations)
+
+
 @pytest.fixture(scope="module")
 def small_session(tmp_path_factory):
     sim = pytest.importorskip("pipeline.sim")
