@@ -190,31 +190,47 @@ def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | 
 
 def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config) -> list[Observation]:
     """``obs`` plus a dense-stereo observation for each left detection with no stereo one (in
-    detection order; with method 'best' it replaces that detection's statistical one)."""
+    detection order; with method 'best' it replaces that detection's statistical one).
+
+    With ``DenseConfig.stereo_check_m``, a detection whose stereo range and dense range differ by
+    more than that loses all its observations: one of the two is a wrong left–right match or a
+    wrong depth, and the detection cannot tell which (docs/fusion.md, "Dense estimates on by
+    default").
+    """
     from .dense import DenseConfig, dense_estimate, depth_for_pair
 
-    stereo = {o.det_id for o in obs if o.method == "stereo"}
-    todo = [i for i in range(len(left)) if i not in stereo]
+    dconf = config.dense_config or DenseConfig()
+    check = dconf.stereo_check_m is not None
+    stereo = {o.det_id: o for o in obs if o.method == "stereo"}
+    todo = [i for i in range(len(left)) if check or i not in stereo]
     if not todo:
         return obs
-    dconf = config.dense_config or DenseConfig()
     rect = rectified_rig(rig)  # cached per rig
     try:
         depth = depth_for_pair(left_bgr, right_bgr, rect, dconf)
     except cv2.error as exc:  # images SGBM cannot take (types or sizes that differ): no dense estimates
         log.debug("view %s: no dense depth: %s", view_id, exc)
         return obs
-    dense = {}
+    dense, conflict = {}, set()
     for i in todo:
         try:
             est = dense_estimate(left[i], lmask, depth, rect, rig, config.fruit, config.noise, dconf, dconf.scale)
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.debug("view %s: dense estimate of detection %d failed: %s", view_id, i, exc)
             continue
-        if est is not None and _valid(est):
-            dense[i] = _observation(view_id, i, "dense", left[i], None, est, world_T_left)
+        if est is None or not _valid(est):
+            continue
+        if i in stereo:  # only checked against
+            if abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m) > dconf.stereo_check_m:
+                conflict.add(i)
+                log.debug("view %s: detection %d left out: stereo and dense ranges differ by %.3f m", view_id, i,
+                          abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m))
+            continue
+        dense[i] = _observation(view_id, i, "dense", left[i], None, est, world_T_left)
     out = []
     for o in obs:
+        if o.det_id in conflict:
+            continue
         d = dense.pop(o.det_id, None) if o.method == "statistical" else None
         if d is None or config.method != "best":
             out.append(o)

@@ -111,6 +111,30 @@ def test_perception_adds_dense_observations_where_stereo_failed(view):
     assert not [o for o in off.observations if o.method == "dense"]
 
 
+def test_a_stereo_range_the_dense_depth_contradicts_is_left_out(view):
+    """With ``DenseConfig.stereo_check_m`` (opt-in), stereo ranges that agree with the dense depth
+    of their detection's pixels stay; one moved 10 cm along its ray (a wrong left–right match)
+    takes its detection's observations with it; without the check it stays."""
+    from dataclasses import replace
+
+    from pipeline.perceive import _with_dense
+
+    rig, v, left, right, truth = view
+    config = PerceptionConfig(method="best", dense=True, keep_masks=True, dense_config=DenseConfig(stereo_check_m=0.06))
+    res = perceive_images(v.id, left, right, rig, v.world_T_left, load_model("sim"), config)
+    stereo = [o for o in res.observations if o.method == "stereo"]
+    assert len(stereo) >= len(truth) - 1  # whole fruit: matched, and their ranges agree
+    wrong = stereo[0]
+    r = float(np.linalg.norm(wrong.p_left))
+    doctored = [replace(o, p_left=o.p_left * (r + 0.10) / r) if o is wrong else o for o in res.observations]
+    args = (v.id, doctored, res.left_detections, res.left_mask, left, right, rig, v.world_T_left)
+    kept = _with_dense(*args, config)
+    assert wrong.det_id not in {o.det_id for o in kept}
+    assert {o.det_id for o in kept} == {o.det_id for o in res.observations} - {wrong.det_id}
+    unchecked = replace(config, dense_config=DenseConfig(stereo_check_m=None))
+    assert wrong.det_id in {o.det_id for o in _with_dense(*args, unchecked)}
+
+
 def test_mapper_takes_dense_over_statistical_for_one_detection(view, tmp_path):
     from fusion.mapper import Mapper
     from fusion.store import MapStore
