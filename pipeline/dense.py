@@ -23,7 +23,8 @@ silhouette looks like.  So, for such a detection:
 5. σ of that range: the offset's spread (the visible cap may be a side of the fruit:
    ``offset_sigma`` × R), the disparity noise (``disparity_sigma_px`` at that range) and the
    spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ
-   and a partial fit's centre error (``across_hidden_gain`` × the hidden share × R).
+   and a floor (``across_sigma`` × R, or opt-in ``across_hidden_gain`` × the hidden share × R
+   when that is more).
 
 **Status: on in ``citrusmap map`` and the demo** (since 2026-12-13 20:30; ``--no-dense`` turns it
 off; ``PerceptionConfig(dense=True)`` in the library, ``citrusmap detect --dense`` for the CSV).
@@ -191,8 +192,7 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
     range_sigma = math.sqrt((config.offset_sigma * R) ** 2 + (range_m ** 2 / f_b * sd_px) ** 2 + spread ** 2 / n)
     p = axis * range_m
     bearing_sigma = float(noise.centroid_sigma(det))
-    vis = float(det.visible_fraction) if math.isfinite(det.visible_fraction) else 0.0
-    hidden = 1.0 - min(1.0, max(0.0, vis))
+    hidden = noise.hidden_share(det)
     across = math.hypot(range_m * bearing_sigma / f, max(config.across_sigma, config.across_hidden_gain * hidden) * R)
     cov = ray_covariance(axis, range_sigma, across)
     return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=across * f / range_m,

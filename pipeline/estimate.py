@@ -127,12 +127,16 @@ class NoiseModel:
     RESIDUAL_FLOOR_PX = 0.25  # the occlusion term never vanishes (an exact outline with half of it hidden)
 
     @staticmethod
-    def _terms(det: Detection) -> tuple[float, float, float]:
+    def hidden_share(det: Detection) -> float:
+        """1 − the detection's visible fraction, clipped to [0, 1] (a non-finite one: all hidden)."""
         vis = float(det.visible_fraction)
-        vis = min(1.0, max(0.0, vis)) if math.isfinite(vis) else 0.0
+        return 1.0 - (min(1.0, max(0.0, vis)) if math.isfinite(vis) else 0.0)
+
+    @staticmethod
+    def _terms(det: Detection) -> tuple[float, float, float]:
         res = float(det.fit_residual)
         res = max(0.0, res) if math.isfinite(res) else 1.0
-        return 1.0 - vis, res, float(det.semi_axes[0])
+        return NoiseModel.hidden_share(det), res, float(det.semi_axes[0])
 
     def _sigma(self, det: Detection, base, gain, occ, power, rpower) -> float:
         hidden, res, major = self._terms(det)
@@ -151,7 +155,7 @@ class NoiseModel:
         """Extra disparity σ (pixels) of a pair whose disparity comes from its two centres, not
         from shared edges: ``fallback_gain`` × mean semi-major axis × (1 − the smaller visible
         fraction)."""
-        hidden = max(self._terms(det_left)[0], self._terms(det_right)[0])
+        hidden = max(self.hidden_share(det_left), self.hidden_share(det_right))
         return self.fallback_gain * 0.5 * float(det_left.semi_axes[0] + det_right.semi_axes[0]) * hidden
 
     def pair_sigma(self, size_disagreement_px: float) -> float:

@@ -221,10 +221,10 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
         if est is None or not _valid(est):
             continue
         if i in stereo:  # only checked against
-            if abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m) > dconf.stereo_check_m:
+            gap = abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m)
+            if gap > dconf.stereo_check_m:
                 conflict.add(i)
-                log.debug("view %s: detection %d left out: stereo and dense ranges differ by %.3f m", view_id, i,
-                          abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m))
+                log.debug("view %s: detection %d left out: stereo and dense ranges differ by %.3f m", view_id, i, gap)
             continue
         dense[i] = _observation(view_id, i, "dense", left[i], None, est, world_T_left)
     out = []
