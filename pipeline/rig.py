@@ -6,6 +6,7 @@
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -192,8 +193,14 @@ def load_calibration(path: str | Path) -> StereoRig:
         raise CalibrationError(f"{path}: calibration file not found")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file ({exc.msg.strip()})") from None
+    except (cv2.error, SystemError) as exc:
+        # OpenCV 5's binding wraps the parser's cv2.error in a SystemError
+        cause = exc if isinstance(exc, cv2.error) else exc.__cause__
+        why = (cause.msg if isinstance(cause, cv2.error) else str(exc)).strip()
+        # the parser puts 'file(line): what' where the function name would go
+        where = re.search(r"in function '(.*)'$", why, re.S)
+        why = where.group(1) if where else why
+        raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file ({why})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")
     try:

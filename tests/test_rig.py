@@ -53,6 +53,15 @@ def test_bad_calibration_names_key(tmp_path):
         load_calibration(path)
 
 
+def test_unparsable_calibration_is_a_clean_error(tmp_path):
+    # OpenCV 5 raises a SystemError (wrapping its parser's cv2.error) for broken YAML
+    path = tmp_path / "calibration.yaml"
+    save_calibration(thesis_rig(), path)
+    path.write_text(path.read_text().replace("data: [", "data: [ [", 1))
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: not a readable OpenCV FileStorage file \(.*\)"):
+        load_calibration(path)
+
+
 def test_project_and_back_project():
     rig = thesis_rig()
     rng = np.random.default_rng(0)
