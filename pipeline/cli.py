@@ -55,6 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     except CitrusmapError as exc:
         print(f"citrusmap {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a folder that cannot be made, a file that cannot be written
+        where = exc.filename if exc.filename is not None else "file system"
+        print(f"citrusmap {args.command}: error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"citrusmap {args.command}: interrupted", file=sys.stderr)
         return 130

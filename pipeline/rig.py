@@ -236,6 +236,8 @@ def save_calibration(rig: StereoRig, path: str | Path, extra: dict | None = None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: cannot be written")
     try:
         fs.write("image_width", int(rig.left.width))
         fs.write("image_height", int(rig.left.height))

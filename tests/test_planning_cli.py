@@ -44,3 +44,10 @@ def test_cli_plan_bad_start_is_clean_error(tmp_path, capsys):
     assert rc == 2
     assert "--start" in capsys.readouterr().err
     assert main(["plan", "--db", str(tmp_path / "missing.sqlite"), "-o", str(tmp_path / "p.json")]) == 2
+
+
+def test_cli_unwritable_outputs_are_clean_errors(tmp_path, capsys):
+    db = tmp_path / "map.sqlite"
+    _write_map(db, make_canopy(3, seed=1))
+    assert main(["plan", "--db", str(db), "-o", str(tmp_path / "no" / "p.json")]) == 2
+    assert "folder" in capsys.readouterr().err and not (tmp_path / "no").exists()

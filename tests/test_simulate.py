@@ -211,6 +211,17 @@ def test_refuses_non_empty_folder_and_overwrites(tmp_path):
     assert len(load_session(out).views) == 1
 
 
+def test_output_folder_that_cannot_be_made_is_a_clean_error(tmp_path, capsys):
+    from pipeline.cli import main
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main(["simulate", "--scenario", "exp3", "--views", "1", "--scale", "0.25",
+                 "--out", str(blocker / "s")]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {blocker / 's'}" in err and "Not a directory" in err and "Traceback" not in err
+
+
 def test_picking_edits_and_append_view(tmp_path):
     spec = build_scenario("canopy", 5, n_views=2, scale=0.25)
     root = simulate_session("canopy", 5, tmp_path / "s", n_views=2, scale=0.25)

@@ -53,6 +53,8 @@ def run(args) -> int:
     start, drop = point("start", args.start), point("drop", args.drop)
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
+    if not Path(args.output).resolve().parent.is_dir():  # before the planning, not after it
+        raise PlanningInputError(f"-o {args.output}: folder {Path(args.output).parent} does not exist")
     for name, v in (("ee-radius", args.ee_radius), ("approach-distance", args.approach_distance)):
         if not v > 0:
             raise PlanningInputError(f"--{name} {v}: must be > 0")
