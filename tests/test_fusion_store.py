@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -175,3 +176,17 @@ def test_sigkill_during_ingest_keeps_committed_views(tmp_path):
         fb = {f.id: f.position for f in b.fruits(include_lost=True)}
         assert fa.keys() == fb.keys() and len(a.views()) == len(b.views()) == 12
         assert max(np.linalg.norm(fa[k] - fb[k]) for k in fa) < 1e-3
+
+
+def test_view_range_of_the_map_command():
+    from pipeline.commands.map import parse_view_range
+    from pipeline.errors import CitrusmapError
+
+    assert parse_view_range(None, 8) == range(8)
+    assert parse_view_range("2:4", 8) == range(2, 5) and parse_view_range("3", 8) == range(3, 4)
+    assert parse_view_range(":2", 8) == range(0, 3) and parse_view_range("5:", 8) == range(5, 8)
+    assert parse_view_range("6:99", 8) == range(6, 8)  # views still to come: what is there so far
+    for text, says in (("5:2", "LAST (2) is before FIRST (5)"), ("8:9", "views 0..7"), ("-1:2", "views 0..7"),
+                       ("a:b", "expected FIRST:LAST")):
+        with pytest.raises(CitrusmapError, match=re.escape(says)):
+            parse_view_range(text, 8)

@@ -50,7 +50,9 @@ def parse_view_range(text: str | None, n: int) -> range:
             raise ValueError
     except ValueError:
         raise CitrusmapError(f"--views {text!r}: expected FIRST:LAST with integers, e.g. 0:7") from None
-    if first < 0 or last < first or first >= n:
+    if last < first:
+        raise CitrusmapError(f"--views {text!r}: LAST ({last}) is before FIRST ({first})")
+    if first < 0 or first >= n:
         raise CitrusmapError(f"--views {text!r}: the session has views 0..{n - 1}")
     return range(first, min(last, n - 1) + 1)
 
