@@ -120,8 +120,8 @@ class DenseConfig:
     # its observations (a wrong left–right match, or a wrong depth); None: not checked. On
     # development canopy seeds 21–26, all 28 stereo estimates > 5 cm off that had a dense one
     # differed by > 4 cm, against 9 of the 279 within 2 cm of their fruit (25 and 7 at > 6 cm).
-    # Off by default: 0.06 raised the maps' precision 1–3 points, but the demo left f02 on seed 2
-    # with it (docs/fusion.md, "Dense estimates on by default")
+    # Off by default: 0.06 raised the maps' precision 1–3 points, but over 16 demo seeds it left a
+    # fruit on the tree on three, the default on one (docs/fusion.md, "Dense estimates on by default")
     stereo_check_m: float | None = None
     disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
     max_spread: float = 0.5
