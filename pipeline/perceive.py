@@ -55,6 +55,11 @@ class PerceptionConfig:
         ``--no-dense`` / ``DemoConfig.dense`` turn it off), ``citrusmap detect --dense`` writes
         such rows. Costs ≈ 80 ms a pair (half-scale SGBM; docs/benchmarks.md).
     dense_config : :class:`pipeline.dense.DenseConfig`.
+    max_size_ratio : a detection with a measured range (stereo, or dense) whose silhouette is
+        more than this many times wider than the largest fruit of the size prior at that range
+        loses all its observations: it is a clump of fruit under one ellipse, not one fruit
+        (whole fruit of the canopy scenario stay below 1.16, and thesis scenes below 1.07).
+        None: no check.
     """
 
     method: str = "both"
@@ -70,6 +75,7 @@ class PerceptionConfig:
     keep_masks: bool = False
     dense: bool = False
     dense_config: Any = None
+    max_size_ratio: float | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -185,7 +191,37 @@ def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | 
     obs, matches = estimate_view(view_id, left, right, rig, world_T_left, config)
     if want_dense and lmask is not None:
         obs = _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config)
+    if config.max_size_ratio is not None:
+        obs = _without_oversized(obs, rig, config.fruit, config.max_size_ratio)
     return ViewResult(view_id, obs, left, right, lmask if config.keep_masks else None, rmask, matches)
+
+
+def _without_oversized(obs: list[Observation], rig: StereoRig, fruit: FruitModel, max_ratio: float
+                       ) -> list[Observation]:
+    """``obs`` without the detections whose silhouette is too big for their measured range.
+
+    The measured range is the stereo observation's (else the dense one's); the silhouette's size
+    is the wider half-angle of its cone, against asin(R / range) for the prior's equatorial R,
+    compared as tangents (the ratio of image radii on the optical axis).
+    """
+    import math
+
+    from .estimate import detection_cone
+
+    measured = {}
+    for o in obs:
+        if o.method in ("stereo", "dense") and (o.det_id not in measured or o.method == "stereo"):
+            measured[o.det_id] = o
+    drop = set()
+    for i, o in measured.items():
+        rng = float(np.linalg.norm(o.p_left))
+        if rng <= fruit.equatorial_radius:
+            continue
+        alpha = float(np.max(detection_cone(o.left, rig.left).half_angles))
+        expected = math.asin(fruit.equatorial_radius / rng)
+        if math.tan(alpha) / math.tan(expected) > max_ratio:
+            drop.add(i)
+    return [o for o in obs if o.det_id not in drop]
 
 
 def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config) -> list[Observation]:

@@ -55,6 +55,26 @@ def test_estimate_view_methods(rig):
     assert stat == [] and m == []
 
 
+def test_a_silhouette_too_big_for_its_measured_range_loses_its_observations(rig):
+    """With ``max_size_ratio``, a detection whose silhouette is larger than a fruit at its stereo
+    range allows (a clump of fruit under one ellipse) loses all its observations; whole fruit of
+    the prior's size keep theirs."""
+    from dataclasses import replace
+
+    from pipeline.perceive import _without_oversized
+
+    left, right = detections(rig, FRUITS)
+    obs, _ = estimate_view("v0", left, right, rig, np.eye(4), PerceptionConfig(method="both", fruit=SPHERE))
+    assert _without_oversized(obs, rig, SPHERE, 1.3) == obs
+    # one fruit's detections drawn 1.5× too big, its stereo range as before (a clump's hull)
+    clump = next(o for o in obs if o.method == "stereo")
+    big = replace(clump.left, semi_axes=1.5 * clump.left.semi_axes)
+    doctored = [replace(o, left=big) if o.det_id == clump.det_id else o for o in obs]
+    kept = _without_oversized(doctored, rig, SPHERE, 1.3)
+    assert {o.det_id for o in kept} == {o.det_id for o in obs} - {clump.det_id}
+    assert _without_oversized(doctored, rig, SPHERE, 1.6) == doctored
+
+
 def test_csv_round_trip(tmp_path, rig):
     world_T_left = look_at([0.1, -1.0, 1.2], [0.0, 0.0, 1.0])
     left, right = detections(rig, FRUITS)
