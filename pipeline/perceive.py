@@ -15,6 +15,7 @@ Methods
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,7 +23,7 @@ import cv2
 import numpy as np
 
 from .estimate import (DEFAULT_FRUIT, DEFAULT_NOISE, FruitModel, MatchGates, NoiseModel, PointEstimate, STEREO_DISPARITIES,
-                       match_detections, rectified_rig, statistical_estimate, stereo_estimate)
+                       detection_cone, match_detections, rectified_rig, statistical_estimate, stereo_estimate)
 from .frames import rotate_covariance, transform_points
 from .observation import Detection, Observation
 from .rig import StereoRig
@@ -204,10 +205,6 @@ def _without_oversized(obs: list[Observation], rig: StereoRig, fruit: FruitModel
     is the wider half-angle of its cone, against asin(R / range) for the prior's equatorial R,
     compared as tangents (the ratio of image radii on the optical axis).
     """
-    import math
-
-    from .estimate import detection_cone
-
     measured = {}
     for o in obs:
         if o.method in ("stereo", "dense") and (o.det_id not in measured or o.method == "stereo"):
