@@ -72,8 +72,8 @@ class MapperConfig:
         rejected (stored, no factor): at 20 % it cannot tell a fruit's depth from its
         neighbours', and it widens the gate so much that it matches anything.
     min_depth_m : observations closer than this to the camera (or behind it) are rejected.
-    new_statistical_min_quality : on a stereo rig, a statistical observation (no right match)
-        starts a new fruit only with at least this quality; below it, it may still match an
+    new_statistical_min_quality : on a stereo rig, a statistical or dense observation with no
+        right detection (no right match) starts a new fruit only with at least this quality; below it, it may still match an
         existing fruit.  Low-quality single-camera detections are mostly false ones (phantoms).
     move_min_quality : a fruit is moved (new epoch) only by an observation of at least this
         quality; a poorer one that fits no fruit but lies within the move radius of one is
@@ -349,7 +349,8 @@ class Mapper:
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit
-            single = stereo_rig and obs[k].method != "stereo"
+            # (a dense estimate standing in for a matched pair keeps its right detection: a pair)
+            single = stereo_rig and obs[k].method != "stereo" and obs[k].right is None
             if k in on_fruit:
                 why[k] = "on_map_fruit_image"
             elif single and obs[k].quality < cfg.new_statistical_min_quality:

@@ -123,6 +123,12 @@ class DenseConfig:
     # Off by default: 0.06 raised the maps' precision 1–3 points, but over 16 demo seeds it left a
     # fruit on the tree on three, the default on one (docs/fusion.md, "Dense estimates on by default")
     stereo_check_m: float | None = None
+    # a matched pair without usable shared edges (its disparity is its two partial fits' centres':
+    # 44 of the 49 stereo estimates > 5 cm off on development seeds 21–26) gives way to its left
+    # detection's dense estimate, which keeps the right detection (so fusion treats it as a pair).
+    # Off by default: the development maps gained recall 0.853 -> 0.864 and RMS 8.05 -> 6.95 mm,
+    # but over 16 demo seeds it left a fruit on two, the defaults on one (docs/fusion.md)
+    fallback_to_dense: bool = False
     disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
     max_spread: float = 0.5
     min_size_ratio: float = 0.5

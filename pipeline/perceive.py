@@ -225,6 +225,10 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
     """``obs`` plus a dense-stereo observation for each left detection with no stereo one (in
     detection order; with method 'best' it replaces that detection's statistical one).
 
+    With ``DenseConfig.fallback_to_dense``, a stereo observation whose disparity is its centres'
+    (no usable shared edges, hence no ``stereo_rho``) is replaced by the dense one, which keeps
+    the right detection.
+
     With ``DenseConfig.stereo_check_m``, a detection whose stereo range and dense range differ by
     more than that loses all its observations: one of the two is a wrong left–right match or a
     wrong depth, and the detection cannot tell which (docs/fusion.md, "Dense estimates on by
@@ -235,7 +239,9 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
     dconf = config.dense_config or DenseConfig()
     check = dconf.stereo_check_m is not None
     stereo = {o.det_id: o for o in obs if o.method == "stereo"}
-    todo = [i for i in range(len(left)) if check or i not in stereo]
+    # a pair whose disparity is its centres' (no usable shared edges) carries no column correlation
+    fallback = {i for i, o in stereo.items() if dconf.fallback_to_dense and o.stereo_rho is None}
+    todo = [i for i in range(len(left)) if check or i not in stereo or i in fallback]
     if not todo:
         return obs
     rect = rectified_rig(rig)  # cached per rig
@@ -244,7 +250,7 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
     except cv2.error as exc:  # images SGBM cannot take (types or sizes that differ): no dense estimates
         log.debug("view %s: no dense depth: %s", view_id, exc)
         return obs
-    dense, conflict = {}, set()
+    dense, conflict, replaced = {}, set(), {}
     for i in todo:
         try:
             est = dense_estimate(left[i], lmask, depth, rect, rig, config.fruit, config.noise, dconf, dconf.scale)
@@ -252,6 +258,9 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
             log.debug("view %s: dense estimate of detection %d failed: %s", view_id, i, exc)
             continue
         if est is None or not _valid(est):
+            continue
+        if i in fallback:
+            replaced[i] = _observation(view_id, i, "dense", left[i], stereo[i].right, est, world_T_left)
             continue
         if i in stereo:  # only checked against
             gap = abs(float(np.linalg.norm(stereo[i].p_left)) - est.range_m)
@@ -263,6 +272,9 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
     out = []
     for o in obs:
         if o.det_id in conflict:
+            continue
+        if o.method == "stereo" and o.det_id in replaced:
+            out.append(replaced[o.det_id])
             continue
         d = dense.pop(o.det_id, None) if o.method == "statistical" else None
         if d is None or config.method != "best":

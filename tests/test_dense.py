@@ -200,3 +200,55 @@ def test_map_command_uses_dense_estimates_unless_told_not_to(canopy_root, tmp_pa
         assert sum(estimates.values()) == n_stored + not_finite
         assert ("dense" in estimates) == (not flag)
     assert "dense" in methods[True] and "dense" not in methods[False]
+
+
+def _fallback_replaced(view, on: bool = True):
+    """(an edge-disparity stereo observation made a fallback pair, the observations after the dense
+    step with ``fallback_to_dense`` on or off, the stereo observations before)."""
+    from dataclasses import replace
+
+    from pipeline.perceive import _with_dense
+
+    rig, v, left, right, truth = view
+    config = PerceptionConfig(method="best", dense=True, keep_masks=True,
+                              dense_config=DenseConfig(fallback_to_dense=on))
+    res = perceive_images(v.id, left, right, rig, v.world_T_left, load_model("sim"), config)
+    stereo = [o for o in res.observations if o.method == "stereo" and o.stereo_rho is not None]
+    assert len(stereo) >= 2  # whole fruit: their pairs share silhouette edges
+    fb = stereo[0]
+    doctored = [replace(o, stereo_rho=None) if o is fb else o for o in res.observations]  # no usable edges
+    out = _with_dense(v.id, doctored, res.left_detections, res.left_mask, left, right, rig, v.world_T_left, config)
+    return fb, {o.det_id: o for o in out}, stereo
+
+
+def test_a_stereo_pair_without_usable_edges_gives_way_to_its_dense_estimate(view):
+    """With ``DenseConfig.fallback_to_dense`` (opt-in), a matched pair whose disparity is its
+    two partial fits' centres' (no usable shared edges, so no column correlation) is replaced by
+    its left detection's dense estimate, which keeps the right detection; pairs that used the
+    edges stay stereo, and with the option off the fallback pair does too."""
+    fb, out, stereo = _fallback_replaced(view)
+    assert out[fb.det_id].method == "dense" and out[fb.det_id].right is fb.right
+    assert np.linalg.norm(out[fb.det_id].p_left - fb.p_left) < 0.05  # the same fruit
+    assert all(out[o.det_id].method == "stereo" for o in stereo[1:])
+    fb, out, _ = _fallback_replaced(view, on=False)
+    assert out[fb.det_id].method == "stereo"
+
+
+def test_a_dense_estimate_of_a_matched_pair_may_start_a_fruit_at_low_quality(view, tmp_path):
+    """A single-camera observation of quality < ``new_statistical_min_quality`` starts no fruit on
+    a stereo rig; a dense estimate that stands in for a matched pair (its right detection kept) is
+    not single-camera and does."""
+    from dataclasses import replace
+
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+
+    rig, v = view[0], view[1]
+    fb, out, _ = _fallback_replaced(view)
+    pair = replace(out[fb.det_id], quality=0.3)
+    for name, obs, new in (("pair", pair, 1), ("single", replace(pair, right=None), 0)):
+        with MapStore(tmp_path / f"{name}.sqlite") as store:
+            assert Mapper(store, rig).ingest(v, [obs]).new == new, name
+            if not new:
+                reasons = {r for (r,) in store.db.execute("SELECT reason FROM observations")}
+                assert reasons == {"single_low_quality"}
