@@ -73,8 +73,9 @@ class MapperConfig:
         neighbours', and it widens the gate so much that it matches anything.
     min_depth_m : observations closer than this to the camera (or behind it) are rejected.
     new_statistical_min_quality : on a stereo rig, a statistical or dense observation with no
-        right detection (no right match) starts a new fruit only with at least this quality; below it, it may still match an
-        existing fruit.  Low-quality single-camera detections are mostly false ones (phantoms).
+        right detection (no right match) starts a new fruit only with at least this quality;
+        below it, it may still match an existing fruit.  Low-quality single-camera detections
+        are mostly false ones (phantoms).
     move_min_quality : a fruit is moved (new epoch) only by an observation of at least this
         quality; a poorer one that fits no fruit but lies within the move radius of one is
         ignored (stored, no factor).  Fits of half-hidden fruit are often 5–10 cm off (simulated

@@ -59,8 +59,8 @@ class PerceptionConfig:
     max_size_ratio : a detection with a measured range (stereo, or dense) whose silhouette is
         more than this many times wider than the largest fruit of the size prior at that range
         loses all its observations: it is a clump of fruit under one ellipse, not one fruit
-        (whole fruit of the canopy scenario stay below 1.16, and thesis scenes below 1.07).
-        None: no check.
+        (simulated canopy: of the estimates within 2 cm of a fruit 99 % are below 1.16 and none
+        above 1.3; thesis scenes stay below 1.07). None: no check.
     """
 
     method: str = "both"
