@@ -29,6 +29,7 @@ from pipeline.rig import StereoRig
 from .associate import AssociationConfig, MapCandidate, associate
 from .graph import LANDMARK_PRIOR_SIGMA, FruitGraph, GraphConfig, GraphError, ObsRecord, RigModel, \
     landmark_link_factor, landmark_prior_factor, observation_factors, pose_prior_factor, rig_model
+from .model import CENTRE_BIAS_SIGMA_M
 from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
 
 #: Why an observation was left out of the graph: the code stored in ``observations.reason`` (before
@@ -59,8 +60,15 @@ class MapperConfig:
     """Map-building policy.
 
     confirm_views : a tentative fruit is confirmed once seen in this many views …
-    confirm_quality : … or by one stereo observation of at least this quality.
-    lost_after_misses : a tentative fruit predicted visible but not seen this many times is 'lost'.
+    confirm_quality : … or by one stereo observation of at least this quality (the counting rule,
+        used when ``confirm_sigma_m`` is None).
+    confirm_sigma_m : a fruit is confirmed while its reported 3-D σ (√trace of the marginal
+        covariance plus the centre-bias floor, :data:`~fusion.model.CENTRE_BIAS_SIGMA_M`) is at most
+        this, and tentative otherwise, however many views saw it: confirmed means *placed*.  One
+        stereo view of a half-hidden fruit may place it to a centimetre, while views whose
+        single-camera ranges agree only to 5–20 cm do not.  None: the counting rule.
+    lost_after_misses : a tentative fruit seen in fewer than ``confirm_views`` views, predicted
+        visible but not seen this many times, is 'lost'.
     merge_distance_m : two fruits closer than this that were never seen in the same view are merged.
     merge_sigma_m : σ of the tight link that merges them.
     epoch_link_sigma_m : σ of the loose link from a moved fruit's old landmark to its new one.
@@ -115,6 +123,7 @@ class MapperConfig:
     move_only_after_pick: bool = True
     bearing_absorb_frac: float = 0.5
     picked_clear_radius_m: float = 0.08
+    confirm_sigma_m: float | None = None
 
 
 @dataclass
@@ -400,20 +409,25 @@ class Mapper:
                 if r is not None:
                     f.radius_sum += r
                     f.radius_n += 1
-                if f.status == "tentative" and (len(f.views) >= cfg.confirm_views or (
+                if cfg.confirm_sigma_m is None and f.status == "tentative" and (len(f.views) >= cfg.confirm_views or (
                         o.method == "stereo" and o.quality >= cfg.confirm_quality)):
                     f.status = "confirmed"
             # Missed: predicted visible, active, not seen in this view.
             for m, f in enumerate(fruit_list):
                 if assoc.visible[m] and f.status in ("tentative", "confirmed") and f.id not in touched:
                     f.n_missed += 1
-                    if f.status == "tentative" and f.n_missed >= cfg.lost_after_misses:
+                    if f.status == "tentative" and len(f.views) < cfg.confirm_views \
+                            and f.n_missed >= cfg.lost_after_misses:
                         f.status = "lost"
             self._refresh_estimates(touched.values())
             merged, merge_links = self._merge_duplicates(touched.values())
             if merge_links:
                 self.graph.update([landmark_link_factor(a, b, s) for a, b, s in merge_links], {}, {})
                 self._refresh_estimates([self.fruits[k] for k, _ in merged])
+            if cfg.confirm_sigma_m is not None:
+                for f in list(touched.values()) + [self.fruits[k] for k, _ in merged if k in self.fruits]:
+                    if f.id in self.fruits and f.status in ("tentative", "confirmed"):
+                        f.status = "confirmed" if self._localised(f) else "tentative"
             result.merged = len(merged)
             result.matched, result.moved = len(assoc.matches), len(moved)
             result.absorbed = len(assoc.absorbed)
@@ -510,6 +524,12 @@ class Mapper:
         fx = float(self.rig.left.K[0, 0])
         r = a * z / fx
         return r if np.isfinite(r) and 0.005 < r < 0.2 else None
+
+    def _localised(self, f: "_Fruit") -> bool:
+        """Whether the fruit's reported 3-D σ (marginal plus the centre-bias floor) is within
+        ``confirm_sigma_m``."""
+        var = float(np.trace(f.covariance)) + 3 * CENTRE_BIAS_SIGMA_M ** 2
+        return bool(np.sqrt(max(var, 0.0)) <= self.config.confirm_sigma_m)
 
     def _refresh_estimates(self, touched) -> None:
         """All positions from the estimate; covariances only for the fruits this view touched."""

@@ -77,9 +77,10 @@ class DemoConfig:
         seen in one view only (tentative, or lost by fusion after missed predictions) from close
         by: ``verify_views`` views aimed at it, ``verify_shift_m`` to either side, so a real fruit
         gets confirmed and picked.
-    try_unconfirmed : before leaving the tree, the arm tries once each map fruit that was seen in
-        one view only and that the close views could not confirm (not one the robot found empty,
-        and not within a fruit's width of a picked one).  An approach costs seconds; a fruit left
+    try_unconfirmed : before leaving the tree, the arm tries once each map fruit that was never
+        confirmed (under fusion's counting rule: seen in one view only) and that the close views
+        could not confirm (not one the robot found empty, and not within a fruit's width of a
+        picked one).  An approach costs seconds; a fruit left
         on the tree costs the fruit (one mostly hidden behind leaves is seen well once, if ever).
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.

@@ -555,11 +555,15 @@ class DemoRun:
         return new
 
     def last_try_candidates(self) -> list:
-        """Seen once, never confirmed, not found empty, and not overlapping a picked fruit (a
-        candidate there is most likely that fruit seen before it was picked)."""
+        """Never confirmed (tentative, or lost by fusion), not found empty, and not overlapping a
+        picked fruit (a candidate there is most likely that fruit seen before it was picked).
+
+        A fruit seen in two views stays tentative when fusion confirms by σ
+        (``MapperConfig.confirm_sigma_m``) and its σ stays wide, so this does not ask for one view.
+        """
         found_empty = set(self.result.lost)
         return [f for f in self.store.fruits(include_picked=False, include_lost=True)
-                if f.status in ("tentative", "lost") and f.n_views == 1 and f.id not in found_empty
+                if f.status in ("tentative", "lost") and f.id not in found_empty
                 and not any(np.linalg.norm(f.position - p) < 2 * f.radius for p in self.picked_places)]
 
     def start_last_tries(self) -> bool:

@@ -161,3 +161,38 @@ def test_single_camera_estimate_beside_a_picked_fruit_starts_no_fruit(tmp_path):
                 if radius is None and method == "statistical":
                     assert r.reasons == {"single_near_picked": 1}
             assert tuple(got) == expect_new, (radius, got)
+
+
+def test_confirmation_by_sigma(tmp_path):
+    """With ``confirm_sigma_m`` a fruit is confirmed when its reported σ is within it, whatever the
+    count of views: one stereo view of middling quality places a fruit to a few millimetres and
+    confirms it; two single-camera estimates from one place leave it ~6 cm deep and tentative.
+    Such a fruit, seen in two views, is not lost when later views miss it.  With
+    ``confirm_sigma_m=None`` the counting rule decides (two views, or one stereo view ≥ 0.8)."""
+    rig = thesis_rig()
+    views = _views(5)
+    stereo, _ = synthetic_observations(views[0][0], views[0][1], CENTRES[:1], rig, np.random.default_rng(30))
+    stereo = [replace(o, quality=0.5) for o in stereo]
+    wide = []  # the second fruit seen twice from the same place, range σ 8 %
+    for k, vid in enumerate(("a", "b")):
+        obs, _ = synthetic_observations(replace(views[1][0], id=vid), views[1][1], CENTRES[1:2], rig,
+                                        np.random.default_rng(31 + k), method="statistical", range_rel_sigma=0.08)
+        wide.append((replace(views[1][0], id=vid), [replace(o, quality=0.9) for o in obs]))
+    for sigma, expect in ((0.03, ("confirmed", "tentative")), (None, ("tentative", "confirmed"))):
+        with MapStore(tmp_path / f"m{sigma}.sqlite") as store:
+            mapper = Mapper(store, rig, MapperConfig(confirm_sigma_m=sigma))
+            mapper.ingest(views[0][0], stereo)
+            for view, obs in wide:
+                mapper.ingest(view, obs)
+            fruits = store.fruits()
+            assert len(fruits) == 2
+            near = [min(fruits, key=lambda f: np.linalg.norm(f.position - c)) for c in CENTRES[:2]]
+            assert (near[0].status, near[1].status) == expect, sigma
+            s = [np.sqrt(np.trace(f.covariance)) for f in near]
+            assert s[0] < 0.03 < s[1]
+            assert near[1].n_views == 2
+            for view, T in views[2:]:  # views that see the second fruit and measure only the first
+                obs, _ = synthetic_observations(view, T, CENTRES[:1], rig, np.random.default_rng(40))
+                mapper.ingest(view, obs)
+            assert mapper.fruits[near[1].id].n_missed >= 3  # predicted in view, not seen
+            assert {f.id: f.status for f in store.fruits(include_lost=True)}[near[1].id] == expect[1]
