@@ -46,3 +46,8 @@ class MapFruit:
     def sigma(self) -> np.ndarray:
         """(3,) 1-σ per world axis, metres."""
         return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    @property
+    def sigma_3d(self) -> float:
+        """√trace of ``covariance``: the RMS 3-D position error the map reports, metres."""
+        return float(np.sqrt(max(float(np.trace(self.covariance)), 0.0)))

@@ -241,7 +241,7 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = F
     return rows
 
 
-def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
+def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False, max_sigma_m: float = 0.03) -> None:
     """The real chain: simulate → ``citrusmap map`` (perception, fusion, canopy cloud) → plan from the map."""
     import argparse
     import contextlib
@@ -251,35 +251,41 @@ def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False) -> None:
     import pipeline.commands.map as map_cmd
     from fusion.store import MapStore
     from planning.obstacles import load_workspace_from_store
-    from planning.planner import ACTIVE_STATUSES
+    from fusion.synthetic import score_map
+    from pipeline.session import load_session
+    from planning.planner import ACTIVE_STATUSES, placed_fruits
 
     print("# real chain: simulate -> citrusmap map -> plan from the map (lengths over the cost matrix incl. approaches)")
-    print("n,true_fruit,mapped_active,map_s,cloud_s,cloud_pts,planned,skipped,planned_m,greedy_m,scan_m,"
+    print("n,true_fruit,mapped_active,real_active,not_placed,real_not_placed,map_s,cloud_s,cloud_pts,planned,skipped,planned_m,greedy_m,scan_m,"
           "gain_vs_scan_pct,gain_vs_greedy_pct,final_m,plan_s,replan_ms,legs_valid")
     for n in sizes:
         root = _simulated(n, seed, workdir, reuse)
         db = workdir / f"chain{n}.sqlite"
         db.unlink(missing_ok=True)
-        args = argparse.Namespace(session=str(root), db=str(db), method="both", views=None, batch=False,
-                                  session_name=None, model=None, no_cloud=False)
+        parser = argparse.ArgumentParser()
+        map_cmd.add_arguments(parser)  # the command's own defaults, as `citrusmap map SESSION --db DB`
+        args = parser.parse_args([str(root), "--db", str(db)])
         out = io.StringIO()
         t0 = time.perf_counter()
         try:
             with contextlib.redirect_stdout(out):
                 map_cmd.run(args)
         except Exception as e:   # report and go on with the next size
-            print(f"{n},{n},,,,,,,,,,,,,,,  # citrusmap map failed: {type(e).__name__}: {str(e).strip()[:160]}")
+            print(f"{n},{n},,,,,,,,,,,,,,,,,,  # citrusmap map failed: {type(e).__name__}: {str(e).strip()[:160]}")
             continue
         t_map = time.perf_counter() - t0
         m = re.search(r"'canopy': (\d+) points .* in ([0-9.]+) s\)", out.getvalue())
         with MapStore(db) as store:
-            fruits = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
+            active = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
+            fruits, unplaced = placed_fruits(active, max_sigma_m)  # as `citrusmap plan` (--max-sigma)
             ws = load_workspace_from_store(store, fruits)
+        # which map fruit are real (within 4 cm of a true fruit, one to one)
+        real = {active[r].id for r, _ in score_map(active, [g.center for g in load_session(root).ground_truth()])["matched"]}
         start = np.vstack([f.seen_from for f in fruits if len(f.seen_from)]).mean(0)
         plan, _, t_plan, t_replan, valid = plan_and_replan(ws, fruits, start)
         c = plan.comparison or {"planned": 0.0, "greedy": 0.0, "scan_order": 0.0}
         gain = lambda a, b: 100 * (1 - a / b) if b else float("nan")  # noqa: E731
-        print(f"{n},{n},{len(fruits)},{t_map:.1f},{m.group(2) if m else ''},{m.group(1) if m else ''},"
+        print(f"{n},{n},{len(active)},{len(real)},{len(unplaced)},{sum(f.id in real for f, _ in unplaced)},{t_map:.1f},{m.group(2) if m else ''},{m.group(1) if m else ''},"
               f"{len(plan.order)},{len(plan.skipped)},{c['planned']:.3f},{c['greedy']:.3f},{c['scan_order']:.3f},"
               f"{gain(c['planned'], c['scan_order']):.1f},{gain(c['planned'], c['greedy']):.1f},"
               f"{plan.total_length:.3f},{t_plan:.2f},{1e3 * t_replan:.0f},{valid}", flush=True)
@@ -376,6 +382,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-carve", action="store_true", help="--sim: skip free-space carving of the cloud")
     ap.add_argument("--backends", action="store_true", help="compare collision-query backends")
     ap.add_argument("--chain", help="comma-separated fruit counts: simulate -> citrusmap map -> plan")
+    ap.add_argument("--max-sigma", type=float, default=0.03,
+                    help="--chain: plan fruit placed within this 3-D σ, m (as citrusmap plan; inf: all active)")
     args = ap.parse_args(argv)
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
     print(f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -386,7 +394,7 @@ def main(argv=None) -> int:
         bench_canopy([int(s) for s in args.canopy.split(",")], args.seed, args.sim, args.workdir,
                      args.reuse, not args.no_carve)
     if args.chain:
-        bench_chain([int(s) for s in args.chain.split(",")], args.seed, args.workdir, args.reuse)
+        bench_chain([int(s) for s in args.chain.split(",")], args.seed, args.workdir, args.reuse, args.max_sigma)
     if args.backends:
         bench_backends(args.seed)
     if not (args.tsplib or args.canopy or args.backends or args.chain):

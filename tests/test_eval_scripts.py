@@ -1,5 +1,6 @@
 """The evaluation scripts' own arithmetic: perfect-measurement observations (scripts/eval_fusion.py)
-and the oracle-view odds (scripts/oracle_view_odds.py)."""
+and the oracle-view odds (scripts/oracle_view_odds.py); and that the planner benchmark's real
+chain runs (scripts/bench_planner.py)."""
 from __future__ import annotations
 
 import sys
@@ -55,3 +56,16 @@ def test_oracle_view_odds():
     # many views: the mean of the pose errors usually beats even the luckiest view, not always
     share, ratio = odds(15, 400, 0.003, np.radians(0.1), rng)
     assert 0.6 < share < 0.9 and ratio < 1.0
+
+
+def test_bench_planner_chain_runs_the_map_command_with_its_own_defaults(tmp_path, capsys):
+    """scripts/bench_planner.py --chain once built `citrusmap map`'s arguments by hand and failed
+    when the command gained an option; a small canopy must go through map and plan."""
+    import bench_planner
+
+    bench_planner.bench_chain([6], 0, tmp_path)
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("6,")]
+    assert len(rows) == 1 and "failed" not in rows[0], rows
+    cols = rows[0].split(",")
+    assert int(cols[2]) >= 1 and int(cols[9]) >= 1  # map fruit, planned fruit
+    assert cols[-1] == "True"  # every leg collision-free

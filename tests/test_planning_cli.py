@@ -8,14 +8,16 @@ from pipeline.cli import main
 from planning.synthetic import make_canopy
 
 
-def _write_map(path, sc, picked=()):
+def _write_map(path, sc, picked=(), wide=()):
+    """Fruit placed to 1 cm per axis; those in ``wide`` to 10 cm (a single-camera range)."""
     with MapStore(path) as store:
         with store.transaction():
             for k, f in enumerate(sc.fruits):
+                var = 0.1 ** 2 if f.id in wide else 0.01 ** 2
                 store.db.execute(
                     "INSERT INTO fruits(id, x, y, z, cov, status, first_seen, last_seen, n_views, epoch, landmark,"
                     " radius, n_missed) VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?)",
-                    (f.id, *map(float, f.position), json.dumps(np.eye(3).ravel().tolist()),
+                    (f.id, *map(float, f.position), json.dumps((var * np.eye(3)).ravel().tolist()),
                      "picked" if f.id in picked else "confirmed", f.first_seen, f.last_seen, 1, 0, k, f.radius, 0))
         store.put_cloud("canopy", sc.canopy)
 
@@ -35,6 +37,25 @@ def test_cli_plan_writes_json_and_compares(tmp_path, capsys):
     assert doc["total_length"] > 0 and len(doc["leg_lengths"]) == len(doc["legs"])
     text = capsys.readouterr().out
     assert "scan_order" in text and "greedy" in text
+
+
+def test_cli_plan_skips_fruit_the_map_does_not_place(tmp_path, capsys):
+    sc = make_canopy(6, seed=2)
+    wide = sc.fruits[1].id
+    db = tmp_path / "map.sqlite"
+    _write_map(db, sc, wide={wide})
+    start = ",".join(f"{v:.3f}" for v in sc.start)
+    for extra, planned in (([], False), (["--max-sigma", "inf"], True)):
+        out = tmp_path / f"plan{len(extra)}.json"
+        assert main(["plan", "--db", str(db), "--start", start, "-o", str(out)] + extra) == 0
+        doc = json.loads(out.read_text())
+        skipped = {s[0] if isinstance(s, list) else s["id"]: s for s in doc["skipped"]}
+        assert (wide in doc["order"] or (wide in skipped and "not placed" not in str(skipped[wide]))) == planned
+        if not planned:
+            assert wide not in doc["order"] and "not placed: σ 17.3 cm > 3.0 cm" in str(skipped[wide])
+    assert "skipped " + wide + ": not placed" in capsys.readouterr().out
+    assert main(["plan", "--db", str(db), "-o", str(tmp_path / "x.json"), "--max-sigma", "nan"]) == 2
+    assert "--max-sigma nan: must be > 0" in capsys.readouterr().err
 
 
 def test_cli_plan_bad_start_is_clean_error(tmp_path, capsys):

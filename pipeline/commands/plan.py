@@ -30,6 +30,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--approach-distance", type=float, default=0.08,
                         help="final straight approach length outside the fruit surface, m")
     parser.add_argument("--cloud", default="canopy", help="name of the canopy cloud in the map")
+    parser.add_argument("--max-sigma", type=float, default=0.03, metavar="M",
+                        help="plan only fruit the map places within this 3-D σ, m (default 0.03; "
+                             "the others are listed as skipped; inf plans every active fruit)")
 
 
 def run(args) -> int:
@@ -39,7 +42,7 @@ def run(args) -> int:
 
     from fusion.store import MapStore, MapStoreError
     from planning.obstacles import load_workspace_from_store
-    from planning.planner import ACTIVE_STATUSES, PickingPlanner, PlannerConfig, PlanningInputError
+    from planning.planner import ACTIVE_STATUSES, PickingPlanner, PlannerConfig, PlanningInputError, placed_fruits
 
     def point(opt, text):
         if text is None:
@@ -55,11 +58,13 @@ def run(args) -> int:
         raise MapStoreError(f"{args.db}: map file not found")
     if not Path(args.output).resolve().parent.is_dir():  # before the planning, not after it
         raise PlanningInputError(f"-o {args.output}: folder {Path(args.output).parent} does not exist")
-    for name, v in (("ee-radius", args.ee_radius), ("approach-distance", args.approach_distance)):
+    for name, v in (("ee-radius", args.ee_radius), ("approach-distance", args.approach_distance),
+                    ("max-sigma", args.max_sigma)):
         if not v > 0:
             raise PlanningInputError(f"--{name} {v}: must be > 0")
     with MapStore(args.db) as store:
-        fruits = [f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES]
+        fruits, unplaced = placed_fruits([f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES],
+                                         args.max_sigma)
         ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
         n_picked = sum(1 for f in store.fruits(include_picked=True) if f.status == "picked")
     if len(ws.canopy) == 0:
@@ -69,6 +74,7 @@ def run(args) -> int:
         start = np.vstack(seen).mean(0) if seen else np.zeros(3)
     cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start)
     plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
+    plan.skipped += [(f.id, reason) for f, reason in unplaced]
     Path(args.output).write_text(plan.to_json())
     print(f"{args.output}: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
           f"{n_picked} already picked; total length {plan.total_length:.3f} m "
