@@ -241,7 +241,7 @@ def bench_canopy(sizes, seed: int, use_sim: bool, workdir: Path, reuse: bool = F
     return rows
 
 
-def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False, max_sigma_m: float = 0.03) -> None:
+def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False, max_sigma_m: float | None = None) -> None:
     """The real chain: simulate → ``citrusmap map`` (perception, fusion, canopy cloud) → plan from the map."""
     import argparse
     import contextlib
@@ -253,7 +253,10 @@ def bench_chain(sizes, seed: int, workdir: Path, reuse: bool = False, max_sigma_
     from planning.obstacles import load_workspace_from_store
     from fusion.synthetic import score_map
     from pipeline.session import load_session
+    from pipeline.commands.plan import PLACED_SIGMA_M
     from planning.planner import ACTIVE_STATUSES, placed_fruits
+
+    max_sigma_m = PLACED_SIGMA_M if max_sigma_m is None else max_sigma_m
 
     print("# real chain: simulate -> citrusmap map -> plan from the map (lengths over the cost matrix incl. approaches)")
     print("n,true_fruit,mapped_active,real_active,not_placed,real_not_placed,map_s,cloud_s,cloud_pts,planned,skipped,planned_m,greedy_m,scan_m,"
@@ -382,8 +385,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-carve", action="store_true", help="--sim: skip free-space carving of the cloud")
     ap.add_argument("--backends", action="store_true", help="compare collision-query backends")
     ap.add_argument("--chain", help="comma-separated fruit counts: simulate -> citrusmap map -> plan")
-    ap.add_argument("--max-sigma", type=float, default=0.03,
-                    help="--chain: plan fruit placed within this 3-D σ, m (as citrusmap plan; inf: all active)")
+    ap.add_argument("--max-sigma", type=float, default=None,
+                    help="--chain: plan fruit placed within this 3-D σ, m (default: citrusmap plan's; inf: all active)")
     args = ap.parse_args(argv)
     load = os.getloadavg() if hasattr(os, "getloadavg") else ("?",)
     print(f"# machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "

@@ -114,8 +114,15 @@ def run(args) -> int:
         print("estimates: " + ", ".join(f"{methods[m]} {m}" for m in ("stereo", "dense", "statistical") if m in methods))
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
         print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
+    from planning.planner import ACTIVE_STATUSES
+
+    from .plan import PLACED_SIGMA_M
+
+    # what `citrusmap plan` reaches for by default (--max-sigma): the active fruit placed within that σ
+    placed = sum(f.status in ACTIVE_STATUSES and f.sigma_3d <= PLACED_SIGMA_M for f in fruits)
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
-          + f"); mean ISAM2 update {mean_ms:.1f} ms" + (", batch LM re-optimised" if args.batch else ""))
+          + f"; {placed} active placed within σ {100 * PLACED_SIGMA_M:g} cm); mean ISAM2 update {mean_ms:.1f} ms"
+          + (", batch LM re-optimised" if args.batch else ""))
     if cloud_note:
         print(cloud_note)
     return 0

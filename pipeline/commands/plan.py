@@ -8,6 +8,9 @@ DESCRIPTION = (
     "(straight when free, else an OMPL PRM* roadmap / RRT-Connect) and the shortest order (exact DP "
     "for ≤ 12 fruit, fast-tsp beyond), and writes plan.json. Units: metres."
 )
+#: default ``--max-sigma``: the fruit the map places within this 3-D σ are planned, metres
+#: (docs/planning.md, "Which fruit are planned")
+PLACED_SIGMA_M = 0.03
 
 
 def _xyz(text: str):
@@ -30,8 +33,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--approach-distance", type=float, default=0.08,
                         help="final straight approach length outside the fruit surface, m")
     parser.add_argument("--cloud", default="canopy", help="name of the canopy cloud in the map")
-    parser.add_argument("--max-sigma", type=float, default=0.03, metavar="M",
-                        help="plan only fruit the map places within this 3-D σ, m (default 0.03; "
+    parser.add_argument("--max-sigma", type=float, default=PLACED_SIGMA_M, metavar="M",
+                        help=f"plan only fruit the map places within this 3-D σ, m (default {PLACED_SIGMA_M}; "
                              "the others are listed as skipped; inf plans every active fruit)")
 
 
