@@ -97,6 +97,11 @@ class MapperConfig:
     bearing_absorb_frac : an observation that matches no fruit is not a new fruit when its
         left-image centre lies within this fraction of a live map fruit's predicted image radius
         of that fruit's predicted centre: it is that fruit with a range far off (0: off).
+    bearing_absorb_skip_edge_stereo : ``bearing_absorb_frac`` leaves out stereo observations whose
+        disparity came from the shared silhouette edges (``stereo_rho`` set): their range is
+        measured, so one that fits no fruit on a map fruit's image is another fruit, in front of
+        or behind it (development canopy seeds: of 13 such estimates ignored, 10 lay within 2 cm of
+        a true fruit, 7 of them of 6 fruit the map then missed, and 3 were phantoms).
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.
         The picked fruit's neighbours have just moved and are seen around its empty place, and a
@@ -124,6 +129,7 @@ class MapperConfig:
     bearing_absorb_frac: float = 0.5
     picked_clear_radius_m: float = 0.08
     confirm_sigma_m: float | None = None
+    bearing_absorb_skip_edge_stereo: bool = False
 
 
 @dataclass
@@ -470,8 +476,10 @@ class Mapper:
         uv = cam.project(p[ahead], distort=False)  # ideal pixels, as the observations' bearings
         radius = np.array([f.radius or self.config.default_radius_m for f, a in zip(live, ahead) if a])
         r_px = 0.5 * (cam.fx + cam.fy) * radius / p[ahead, 2]
-        return {k for k in candidates_idx
-                if np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
+        exempt = {k for k in candidates_idx if self.config.bearing_absorb_skip_edge_stereo
+                  and obs[k].method == "stereo" and obs[k].stereo_rho is not None}
+        return {k for k in candidates_idx if k not in exempt
+                and np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
         """One valid observation per left detection (stereo, else dense, else statistical), and the

@@ -130,6 +130,16 @@ def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_p
             obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(10 + k))
             mapper.ingest(views[k][0], obs)
         assert mapper.ingest(view, odd).new == 2
+    # bearing_absorb_skip_edge_stereo: a stereo estimate from shared silhouette edges (it carries a
+    # column correlation) measures its range, so it is a fruit behind or in front; a centre pair is not
+    edge = [replace(odd[0], stereo_rho=0.4), odd[1]]
+    for pair, new in ((edge, 2), (odd, 1)):
+        with MapStore(tmp_path / f"edge{new}.sqlite") as store:
+            mapper = Mapper(store, rig, MapperConfig(bearing_absorb_skip_edge_stereo=True))
+            for k in range(2):
+                obs, _ = synthetic_observations(views[k][0], views[k][1], CENTRES, rig, np.random.default_rng(10 + k))
+                mapper.ingest(views[k][0], obs)
+            assert mapper.ingest(view, pair).new == new
 
 
 def test_single_camera_estimate_beside_a_picked_fruit_starts_no_fruit(tmp_path):
