@@ -80,8 +80,8 @@ class DemoConfig:
     try_unconfirmed : before leaving the tree, the arm tries once each map fruit that was never
         confirmed (under fusion's counting rule: seen in one view only) and that the close views
         could not confirm (not one the robot found empty, and not within a fruit's width of a
-        picked one).  An approach costs seconds; a fruit left
-        on the tree costs the fruit (one mostly hidden behind leaves is seen well once, if ever).
+        picked one).  An approach costs seconds; a fruit left on the tree costs the fruit (one
+        mostly hidden behind leaves is seen well once, if ever).
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
