@@ -29,7 +29,7 @@ from pipeline.rig import StereoRig
 from .associate import AssociationConfig, MapCandidate, associate
 from .graph import LANDMARK_PRIOR_SIGMA, FruitGraph, GraphConfig, GraphError, ObsRecord, RigModel, \
     landmark_link_factor, landmark_prior_factor, observation_factors, pose_prior_factor, rig_model
-from .model import CENTRE_BIAS_SIGMA_M
+from .model import CENTRE_BIAS_SIGMA_M, sigma_3d
 from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
 
 #: Why an observation was left out of the graph: the code stored in ``observations.reason`` (before
@@ -466,6 +466,9 @@ class Mapper:
         centre."""
         frac = self.config.bearing_absorb_frac
         live = [f for f in fruit_list if f.status in ("tentative", "confirmed")]
+        if self.config.bearing_absorb_skip_edge_stereo:  # their range is measured (stereo_rho set)
+            candidates_idx = [k for k in candidates_idx
+                              if not (obs[k].method == "stereo" and obs[k].stereo_rho is not None)]
         if frac <= 0 or not live or not candidates_idx:
             return set()
         cam = self.rig.left
@@ -476,10 +479,8 @@ class Mapper:
         uv = cam.project(p[ahead], distort=False)  # ideal pixels, as the observations' bearings
         radius = np.array([f.radius or self.config.default_radius_m for f, a in zip(live, ahead) if a])
         r_px = 0.5 * (cam.fx + cam.fy) * radius / p[ahead, 2]
-        exempt = {k for k in candidates_idx if self.config.bearing_absorb_skip_edge_stereo
-                  and obs[k].method == "stereo" and obs[k].stereo_rho is not None}
-        return {k for k in candidates_idx if k not in exempt
-                and np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
+        return {k for k in candidates_idx
+                if np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
         """One valid observation per left detection (stereo, else dense, else statistical), and the
@@ -536,8 +537,7 @@ class Mapper:
     def _localised(self, f: "_Fruit") -> bool:
         """Whether the fruit's reported 3-D σ (marginal plus the centre-bias floor) is within
         ``confirm_sigma_m``."""
-        var = float(np.trace(f.covariance)) + 3 * CENTRE_BIAS_SIGMA_M ** 2
-        return bool(np.sqrt(max(var, 0.0)) <= self.config.confirm_sigma_m)
+        return sigma_3d(f.covariance + CENTRE_BIAS_SIGMA_M ** 2 * np.eye(3)) <= self.config.confirm_sigma_m
 
     def _refresh_estimates(self, touched) -> None:
         """All positions from the estimate; covariances only for the fruits this view touched."""

@@ -50,4 +50,9 @@ class MapFruit:
     @property
     def sigma_3d(self) -> float:
         """√trace of ``covariance``: the RMS 3-D position error the map reports, metres."""
-        return float(np.sqrt(max(float(np.trace(self.covariance)), 0.0)))
+        return sigma_3d(self.covariance)
+
+
+def sigma_3d(covariance: np.ndarray) -> float:
+    """√trace of a (3, 3) position covariance (m²): its RMS 3-D error, metres."""
+    return float(np.sqrt(max(float(np.trace(covariance)), 0.0)))

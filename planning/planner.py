@@ -34,18 +34,17 @@ ACTIVE_STATUSES = ("tentative", "confirmed")
 
 
 def placed_fruits(fruits, max_sigma_m: float) -> tuple[list, list]:
-    """Split map fruits into those placed within ``max_sigma_m`` (reported 3-D σ,
+    """Split active map fruits into those placed within ``max_sigma_m`` (reported 3-D σ,
     :attr:`fusion.model.MapFruit.sigma_3d`) and the rest, as ``(placed, [(fruit, reason)])``.
 
     A fruit the map places only to 10–30 cm (a single-camera range of a half-seen fruit) cannot
     be reached for: the arm would approach a spot that far from it.  On the simulated canopy such
-    fruit are mostly phantoms (docs/fusion.md, "Confirmed by σ").  Picked fruit always count as
-    placed (they are not planned, and their bodies are no obstacle).
+    fruit are mostly phantoms (docs/fusion.md, "Confirmed by σ").
     """
     placed, unplaced = [], []
     for f in fruits:
         s = f.sigma_3d
-        if getattr(f, "status", "confirmed") == "picked" or s <= max_sigma_m:
+        if s <= max_sigma_m:
             placed.append(f)
         else:
             unplaced.append((f, f"not placed: σ {100 * s:.1f} cm > {100 * max_sigma_m:.1f} cm "

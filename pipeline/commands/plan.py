@@ -66,10 +66,10 @@ def run(args) -> int:
         if not v > 0:
             raise PlanningInputError(f"--{name} {v}: must be > 0")
     with MapStore(args.db) as store:
-        fruits, unplaced = placed_fruits([f for f in store.fruits(include_picked=True) if f.status in ACTIVE_STATUSES],
-                                         args.max_sigma)
+        every = store.fruits(include_picked=True)
+        fruits, unplaced = placed_fruits([f for f in every if f.status in ACTIVE_STATUSES], args.max_sigma)
         ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
-        n_picked = sum(1 for f in store.fruits(include_picked=True) if f.status == "picked")
+    n_picked = sum(1 for f in every if f.status == "picked")
     if len(ws.canopy) == 0:
         print(f"{args.db}: no '{args.cloud}' cloud stored; planning with fruit bodies as the only obstacles")
     if start is None:
