@@ -158,7 +158,10 @@ def _read_matrix(fs: cv2.FileStorage, key: str, path: Path, shape=None, optional
         if optional:
             return None
         raise CalibrationError(f"{path}: key '{key}' is missing")
-    m = node.mat()
+    try:  # a node that is not a !!opencv-matrix map (a cut-off file, a plain value) fails here
+        m = node.mat() if node.isMap() else None
+    except cv2.error:
+        m = None
     if m is None:
         raise CalibrationError(f"{path}: key '{key}' is not a matrix")
     m = np.asarray(m, dtype=float)

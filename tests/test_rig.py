@@ -62,6 +62,20 @@ def test_unparsable_calibration_is_a_clean_error(tmp_path):
         load_calibration(path)
 
 
+def test_cut_off_calibration_is_a_clean_error(tmp_path):
+    # a file cut off inside a matrix's tag parses, but the key then holds a plain string, on
+    # which OpenCV's node.mat() fails an assertion
+    path = tmp_path / "calibration.yaml"
+    save_calibration(thesis_rig(), path)
+    text = path.read_text()
+    path.write_text(text[:text.index("K2: !!opencv-matrix") + len("K2: !!op")])
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'K2' is not a matrix"):
+        load_calibration(path)
+    path.write_text(text.replace("R: !!opencv-matrix", "R: 3 #", 1).split("R: 3 #")[0] + "R: 3\n")
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'R' is not a matrix"):
+        load_calibration(path)
+
+
 def test_project_and_back_project():
     rig = thesis_rig()
     rng = np.random.default_rng(0)
