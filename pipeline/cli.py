@@ -55,6 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     except CitrusmapError as exc:
         print(f"citrusmap {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of our output went away (`| head`): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 141
     except OSError as exc:  # a folder that cannot be made, a file that cannot be written
         where = exc.filename if exc.filename is not None else "file system"
         print(f"citrusmap {args.command}: error: {where}: {exc.strerror or exc}", file=sys.stderr)

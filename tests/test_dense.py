@@ -252,3 +252,15 @@ def test_a_dense_estimate_of_a_matched_pair_may_start_a_fruit_at_low_quality(vie
             if not new:
                 reasons = {r for (r,) in store.db.execute("SELECT reason FROM observations")}
                 assert reasons == {"single_low_quality"}
+
+
+def test_map_command_says_when_views_are_still_to_come(canopy_root, tmp_path, capsys):
+    """`--views 1:99` on a two-view session takes view 1 and says the session has no more yet."""
+    from pipeline.cli import main
+
+    assert main(["map", str(canopy_root), "--db", str(tmp_path / "m.sqlite"), "--no-cloud", "--views", "1:99"]) == 0
+    out = capsys.readouterr().out
+    assert "--views 1:99: the session has views 0..1 so far; taking 1..1" in out
+    assert "ingested 1 views" in out
+    assert main(["map", str(canopy_root), "--db", str(tmp_path / "n.sqlite"), "--no-cloud", "--views", "0:1"]) == 0
+    assert "so far" not in capsys.readouterr().out

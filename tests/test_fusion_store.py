@@ -129,6 +129,23 @@ def test_export_and_cli(tmp_path, capsys):
     assert main(["export", "--db", str(tmp_path / "nope.sqlite"), "--csv", str(csv_path)]) == 2
 
 
+def test_output_closed_by_its_reader_is_no_error(tmp_path):
+    """`citrusmap pick … | head -0`: the reader went away before the command printed; the fruit
+    is still marked, and the command ends quietly with the shell's code for a closed pipe."""
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    with MapStore(db) as store:
+        fid = store.fruits()[0].id
+    child = subprocess.Popen([sys.executable, "-m", "pipeline", "pick", fid, "--db", str(db)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    child.stdout.close()  # before the child prints anything
+    err = child.stderr.read().decode()
+    assert child.wait(timeout=60) == 141 and err == ""
+    with MapStore(db) as store:
+        assert store.fruit_status()[fid] == "picked"
+
+
 KILL_CHILD = r"""
 import sys, time
 from fusion.mapper import Mapper

@@ -222,6 +222,18 @@ def test_output_folder_that_cannot_be_made_is_a_clean_error(tmp_path, capsys):
     assert f"error: {blocker / 's'}" in err and "Not a directory" in err and "Traceback" not in err
 
 
+def test_bad_numbers_name_their_flag(tmp_path, capsys):
+    from pipeline.cli import main
+
+    for args, says in ((["--seed", "-3"], "--seed -3: must be a non-negative integer"),
+                       (["--fruits", "0"], "--fruits 0: must be a positive integer"),
+                       (["--views", "-1"], "--views -1: must be a positive integer")):
+        assert main(["simulate", "--scenario", "canopy", "--out", str(tmp_path / "s"), *args]) == 2
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists()
+
+
 def test_picking_edits_and_append_view(tmp_path):
     spec = build_scenario("canopy", 5, n_views=2, scale=0.25)
     root = simulate_session("canopy", 5, tmp_path / "s", n_views=2, scale=0.25)

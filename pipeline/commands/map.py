@@ -69,7 +69,12 @@ def run(args) -> int:
 
     session = load_session(args.session)
     name = args.session_name or Path(args.session).resolve().name
-    views = [session.views[i] for i in parse_view_range(args.views, len(session.views))]
+    chosen = parse_view_range(args.views, len(session.views))
+    views = [session.views[i] for i in chosen]
+    asked_last = (args.views or "").split(":")[-1].strip()
+    if asked_last and int(asked_last) >= len(session.views):  # views still to come: say what is there
+        print(f"--views {args.views}: the session has views 0..{len(session.views) - 1} so far; "
+              f"taking {chosen.start}..{chosen.stop - 1}")
     perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
     # a detection without a stereo match gets the dense stereo depth of its own pixels where the
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)

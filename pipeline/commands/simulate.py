@@ -33,6 +33,11 @@ def run(args) -> int:
 
     from ..sim import SimulationError, build_scenario, describe, write_scenario
 
+    if args.seed < 0:
+        raise SimulationError(f"--seed {args.seed}: must be a non-negative integer")
+    for flag, value in (("--fruits", args.fruits), ("--views", args.views)):
+        if value is not None and value < 1:
+            raise SimulationError(f"{flag} {value}: must be a positive integer")
     if args.fruits is not None and not args.scenario.startswith("canopy"):
         raise SimulationError(f"--fruits {args.fruits}: only the canopy scenarios take a number of fruits")
     if args.scale is not None and not (0.05 <= args.scale <= 4):
