@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from eval_detection import BOX_SCALE, seville_config  # noqa: E402
-from pipeline.commands.train_detector import train_from_files, train_verifier_from_files  # noqa: E402
+from pipeline.commands.train_detector import read_images, train_from_files, train_verifier_from_files  # noqa: E402
 from pipeline.segment import describe_model, save_model  # noqa: E402
 
 SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
@@ -45,10 +45,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-verifier", action="store_true", help="the colour model alone")
     args = ap.parse_args(argv)
     images = [args.root / f"{n}.jpg" for n in TRAIN]
-    model = train_from_files(images, boxes_suffix=".boxes.json",
-                             feature_space="quad", prior_fruit=0.2, scale=0.5, shrink=0.8, margin=0.15)
+    decoded = read_images(images)
+    model = train_from_files(images, boxes_suffix=".boxes.json", feature_space="quad", prior_fruit=0.2, scale=0.5,
+                             shrink=0.8, margin=0.15, decoded=decoded)
     if not args.no_verifier:
-        model = train_verifier_from_files(model, images, ".boxes.json", seville_config(0.5), box_scale=BOX_SCALE)
+        model = train_verifier_from_files(model, images, ".boxes.json", seville_config(0.5), box_scale=BOX_SCALE,
+                                          decoded=decoded)
     model.training["recipe"] = "scripts/train_default_detector.py"
     save_model(model, args.output)
     print(f"wrote {args.output}: {describe_model(model)}")

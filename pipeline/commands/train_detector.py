@@ -44,8 +44,21 @@ def _expand(pattern: str, what: str) -> list[Path]:
     return paths
 
 
+def read_images(images) -> list:
+    """The images decoded (BGR uint8), in order; an unreadable one is a CitrusmapError naming it."""
+    import cv2
+
+    out = []
+    for path in (Path(p) for p in images):
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise CitrusmapError(f"{path}: not a readable image")
+        out.append(img)
+    return out
+
+
 def train_from_files(images, boxes_suffix=None, masks=None, feature_space="quad", prior_fruit=0.2,
-                     scale=1.0, shrink=0.8, margin=0.15, max_per_class=200_000):
+                     scale=1.0, shrink=0.8, margin=0.15, max_per_class=200_000, decoded=None):
     """Train an :class:`~pipeline.segment.LDAModel` from image files and their annotations.
 
     Parameters
@@ -53,18 +66,17 @@ def train_from_files(images, boxes_suffix=None, masks=None, feature_space="quad"
     images : list of image paths.
     boxes_suffix : box-file suffix (replaces the image extension), or
     masks : list of mask paths in the same order as ``images``.
+    decoded : the images already decoded (:func:`read_images`), so that a caller training a
+        verifier as well decodes them once; None reads them here.
     """
     import cv2
 
     from ..segment import read_boxes, train_lda, training_pixels
 
     images = [Path(p) for p in images]
-    imgs, anns = [], []
-    for i, path in enumerate(images):
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise CitrusmapError(f"{path}: not a readable image")
-        imgs.append(img)
+    imgs = read_images(images) if decoded is None else decoded
+    anns = []
+    for i, (path, img) in enumerate(zip(images, imgs)):
         if boxes_suffix is not None:
             anns.append(read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix)))
         else:
@@ -121,31 +133,32 @@ def run(args) -> int:
             raise CitrusmapError(f"--radius-px '{args.radius_px}' is not MIN,MAX with 0 < MIN < MAX")
         if not args.box_scale > 0:
             raise CitrusmapError(f"--box-scale {args.box_scale} is not positive")
+    decoded = read_images(images)  # once, for the colour model and the verifier
     model = train_from_files(images, args.boxes_suffix, masks, args.features, prior, args.scale,
-                             args.shrink, args.margin, args.max_per_class)
+                             args.shrink, args.margin, args.max_per_class, decoded=decoded)
     if args.verifier:
         from ..detect import DetectorConfig
 
         model = train_verifier_from_files(model, images, args.boxes_suffix,
-                                          DetectorConfig(radius_px=radius, scale=args.scale), args.box_scale)
+                                          DetectorConfig(radius_px=radius, scale=args.scale), args.box_scale,
+                                          decoded=decoded)
     save_model(model, args.output)
     print(f"wrote {args.output}: {describe_model(model)}")
     return 0
 
 
 def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scale: float = 1.0,
-                              l2: float = 1.0):
+                              l2: float = 1.0, decoded=None):
     """Train a :class:`~pipeline.verify.Verifier` for ``model`` on box-annotated images and
     attach it to the model (returned).
 
     Candidates are the detector's detections with ``config`` (its gates replaced by
     :data:`pipeline.verify.CANDIDATE_GATES`); a candidate's bounding box, grown by
     ``box_scale`` about its centre (hand-drawn boxes are loose), is a fruit when it matches an
-    annotated box one-to-one with IoU ≥ 0.3.
+    annotated box one-to-one with IoU ≥ 0.3. ``decoded``: the images already decoded, as for
+    :func:`train_from_files`.
     """
     from dataclasses import replace
-
-    import cv2
 
     from ..detect import detection_boxes, detection_candidates
     from ..segment import read_boxes
@@ -153,10 +166,8 @@ def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scal
 
     config = replace(config, **CANDIDATE_GATES, verify=False)
     samples = []
-    for path in (Path(p) for p in images):
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise CitrusmapError(f"{path}: not a readable image")
+    paths = [Path(p) for p in images]
+    for path, img in zip(paths, read_images(paths) if decoded is None else decoded):
         truth = read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix))
         dets, X = detection_candidates(img, None, model, config)
         samples.append((X, detection_boxes(dets, scale=box_scale), truth))
