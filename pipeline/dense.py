@@ -9,8 +9,10 @@ silhouette looks like.  So, for such a detection:
 
 1. the pair's SGBM depth map (rectified left frame, left–right consistency checked, so pixels
    the right camera cannot see are invalid rather than wrong);
-2. the detection's fruit pixels (inside its ellipse and the fruit mask) with a valid depth — at
-   least ``min_valid_share`` of them and ``min_valid_px``;
+2. the detection's fruit pixels (inside its ellipse and the fruit mask, and inside no other left
+   detection's ellipse: where two fruit overlap in the image the shared pixels are the front
+   one's, ``exclusive_pixels``) with a valid depth — at least ``min_valid_share`` of them and
+   ``min_valid_px``;
 3. their 3-D points projected on the silhouette cone's axis (the ray through the fruit centre);
    the visible cap of a sphere of radius R lies ≈ 0.71 R in front of its centre at its median
    (a sphere seen face-on: depth Z − R√(1 − ρ²), ρ² uniform on the disc, median ρ² = ½), so the
@@ -19,7 +21,9 @@ silhouette looks like.  So, for such a detection:
    MAD) must stay under ``max_spread`` × R (one fruit's visible cap is shallower than that; a wider
    spread mixes a leaf in front or the background through a gap), and the silhouette's size at
    the range found must not exceed ``max_size_ratio`` × the fruit's radius nor fall under
-   ``min_size_ratio`` × R (partly hidden fruit look smaller, never bigger);
+   ``min_size_ratio`` × R (a fitted ellipse of a partly hidden fruit is a little smaller, never
+   much: a silhouette too small for its range is a fruit whose pixels SGBM matched to another
+   fruit the right camera sees, nearer);
 5. σ of that range: the offset's spread (the visible cap may be a side of the fruit:
    ``offset_sigma`` × R), the disparity noise (``disparity_sigma_px`` at that range) and the
    spread of the points' depths over √n, in quadrature; across the ray, the detection's centre σ
@@ -27,7 +31,9 @@ silhouette looks like.  So, for such a detection:
    when that is more).
 
 **Status: on in ``citrusmap map`` and the demo** (since 2026-12-13 20:30; ``--no-dense`` turns it
-off; ``PerceptionConfig(dense=True)`` in the library, ``citrusmap detect --dense`` for the CSV).
+off; ``PerceptionConfig(dense=True)`` in the library, ``citrusmap detect --dense`` for the CSV);
+exclusive pixels and the 0.7 R size floor since 2026-12-14 (per-view dense estimates within 3σ
+83 → 93 % on the development canopy seeds; docs/perception.md).
 Measured (docs/fusion.md, "Dense estimates on by default"): the fused canopy map (`best`) gains
 recall and precision (reported seeds 1–4: 0.87 / 0.84 → 0.90 / 0.88; development seeds 21–26,
 31–36: 0.831 / 0.844 → 0.853 / 0.860); exp4's map, three leaf-covered fruit, loses accuracy
@@ -129,9 +135,17 @@ class DenseConfig:
     # Off by default: the development maps gained recall 0.853 -> 0.864 and RMS 8.05 -> 6.95 mm,
     # but over 16 demo seeds it left a fruit on two, the defaults on one (docs/fusion.md)
     fallback_to_dense: bool = False
+    # a detection's pixels are only those no other left detection's ellipse covers: where two
+    # fruit overlap in the image the shared pixels are the front one's, and a fruit behind took
+    # its depth (:func:`exclusive_fruit_mask`); False: every fruit pixel inside its ellipse
+    exclusive_pixels: bool = True
     disparity_sigma_px: float = 0.5  # at full scale; scaled up with the map's scale
     max_spread: float = 0.5
-    min_size_ratio: float = 0.5
+    # the silhouette's semi-major axis at the dense range, in R: dense estimates within 2 cm of their
+    # fruit are ≥ 0.71 (1st percentile; development canopy seeds 21–26, 31–36), while half of those
+    # more than 6 cm nearer than their fruit (SGBM matched the fruit's pixels to another fruit the
+    # right camera sees) are below 0.7
+    min_size_ratio: float = 0.7
     max_size_ratio: float = 1.3
     scale: float = 0.5  # SGBM at half the rectified size: 8× cheaper, σ(disparity) about doubled
 
@@ -203,6 +217,18 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
     cov = ray_covariance(axis, range_sigma, across)
     return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=across * f / range_m,
                          range_m=range_m, range_sigma_m=range_sigma)
+
+
+def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
+    """``fruit_mask`` (H, W) uint8 without the pixels that two or more detections' ellipses
+    (raw pixels) cover: each detection then keeps the pixels only it explains."""
+    count = np.zeros(fruit_mask.shape[:2], np.uint8)
+    for det in detections:
+        one = np.zeros_like(count)
+        cv2.ellipse(one, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
+                          float(np.degrees(det.angle))), 1, -1)
+        count += one
+    return np.where(count <= 1, fruit_mask, 0).astype(np.uint8)
 
 
 def depth_for_pair(left_bgr: np.ndarray, right_bgr: np.ndarray, rect: Rectification,

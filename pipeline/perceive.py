@@ -234,7 +234,7 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
     wrong depth, and the detection cannot tell which (docs/fusion.md, "Dense estimates on by
     default").
     """
-    from .dense import DenseConfig, dense_estimate, depth_for_pair
+    from .dense import DenseConfig, dense_estimate, depth_for_pair, exclusive_fruit_mask
 
     dconf = config.dense_config or DenseConfig()
     check = dconf.stereo_check_m is not None
@@ -251,9 +251,10 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
         log.debug("view %s: no dense depth: %s", view_id, exc)
         return obs
     dense, conflict, replaced = {}, set(), {}
+    own = exclusive_fruit_mask(lmask, left) if dconf.exclusive_pixels else lmask
     for i in todo:
         try:
-            est = dense_estimate(left[i], lmask, depth, rect, rig, config.fruit, config.noise, dconf, dconf.scale)
+            est = dense_estimate(left[i], own, depth, rect, rig, config.fruit, config.noise, dconf, dconf.scale)
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.debug("view %s: dense estimate of detection %d failed: %s", view_id, i, exc)
             continue

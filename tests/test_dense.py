@@ -264,3 +264,50 @@ def test_map_command_says_when_views_are_still_to_come(canopy_root, tmp_path, ca
     assert "ingested 1 views" in out
     assert main(["map", str(canopy_root), "--db", str(tmp_path / "n.sqlite"), "--no-cloud", "--views", "0:1"]) == 0
     assert "so far" not in capsys.readouterr().out
+
+
+def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
+    """Where two detections' ellipses overlap, the pixels are the front fruit's: a fruit behind it
+    that took them would get the front fruit's depth.  ``exclusive_fruit_mask`` leaves each
+    detection the pixels only it covers, so the fruit behind keeps its own depth."""
+    import cv2
+    from dataclasses import replace
+
+    from pipeline.dense import exclusive_fruit_mask
+    from pipeline.detect import detect_fruits
+    from pipeline.rig import rectify_points
+
+    rig, v, left, right, truth = view
+    dets, mask = detect_fruits(left, rig.left, load_model("sim"), return_mask=True)
+    rect = rectified_rig(rig)
+    config = DenseConfig()
+    depth = depth_for_pair(left, right, rect, config)
+    plain = {i: dense_estimate(d, mask, depth, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
+             for i, d in enumerate(dets)}
+    i = max((i for i in plain if plain[i] is not None), key=lambda i: dets[i].semi_axes[0])
+    back, c = dets[i], _nearest(plain[i].p, truth)
+    front = replace(back, raw_centroid=back.raw_centroid + np.array([0.7 * back.semi_axes[0], 0.0]))
+
+    def ellipse(d):
+        img = np.zeros(mask.shape, np.uint8)
+        cv2.ellipse(img, (tuple(map(float, d.raw_centroid)), tuple(map(float, 2 * d.semi_axes)),
+                          float(np.degrees(d.angle))), 255, -1)
+        return img > 0
+
+    # the front fruit's surface, 25 cm nearer, over the shared pixels (and fruit pixels there)
+    shared = ellipse(back) & ellipse(front)
+    ys, xs = np.nonzero(shared)
+    uv = rectify_points(rect, np.column_stack([xs, ys]).astype(float), "left")
+    ui = np.clip(np.rint((uv[:, 0] + 0.5) * config.scale - 0.5).astype(int), 0, depth.shape[1] - 1)
+    vi = np.clip(np.rint((uv[:, 1] + 0.5) * config.scale - 0.5).astype(int), 0, depth.shape[0] - 1)
+    covered = depth.copy()
+    covered[vi, ui] = np.nanmedian(depth[vi, ui]) - 0.25
+    fruit = mask.copy()
+    fruit[shared] = 255
+    own = exclusive_fruit_mask(fruit, [back, front])
+    assert not own[shared].any() and (own[ellipse(back) & ~shared] == fruit[ellipse(back) & ~shared]).all()
+
+    mixed = dense_estimate(back, fruit, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
+    kept = dense_estimate(back, own, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
+    assert mixed is None or np.linalg.norm(mixed.p - c) > 0.05
+    assert kept is not None and np.linalg.norm(kept.p - c) < 0.03
