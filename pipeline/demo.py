@@ -79,9 +79,14 @@ class DemoConfig:
         gets confirmed and picked.
     try_unconfirmed : before leaving the tree, the arm tries once each map fruit that was never
         confirmed (under fusion's counting rule: seen in one view only) and that the close views
-        could not confirm (not one the robot found empty, and not within a fruit's width of a
-        picked one).  An approach costs seconds; a fruit left on the tree costs the fruit (one
-        mostly hidden behind leaves is seen well once, if ever).
+        could not confirm (not one the robot found empty, and not within ``try_clear_radii`` of its
+        radius of a picked one's centre).  An approach costs seconds; a fruit left on the tree
+        costs the fruit (one mostly hidden behind leaves is seen well once, if ever).
+    try_clear_radii : a candidate this close to a picked fruit (in its own radii) is that fruit,
+        seen before it was picked, and gets no try.  Touching fruit have their centres about two
+        radii apart, so 2 left out the neighbour of a picked fruit (demo seed 9: f02, 1.92 radii
+        from its picked neighbour f03); the picked fruit's own leftovers lay within 1.5 radii in
+        18 of 22 cases over seeds 1–16 (docs/demo.md).
     roadmap_milestones : size of the planner's roadmap; a fixed size rather than a time budget
         keeps a seed's run the same on a loaded machine.
     replan_move_m : the planner sees a fruit's new fused position only once it moved this far.
@@ -113,6 +118,7 @@ class DemoConfig:
     verify_views: int = 2  # close views per tentative fruit …
     verify_shift_m: float = 0.03  # … this far to either side of the one centred on it
     try_unconfirmed: bool = True  # before leaving, one approach to each candidate nothing confirmed
+    try_clear_radii: float = 1.5  # … except within this many of its radii of a picked fruit
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 
     def as_dict(self) -> dict:

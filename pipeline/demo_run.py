@@ -564,7 +564,8 @@ class DemoRun:
         found_empty = set(self.result.lost)
         return [f for f in self.store.fruits(include_picked=False, include_lost=True)
                 if f.status in ("tentative", "lost") and f.id not in found_empty
-                and not any(np.linalg.norm(f.position - p) < 2 * f.radius for p in self.picked_places)]
+                and not any(np.linalg.norm(f.position - p) < self.config.try_clear_radii * f.radius
+                            for p in self.picked_places)]
 
     def start_last_tries(self) -> bool:
         """Choose the last tries (once per run) and plan them; True when there is any to make."""

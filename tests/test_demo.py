@@ -206,3 +206,28 @@ def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, dete
         picked = {f.id for f in store.fruits(include_picked=True) if f.status == "picked"}
     assert picked == {st["map_id"] for st in picks if st["truth_id"]} == set(result.picked)
     assert len(result.picked) == len(truth_ids) >= 2  # the whole run, not this invocation
+
+
+def test_last_tries_leave_out_only_a_picked_fruits_own_place():
+    """A never-confirmed candidate within ``try_clear_radii`` of its radius of a picked fruit's
+    centre is that fruit seen before the pick and gets no try; one at a touching neighbour's
+    distance (about two radii) does, and so does one elsewhere, unless the arm found it empty."""
+    from types import SimpleNamespace
+
+    from pipeline.demo_run import DemoRun
+
+    r = 0.04
+    fruits = [SimpleNamespace(id=i, status=s, position=np.array(p, float), radius=r) for i, s, p in (
+        ("stale", "lost", [1.2 * r, 0, 1]),        # 1.2 radii from the picked centre
+        ("neighbour", "tentative", [1.9 * r, 0, 1]),  # touching distance: another fruit
+        ("far", "tentative", [0.5, 0, 1]),
+        ("empty", "tentative", [-0.5, 0, 1]),       # the arm already found nothing there
+        ("sure", "confirmed", [0.3, 0, 1]))]
+    run = DemoRun.__new__(DemoRun)
+    run.store = SimpleNamespace(fruits=lambda include_picked, include_lost: fruits)
+    run.result = SimpleNamespace(lost=["empty"])
+    run.picked_places = [np.array([0.0, 0, 1])]
+    run.config = DemoConfig()
+    assert [f.id for f in run.last_try_candidates()] == ["neighbour", "far"]
+    run.config = DemoConfig(try_clear_radii=2.0)  # the rule before 2026-12-14
+    assert [f.id for f in run.last_try_candidates()] == ["far"]
