@@ -224,6 +224,8 @@ def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
     (raw pixels) cover: each detection then keeps the pixels only it explains."""
     count = np.zeros(fruit_mask.shape[:2], np.uint8)
     for det in detections:
+        if not (np.all(np.isfinite(det.raw_centroid)) and np.all(np.isfinite(det.semi_axes))):
+            continue  # no ellipse to draw
         one = np.zeros_like(count)
         cv2.ellipse(one, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
                           float(np.degrees(det.angle))), 1, -1)

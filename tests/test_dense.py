@@ -306,6 +306,8 @@ def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
     fruit[shared] = 255
     own = exclusive_fruit_mask(fruit, [back, front])
     assert not own[shared].any() and (own[ellipse(back) & ~shared] == fruit[ellipse(back) & ~shared]).all()
+    broken = replace(back, raw_centroid=np.array([np.nan, 1.0]))  # a detection with no ellipse takes nothing
+    assert np.array_equal(exclusive_fruit_mask(fruit, [back, front, broken]), own)
 
     mixed = dense_estimate(back, fruit, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
     kept = dense_estimate(back, own, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
