@@ -1,7 +1,8 @@
 """Write the map as ``fruits.csv`` (docs/session-format.md), PLY and JSON.
 
 Each writer takes a list of :class:`~fusion.model.MapFruit` (world frame, metres) and writes
-to a temporary file that is renamed into place, so a failed export never leaves half a file.
+to a temporary file that is renamed into place, so a failed export never leaves half a file;
+the path ``-`` (:data:`STDOUT`) writes to standard output instead.
 """
 from __future__ import annotations
 
@@ -25,7 +26,16 @@ class ExportError(CitrusmapError):
     """An export file cannot be written."""
 
 
+STDOUT = "-"  # as a path: standard output (``citrusmap export --csv - | …``)
+
+
 def _atomic_write(path: Path, write) -> Path:
+    if str(path) == STDOUT:
+        import sys
+
+        write(sys.stdout)
+        sys.stdout.flush()
+        return Path(STDOUT)
     path = Path(path)
     if not path.parent.exists():
         raise ExportError(f"{path}: folder {path.parent} does not exist")

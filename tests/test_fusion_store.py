@@ -127,6 +127,14 @@ def test_export_and_cli(tmp_path, capsys):
         assert status[rows[0]["id"]] == "picked"
         assert len(store.fruits(include_picked=False)) == 9
     assert main(["export", "--db", str(tmp_path / "nope.sqlite"), "--csv", str(csv_path)]) == 2
+    # '-' is standard output (the summary then goes to standard error), for one output at most
+    capsys.readouterr()
+    assert main(["export", "--db", str(db), "--csv", "-"]) == 0
+    out, err = capsys.readouterr()
+    assert out.splitlines()[0] == ",".join(CSV_HEADER) and len(out.splitlines()) == 11
+    assert "10 fruits from" in err and "→ -" in err
+    assert main(["export", "--db", str(db), "--csv", "-", "--json", "-"]) == 2
+    assert "--csv and --json both ask for standard output" in capsys.readouterr().err
 
 
 def test_output_closed_by_its_reader_is_no_error(tmp_path):

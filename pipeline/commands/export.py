@@ -10,18 +10,24 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     parser.add_argument("--db", required=True, metavar="FILE", help="map file (SQLite)")
-    parser.add_argument("--csv", required=True, metavar="FILE", help="fruits.csv to write")
-    parser.add_argument("--ply", default=None, metavar="FILE", help="also write a PLY file")
-    parser.add_argument("--json", default=None, metavar="FILE", help="also write a JSON file")
+    parser.add_argument("--csv", required=True, metavar="FILE", help="fruits.csv to write ('-': standard output)")
+    parser.add_argument("--ply", default=None, metavar="FILE", help="also write a PLY file ('-': standard output)")
+    parser.add_argument("--json", default=None, metavar="FILE", help="also write a JSON file ('-': standard output)")
     parser.add_argument("--exclude-lost", action="store_true", help="leave out fruits marked lost")
 
 
 def run(args) -> int:
     from pathlib import Path
 
-    from fusion.export import write_fruits_csv, write_json, write_ply
+    import sys
+
+    from fusion.export import STDOUT, ExportError, write_fruits_csv, write_json, write_ply
     from fusion.store import MapStore, MapStoreError
 
+    to_stdout = [flag for flag, value in (("--csv", args.csv), ("--ply", args.ply), ("--json", args.json))
+                 if value == STDOUT]
+    if len(to_stdout) > 1:
+        raise ExportError(f"{' and '.join(to_stdout)} both ask for standard output; give one of them a file")
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
     with MapStore(args.db) as store:
@@ -32,5 +38,7 @@ def run(args) -> int:
         written.append(write_ply(args.ply, fruits))
     if args.json:
         written.append(write_json(args.json, fruits, views))
-    print(f"{len(fruits)} fruits from {len(views)} views → " + ", ".join(str(p) for p in written))
+    # with the data on standard output, the summary goes to standard error
+    print(f"{len(fruits)} fruits from {len(views)} views → " + ", ".join(str(p) for p in written),
+          file=sys.stderr if to_stdout else sys.stdout)
     return 0
