@@ -169,10 +169,7 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
     :class:`~pipeline.estimate.PointEstimate` with ``range_m`` / ``range_sigma_m``, or None when
     too few of the fruit's pixels have a depth.
     """
-    H, W = fruit_mask.shape[:2]
-    disc = np.zeros((H, W), np.uint8)
-    cv2.ellipse(disc, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
-                       float(np.degrees(det.angle))), 255, -1)
+    disc = detection_disc(fruit_mask.shape, det)
     ys, xs = np.nonzero((disc > 0) & (fruit_mask > 0))
     if len(xs) < config.min_valid_px:
         return None
@@ -219,6 +216,15 @@ def dense_estimate(det: Detection, fruit_mask: np.ndarray, depth: np.ndarray, re
                          range_m=range_m, range_sigma_m=range_sigma)
 
 
+def detection_disc(shape, det: Detection, value: int = 255) -> np.ndarray:
+    """(H, W) uint8 raster of a detection's filled ellipse (raw pixels, sub-pixel centre and
+    axes) in an image of ``shape``; ``value`` inside, 0 outside."""
+    disc = np.zeros(shape[:2], np.uint8)
+    cv2.ellipse(disc, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
+                       float(np.degrees(det.angle))), value, -1)
+    return disc
+
+
 def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
     """``fruit_mask`` (H, W) uint8 without the pixels that two or more detections' ellipses
     (raw pixels) cover: each detection then keeps the pixels only it explains."""
@@ -226,10 +232,7 @@ def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
     for det in detections:
         if not (np.all(np.isfinite(det.raw_centroid)) and np.all(np.isfinite(det.semi_axes))):
             continue  # no ellipse to draw
-        one = np.zeros_like(count)
-        cv2.ellipse(one, (tuple(float(x) for x in det.raw_centroid), tuple(float(x) for x in 2 * det.semi_axes),
-                          float(np.degrees(det.angle))), 1, -1)
-        count += one
+        count += detection_disc(count.shape, det, 1)
     return np.where(count <= 1, fruit_mask, 0).astype(np.uint8)
 
 

@@ -270,10 +270,9 @@ def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
     """Where two detections' ellipses overlap, the pixels are the front fruit's: a fruit behind it
     that took them would get the front fruit's depth.  ``exclusive_fruit_mask`` leaves each
     detection the pixels only it covers, so the fruit behind keeps its own depth."""
-    import cv2
     from dataclasses import replace
 
-    from pipeline.dense import exclusive_fruit_mask
+    from pipeline.dense import detection_disc, exclusive_fruit_mask
     from pipeline.detect import detect_fruits
     from pipeline.rig import rectify_points
 
@@ -289,10 +288,7 @@ def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
     front = replace(back, raw_centroid=back.raw_centroid + np.array([0.7 * back.semi_axes[0], 0.0]))
 
     def ellipse(d):
-        img = np.zeros(mask.shape, np.uint8)
-        cv2.ellipse(img, (tuple(map(float, d.raw_centroid)), tuple(map(float, 2 * d.semi_axes)),
-                          float(np.degrees(d.angle))), 255, -1)
-        return img > 0
+        return detection_disc(mask.shape, d) > 0
 
     # the front fruit's surface, 25 cm nearer, over the shared pixels (and fruit pixels there)
     shared = ellipse(back) & ellipse(front)

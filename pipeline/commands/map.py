@@ -35,10 +35,16 @@ def add_arguments(parser) -> None:
 
 def parse_view_range(text: str | None, n: int) -> range:
     """``'FIRST:LAST'`` (inclusive, 0-based, either side optional) → a range over ``n`` views."""
+    return view_bounds(text, n)[0]
+
+
+def view_bounds(text: str | None, n: int) -> tuple[range, int]:
+    """(the range :func:`parse_view_range` gives, the LAST asked for): a LAST beyond the session's
+    views asks for views still to come, and the range stops at the last there is."""
     from pipeline.errors import CitrusmapError
 
     if text is None:
-        return range(n)
+        return range(n), n - 1
     parts = text.split(":")
     try:
         if len(parts) == 1:
@@ -54,7 +60,7 @@ def parse_view_range(text: str | None, n: int) -> range:
         raise CitrusmapError(f"--views {text!r}: LAST ({last}) is before FIRST ({first})")
     if first < 0 or first >= n:
         raise CitrusmapError(f"--views {text!r}: the session has views 0..{n - 1}")
-    return range(first, min(last, n - 1) + 1)
+    return range(first, min(last, n - 1) + 1), last
 
 
 def run(args) -> int:
@@ -69,10 +75,9 @@ def run(args) -> int:
 
     session = load_session(args.session)
     name = args.session_name or Path(args.session).resolve().name
-    chosen = parse_view_range(args.views, len(session.views))
+    chosen, asked_last = view_bounds(args.views, len(session.views))
     views = [session.views[i] for i in chosen]
-    asked_last = (args.views or "").split(":")[-1].strip()
-    if asked_last and int(asked_last) >= len(session.views):  # views still to come: say what is there
+    if asked_last >= len(session.views):  # views still to come: say what is there
         print(f"--views {args.views}: the session has views 0..{len(session.views) - 1} so far; "
               f"taking {chosen.start}..{chosen.stop - 1}")
     perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
@@ -119,12 +124,12 @@ def run(args) -> int:
         print("estimates: " + ", ".join(f"{methods[m]} {m}" for m in ("stereo", "dense", "statistical") if m in methods))
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
         print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
-    from planning.planner import ACTIVE_STATUSES
+    from planning.planner import ACTIVE_STATUSES, placed_fruits
 
     from .plan import PLACED_SIGMA_M
 
     # what `citrusmap plan` reaches for by default (--max-sigma): the active fruit placed within that σ
-    placed = sum(f.status in ACTIVE_STATUSES and f.sigma_3d <= PLACED_SIGMA_M for f in fruits)
+    placed = len(placed_fruits([f for f in fruits if f.status in ACTIVE_STATUSES], PLACED_SIGMA_M)[0])
     print(f"map: {n_views} views, {len(fruits)} fruits (" + ", ".join(f"{v} {k}" for k, v in by_status.items())
           + f"; {placed} active placed within σ {100 * PLACED_SIGMA_M:g} cm); mean ISAM2 update {mean_ms:.1f} ms"
           + (", batch LM re-optimised" if args.batch else ""))
