@@ -1,6 +1,6 @@
-"""The evaluation scripts' own arithmetic: perfect-measurement observations (scripts/eval_fusion.py)
-and the oracle-view odds (scripts/oracle_view_odds.py); and that the planner benchmark's real
-chain runs (scripts/bench_planner.py)."""
+"""The evaluation scripts' own arithmetic: perfect-measurement observations (scripts/eval_fusion.py),
+the oracle-view odds (scripts/oracle_view_odds.py) and the per-view honesty's pairing and frame
+(scripts/eval_honesty.py); and that the planner benchmark's real chain runs (scripts/bench_planner.py)."""
 from __future__ import annotations
 
 import sys
@@ -69,3 +69,37 @@ def test_bench_planner_chain_runs_the_map_command_with_its_own_defaults(tmp_path
     cols = rows[0].split(",")
     assert int(cols[2]) >= 1 and int(cols[9]) >= 1  # map fruit, planned fruit
     assert cols[-1] == "True"  # every leg collision-free
+
+
+def test_honesty_pairs_each_detection_with_the_fruit_under_its_centre():
+    from eval_honesty import paired_detections
+
+    det = [SimpleNamespace(raw_centroid=np.array(c, float)) for c in ((100, 100), (104, 100), (300, 50))]
+    truth = [{"fruit": "f0", "u": 101.0, "v": 100.0, "full_px": int(np.pi * 20 ** 2)},
+             {"fruit": "f1", "u": 200.0, "v": 100.0, "full_px": int(np.pi * 20 ** 2)},
+             {"fruit": "f2", "u": 318.0, "v": 50.0, "full_px": int(np.pi * 20 ** 2)}]
+    # one to one (the nearer of the two detections on f0 gets it); 18 px is beyond half of r = 20 px
+    assert paired_detections(det, truth) == {0: "f0"}
+    assert paired_detections([], truth) == {} and paired_detections(det, []) == {}
+
+
+def test_honesty_scores_estimates_in_the_true_camera_frame(tmp_path):
+    """The reported poses do not enter the score: moved by 5 cm, the records stay the same, and
+    the stereo estimates of exp2's fully visible fruit stay millimetres off (through the reported
+    poses they would be 5 cm off)."""
+    import yaml
+
+    from eval_honesty import session_records
+    from pipeline.sim import simulate_session
+
+    root = simulate_session("exp2", 5, tmp_path / "exp2", n_views=2, scale=0.5)
+    records = session_records(root)
+    stereo = np.array([e for m, _, e in records if m == "stereo"])
+    assert len(stereo) >= 4 and np.median(stereo) < 0.003
+    assert {"stereo", "statistical"} <= {m for m, _, _ in records}
+
+    spec = yaml.safe_load((root / "session.yaml").read_text())
+    for view in spec["views"]:
+        view["pose"]["t"] = [float(x) + 0.05 for x in view["pose"]["t"]]
+    (root / "session.yaml").write_text(yaml.safe_dump(spec))
+    assert session_records(root) == records
