@@ -71,7 +71,8 @@ def circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray):
     with np.errstate(divide="ignore", invalid="ignore"):
         ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
         uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
-    centres = np.column_stack([ux, uy])
+    centres = np.empty((len(ux), 2))  # cheaper than np.column_stack on short arrays
+    centres[:, 0], centres[:, 1] = ux, uy
     radii = np.hypot(ax - ux, ay - uy)
     bad = np.abs(d) < 1e-9
     centres[bad] = np.nan
@@ -98,7 +99,11 @@ def refine_circles(points: np.ndarray, weights: np.ndarray):
     mean = points.mean(axis=0) if len(points) else np.zeros(2)
     x, y = points[:, 0] - mean[0], points[:, 1] - mean[1]
     z = x * x + y * y
-    feats = np.column_stack([x * x, x * y, x, y * y, y, np.ones_like(x), x * z, y * z, z])
+    # columns filled in place: np.column_stack costs more than the arithmetic on short contours
+    feats = np.empty((len(x), 9))
+    feats[:, 0], feats[:, 1], feats[:, 2] = x * x, x * y, x
+    feats[:, 3], feats[:, 4], feats[:, 5] = y * y, y, 1.0
+    feats[:, 6], feats[:, 7], feats[:, 8] = x * z, y * z, z
     s = weights @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
     a, b, c, d, e, n = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4], s[:, 5]
     r0, r1, r2 = -s[:, 6], -s[:, 7], -s[:, 8]
@@ -110,14 +115,14 @@ def refine_circles(points: np.ndarray, weights: np.ndarray):
     ok = (n >= 3) & (np.abs(det) > 1e-9)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-        sol = np.column_stack([(c00 * r0 + c01 * r1 + c02 * r2) * inv,
-                               (c01 * r0 + c11 * r1 + c12 * r2) * inv,
-                               (c02 * r0 + c12 * r1 + c22 * r2) * inv])
-    D, E, F = sol.T
-    centres = np.column_stack([-D / 2, -E / 2])
-    with np.errstate(invalid="ignore"):
-        radii = np.sqrt(centres[:, 0] ** 2 + centres[:, 1] ** 2 - F)
-    return centres + mean, radii
+        D = (c00 * r0 + c01 * r1 + c02 * r2) * inv
+        E = (c01 * r0 + c11 * r1 + c12 * r2) * inv
+        F = (c02 * r0 + c12 * r1 + c22 * r2) * inv
+        cx, cy = -D / 2, -E / 2
+        radii = np.sqrt(cx ** 2 + cy ** 2 - F)
+    centres = np.empty((len(cx), 2))
+    centres[:, 0], centres[:, 1] = cx + mean[0], cy + mean[1]
+    return centres, radii
 
 
 def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:
@@ -127,15 +132,18 @@ def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:
 
 
 _RING = _ring_samples()
+_RING_X, _RING_Y = _RING[:, 0].copy(), _RING[:, 1].copy()
 
 
 def disc_fill(mask: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """Share of sample points inside each disc that fall on non-zero ``mask`` pixels (H,)."""
-    pts = centres[:, None, :] + radii[:, None, None] * _RING[None]
+    # x and y of the (H, S) samples apart: fewer strided passes than one (H, S, 2) array
+    px = centres[:, :1] + radii[:, None] * _RING_X
+    py = centres[:, 1:] + radii[:, None] * _RING_Y
     h, w = mask.shape
-    xi = np.clip(np.rint(pts[..., 0]).astype(int), 0, w - 1)
-    yi = np.clip(np.rint(pts[..., 1]).astype(int), 0, h - 1)
-    inside_image = (pts[..., 0] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] >= 0) & (pts[..., 1] <= h - 1)
+    xi = np.minimum(np.maximum(np.rint(px).astype(int), 0), w - 1)
+    yi = np.minimum(np.maximum(np.rint(py).astype(int), 0), h - 1)
+    inside_image = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
     hit = mask[yi, xi] > 0
     # samples off the image are unknown, not background: leave them out of the share
     n = np.maximum(inside_image.sum(1), 1)
@@ -176,12 +184,15 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     contour, usable = contour[::thin], usable[::thin]
     spacing = CONTOUR_SPACING_PX * thin
     M = len(contour)
-    area = 0.5 * abs(np.dot(contour[:, 0], np.roll(contour[:, 1], 1)) - np.dot(contour[:, 1], np.roll(contour[:, 0], 1)))
+    # shoelace area; the shifted columns are np.roll(·, 1), built directly (np.roll is slow on
+    # short arrays)
+    x, y = contour[:, 0], contour[:, 1]
+    area = 0.5 * abs(np.dot(x, np.concatenate((y[-1:], y[:-1]))) - np.dot(y, np.concatenate((x[-1:], x[:-1]))))
     size = max(np.sqrt(area / np.pi), 3.0)
     idx = np.arange(0, M, max(1, step // thin))
     p1s, p2s, p3s = [], [], []
     for frac in spans:
-        k = int(np.clip(round(frac * size / spacing), 2, M // 3))
+        k = min(max(round(frac * size / spacing), 2), M // 3)
         p1s.append(contour[(idx - k) % M])
         p2s.append(contour[idx])
         p3s.append(contour[(idx + k) % M])
@@ -191,22 +202,35 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     if len(radii) == 0:
         return []
 
-    def inlier_matrix(pts, use, c, r, loose):
+    def as_float32_columns(pts):
+        # the points' x and y as contiguous float32 arrays, made once per contour
+        p32 = pts.astype(np.float32)
+        return p32[:, 0].copy(), p32[:, 1].copy()
+
+    def inlier_matrix(xy32, use, c, r, loose):
         # this (hypotheses × points) matrix is the detector's main cost: float32, and squared
-        # distances against the ring's squared bounds (no square root per entry)
-        p32, c32 = pts.astype(np.float32), c.astype(np.float32)
-        dx = p32[None, :, 0] - c32[:, None, 0]
-        dy = p32[None, :, 1] - c32[:, None, 1]
-        d2 = dx * dx
-        d2 += dy * dy
+        # distances against the ring's squared bounds (no square root per entry); the
+        # operations run in place to spare temporaries
+        c32 = c.astype(np.float32)
+        dx = xy32[0][None, :] - c32[:, 0, None]
+        dy = xy32[1][None, :] - c32[:, 1, None]
+        dx *= dx
+        dy *= dy
+        d2 = dx
+        d2 += dy
         tol = np.maximum(tol_min_px, tol_frac * r) * loose
         lo = np.maximum(r - tol, 0.0) ** 2
         hi = (r + tol) ** 2
-        return (d2 >= lo[:, None].astype(np.float32)) & (d2 <= hi[:, None].astype(np.float32)) & use[None, :]
+        inl = d2 >= lo[:, None].astype(np.float32)
+        inl &= d2 <= hi[:, None].astype(np.float32)
+        inl &= use[None, :]
+        return inl
+
+    xy32 = as_float32_columns(contour)
 
     # two rounds of refinement: loose inliers, then normal ones
     for loose in (2.0, 1.0):
-        centres, radii = refine_circles(contour, inlier_matrix(contour, usable, centres, radii, loose).astype(float))
+        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose).astype(float))
         ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
         centres, radii = centres[ok], radii[ok]
         if len(radii) == 0:
@@ -216,7 +240,7 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     centres, radii, fill = centres[ok], radii[ok], fill[ok]
     if len(radii) == 0:
         return []
-    inl = inlier_matrix(contour, usable, centres, radii, 1.0)
+    inl = inlier_matrix(xy32, usable, centres, radii, 1.0)
     expected = 2 * np.pi * radii / spacing
     explained = np.zeros(M, bool)
     alive = np.ones(len(radii), bool)
@@ -224,7 +248,7 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     while alive.any() and len(chosen) < max_fruits:
         # rank by the share of each circle's outline still unexplained: a cluster's outer hull
         # is a big circle with many inliers but little coverage, a true fruit the reverse
-        score = np.where(alive, (inl & ~explained).sum(1) / expected, -1.0)
+        score = np.where(alive, np.count_nonzero(inl & ~explained, axis=1) / expected, -1.0)
         best = int(np.argmax(score))
         if score[best] < min_coverage:
             break
@@ -243,7 +267,7 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     arcs: list[Arc] = []
     if chosen:
         c, r = centres[chosen], radii[chosen]
-        full_inl = inlier_matrix(full, full_usable, c, r, 1.0)
+        full_inl = inlier_matrix(as_float32_columns(full), full_usable, c, r, 1.0)
         full_expected = 2 * np.pi * r / CONTOUR_SPACING_PX
         for j, h in enumerate(chosen):
             members = np.flatnonzero(full_inl[j])
