@@ -222,10 +222,23 @@ def ellipse_distance(points: np.ndarray, centre, axes, angle) -> np.ndarray:
     Uses the radial approximation ``(ρ − 1) · r(θ)`` where ρ is the normalised radius; exact
     for circles, within a few per cent for the near-circular shapes of fruit.
     """
+    return _frame_distance(*_ellipse_frame(points, centre, angle), axes)
+
+
+def _ellipse_frame(points, centre, angle) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v): points (N, 2) relative to ``centre``, rotated so that u runs along the major axis.
+
+    Split out so that a caller testing one shape with both :func:`ellipse_distance` and
+    :func:`_angular_coverage` rotates its points once (:func:`_frame_distance`,
+    :func:`_frame_coverage` take the result).
+    """
     p = np.asarray(points, float).reshape(-1, 2) - centre
     c, s = np.cos(angle), np.sin(angle)
-    u = p[:, 0] * c + p[:, 1] * s
-    v = -p[:, 0] * s + p[:, 1] * c
+    return p[:, 0] * c + p[:, 1] * s, -p[:, 0] * s + p[:, 1] * c
+
+
+def _frame_distance(u: np.ndarray, v: np.ndarray, axes) -> np.ndarray:
+    """:func:`ellipse_distance` of points given in the ellipse's frame (:func:`_ellipse_frame`)."""
     rho = np.sqrt((u / axes[0]) ** 2 + (v / axes[1]) ** 2)
     dist = np.hypot(u, v)
     r_on = np.divide(dist, rho, out=np.full_like(dist, axes[1]), where=rho > 1e-9)
@@ -236,11 +249,14 @@ def _angular_coverage(points, centre, axes, angle) -> float:
     """Share of 10° bins of the ellipse parameter that contain at least one point."""
     if len(points) == 0:
         return 0.0
-    p = np.asarray(points, float) - centre
-    c, s = np.cos(angle), np.sin(angle)
-    u = (p[:, 0] * c + p[:, 1] * s) / axes[0]
-    v = (-p[:, 0] * s + p[:, 1] * c) / axes[1]
-    t = np.arctan2(v, u)
+    return _frame_coverage(*_ellipse_frame(points, centre, angle), axes)
+
+
+def _frame_coverage(u: np.ndarray, v: np.ndarray, axes) -> float:
+    """:func:`_angular_coverage` of points given in the ellipse's frame (:func:`_ellipse_frame`)."""
+    if len(u) == 0:
+        return 0.0
+    t = np.arctan2(v / axes[1], u / axes[0])
     bins = np.floor((t + np.pi) / (2 * np.pi) * _ANGLE_BINS).astype(int) % _ANGLE_BINS
     return float(np.count_nonzero(np.bincount(bins, minlength=_ANGLE_BINS)) / _ANGLE_BINS)
 
@@ -708,8 +724,9 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
 
         def refit(tol_frac, centre, axes, angle):
             """Fitzgibbon on the owned points near the current shape, or None."""
-            sel = np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, tol_frac * axes[0])
-            if np.count_nonzero(sel) < 8 or _angular_coverage(own[sel], centre, axes, angle) < 0.4:
+            u, v = _ellipse_frame(own, centre, angle)  # rotated once for both tests
+            sel = np.abs(_frame_distance(u, v, axes)) <= max(1.2 * k, tol_frac * axes[0])
+            if np.count_nonzero(sel) < 8 or _frame_coverage(u[sel], v[sel], axes) < 0.4:
                 return None, sel
             fit = fit_ellipse_direct(own[sel])
             if fit is None:
@@ -734,13 +751,18 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         fit, _ = refit(0.04, centre, axes, angle)
         if fit is not None:
             centre, axes, angle = fit
-        ideal = own[np.abs(ellipse_distance(own, centre, axes, angle)) <= max(1.2 * k, 0.04 * axes[0])]
+        # the final shape's distances and rotated points serve the selection, the residual and
+        # the coverage alike
+        u, v = _ellipse_frame(own, centre, angle)
+        d = _frame_distance(u, v, axes)
+        keep = np.abs(d) <= max(1.2 * k, 0.04 * axes[0])
+        ideal = own[keep]
         if len(ideal) < 5:
             continue
-        d = ellipse_distance(ideal, centre, axes, angle)
+        d = d[keep]
         residual = float(np.sqrt(np.mean(d ** 2)))
         axes = axes + BOUNDARY_OFFSET_PX * k
-        visible = _angular_coverage(ideal, centre, axes, angle)
+        visible = _frame_coverage(u[keep], v[keep], axes)
         if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
             continue
         quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
