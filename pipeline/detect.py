@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .observation import Detection
-from .segment import LDAModel, load_model, median_green_red, pixel_scores, segment
+from .segment import LDAModel, finite_median, load_model, median_green_red, pixel_scores, segment
 
 # Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
 # measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
@@ -592,7 +592,7 @@ def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tup
     if not sel.any():
         return -np.inf, np.inf
     px = image[roi][sel]
-    return float(model.fruit_z(np.median(pixel_scores(px, model)))), median_green_red(px)
+    return float(model.fruit_z(finite_median(pixel_scores(px, model)))), median_green_red(px)
 
 
 def _to_processing(uv, px_scale) -> np.ndarray:

@@ -483,7 +483,20 @@ def segment(image_bgr: np.ndarray, model: LDAModel | None = None) -> np.ndarray:
 def median_green_red(bgr_pixels: np.ndarray) -> float:
     """Median G / (R + 1) of (N, 3) BGR pixels (8-bit values): how yellow a region is."""
     px = np.asarray(bgr_pixels, float).reshape(-1, 3)
-    return float(np.median(px[:, 1] / (px[:, 2] + 1.0))) if len(px) else float("nan")
+    return float(finite_median(px[:, 1] / (px[:, 2] + 1.0))) if len(px) else float("nan")
+
+
+def finite_median(values: np.ndarray):
+    """``np.median`` of a non-empty 1-D array without NaN, bitwise the same value, cheaper.
+
+    np.median also partitions the largest element into place to look for NaN; without NaN
+    the partition about the middle element(s) and the same mean of them is all it needs.
+    """
+    x = np.asarray(values)
+    k = len(x) // 2
+    if len(x) % 2:
+        return np.partition(x, k)[k:k + 1].mean()
+    return np.partition(x, (k - 1, k))[k - 1:k + 1].mean()
 
 
 def region_green_red_bound(images_bgr, fruit_ids, min_pixels: int = 200, margin: float = 0.03) -> float:
