@@ -48,6 +48,8 @@ REASONS = {
                           "that fruit with its range off",
     "single_low_quality": "single-camera on a stereo rig, gates with no fruit, quality below "
                           "new_statistical_min_quality",
+    "single_wide_range": "single-camera on a stereo rig, gates with no fruit, range σ above "
+                         "new_single_max_rel_sigma of the range",
     "single_near_picked": "single-camera on a stereo rig, gates with no fruit, within "
                           "picked_clear_radius_m of a picked fruit",
     # action 'absorbed'
@@ -102,6 +104,18 @@ class MapperConfig:
         measured, so one that fits no fruit on a map fruit's image is another fruit, in front of
         or behind it (development canopy seeds: of 13 such estimates ignored, 10 lay within 2 cm of
         a true fruit, 7 of them of 6 fruit the map then missed, and 3 were phantoms).
+    bearing_absorb_stereo_tentative : False: ``bearing_absorb_frac`` lets only *confirmed* fruit
+        absorb a stereo observation.  A tentative fruit rests on one view, often a partial fit
+        placed 5–9 cm off; a later stereo observation on its image that fits no fruit is then
+        most often the fruit itself, well measured (development canopy seeds: of 6 absorbed by
+        a tentative fruit, 4 lay within 2 cm of a true fruit the map missed, among them two of
+        quality 0.81 and 0.86 of a fully visible fruit).  It starts a fruit of its own.
+    new_single_max_rel_sigma : on a stereo rig, a single-camera observation (statistical or
+        dense, no right match) whose range σ exceeds this fraction of its range starts no new
+        fruit; it may still match one the map has (None: no such limit).  Such a range places a
+        fruit only to 10–30 cm: at 0.1 the development canopy maps lost 17 fruit, 15 of them
+        phantoms (the reported canopy sessions 8, 6 of them phantoms).  A stereo rig sees a real
+        one again, better.
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.
         The picked fruit's neighbours have just moved and are seen around its empty place, and a
@@ -123,13 +137,15 @@ class MapperConfig:
     landmark_prior_sigma_m: float = LANDMARK_PRIOR_SIGMA
     max_range_rel_sigma: float = 0.2
     min_depth_m: float = 0.05
-    new_statistical_min_quality: float = 0.5
+    new_statistical_min_quality: float = 0.4
+    new_single_max_rel_sigma: float | None = 0.1
     move_min_quality: float = 0.7
     move_only_after_pick: bool = True
     bearing_absorb_frac: float = 0.5
     picked_clear_radius_m: float = 0.08
     confirm_sigma_m: float | None = None
     bearing_absorb_skip_edge_stereo: bool = False
+    bearing_absorb_stereo_tentative: bool = False
 
 
 @dataclass
@@ -371,6 +387,9 @@ class Mapper:
                 why[k] = "on_map_fruit_image"
             elif single and obs[k].quality < cfg.new_statistical_min_quality:
                 why[k] = "single_low_quality"
+            elif single and cfg.new_single_max_rel_sigma is not None and obs[k].range_m is not None \
+                    and obs[k].range_sigma_m > cfg.new_single_max_rel_sigma * obs[k].range_m:
+                why[k] = "single_wide_range"
             elif single and len(picked_at) and np.min(np.linalg.norm(picked_at - obs[k].p_world, axis=1)) \
                     < cfg.picked_clear_radius_m:
                 why[k] = "single_near_picked"
@@ -479,8 +498,15 @@ class Mapper:
         uv = cam.project(p[ahead], distort=False)  # ideal pixels, as the observations' bearings
         radius = np.array([f.radius or self.config.default_radius_m for f, a in zip(live, ahead) if a])
         r_px = 0.5 * (cam.fx + cam.fy) * radius / p[ahead, 2]
-        return {k for k in candidates_idx
-                if np.any(np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px)}
+        confirmed = np.array([f.status == "confirmed" for f, a in zip(live, ahead) if a])
+        out = set()
+        for k in candidates_idx:
+            on = np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px
+            if obs[k].method == "stereo" and not self.config.bearing_absorb_stereo_tentative:
+                on &= confirmed
+            if on.any():
+                out.add(k)
+        return out
 
     def _select(self, observations: list[Observation]) -> tuple[list[Observation], list[tuple[Observation, str]]]:
         """One valid observation per left detection (stereo, else dense, else statistical), and the

@@ -98,6 +98,49 @@ def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp
         assert mapper.ingest(v2, [low]).matched == 1
 
 
+def test_wide_single_camera_range_starts_no_fruit_on_a_stereo_rig(tmp_path):
+    """A single-camera range with σ above ``new_single_max_rel_sigma`` of the range (here 15 %,
+    under the 20 % that rejects it outright) starts no fruit; it still measures a fruit the map
+    has.  A narrower one starts a fruit."""
+    rig = thesis_rig()
+    views = _views(2)
+    stat, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(5),
+                                     method="statistical")
+    stat = [replace(o, range_sigma_m=rel * o.range_m) for o, rel in zip(stat, (0.05, 0.15, 0.15))]
+    config = MapperConfig(new_single_max_rel_sigma=0.1)
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig, config=config)
+        r = mapper.ingest(views[0][0], stat)
+        assert (r.new, r.ignored, r.rejected) == (1, 2, 0)
+        assert r.reasons == {"single_wide_range": 2}
+        stereo, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+        mapper.ingest(views[1][0], stereo)
+        wide = replace(stat[1], view_id="x", det_id=0)
+        assert mapper.ingest(replace(views[0][0], id="again"), [wide]).matched == 1
+
+
+def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
+    """A fruit started by one poor stereo fit 6 cm too far, and then a good stereo observation of
+    the fruit on its image that gates with it not: a tentative fruit absorbs it only with
+    ``bearing_absorb_stereo_tentative``; a confirmed one always does."""
+    rig = thesis_rig()
+    (v0, T0), (v1, T1) = _views(2)
+    centre = CENTRES[:1]
+    ray = (centre[0] - T1[:3, 3]) / np.linalg.norm(centre[0] - T1[:3, 3])
+    first, _ = synthetic_observations(v0, T0, centre + 0.06 * ray, rig, np.random.default_rng(1),
+                                      pixel_sigma=0.1)
+    good, _ = synthetic_observations(v1, T1, centre, rig, np.random.default_rng(2), pixel_sigma=0.1)
+    for quality, absorb_tentative, new in ((0.6, False, 1), (0.6, True, 0), (0.9, False, 0)):
+        with MapStore(tmp_path / f"{quality}-{absorb_tentative}.sqlite") as store:
+            mapper = Mapper(store, rig, MapperConfig(bearing_absorb_stereo_tentative=absorb_tentative))
+            mapper.ingest(v0, [replace(o, quality=quality) for o in first])
+            assert [f.status for f in store.fruits()] == ["tentative" if quality < 0.8 else "confirmed"]
+            r = mapper.ingest(v1, good)
+            assert (r.new, r.matched, r.ignored) == (new, 0, 1 - new)
+            if new:
+                assert min(np.linalg.norm(f.position - centre[0]) for f in store.fruits()) < 0.005
+
+
 def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_path):
     """A fit of a half-hidden fruit gives the right bearing and a range 25 cm off: it gates with
     no fruit, but its centre sits on a map fruit's image, so it is ignored, not a duplicate.  An
