@@ -110,9 +110,12 @@ class MapperConfig:
         most often the fruit itself, well measured (development canopy seeds: of 6 absorbed by
         a tentative fruit, 4 lay within 2 cm of a true fruit the map missed, among them two of
         quality 0.81 and 0.86 of a fully visible fruit).  It starts a fruit of its own.
-    new_single_max_rel_sigma : on a stereo rig, a single-camera observation (statistical or
-        dense, no right match) whose range σ exceeds this fraction of its range starts no new
-        fruit; it may still match one the map has (None: no such limit).  Such a range places a
+    new_single_max_rel_sigma : in a view with stereo observations, a single-camera observation
+        (statistical or dense, no right match) whose range σ exceeds this fraction of its range
+        starts no new fruit; it may still match one the map has (None: no such limit).  Views
+        without stereo observations (the statistical method alone) are left alone: there no
+        better measurement is coming (exp4 with the statistical method: fused depth error 1.08 %
+        either way, 1.47 % had the rule applied there too).  Such a range places a
         fruit only to 10–30 cm: at 0.1 the development canopy maps lost 17 fruit, 15 of them
         phantoms (the reported canopy sessions 8, 6 of them phantoms).  A stereo rig sees a real
         one again, better.
@@ -378,6 +381,9 @@ class Mapper:
             why[k] = "at_picked_fruit"
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
+        # a view with stereo observations: the stereo method is in use, so a fruit seen only by a
+        # wide single-camera range now will be measured better from another view
+        stereo_view = any(o.method == "stereo" for o in obs)
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit
@@ -387,7 +393,8 @@ class Mapper:
                 why[k] = "on_map_fruit_image"
             elif single and obs[k].quality < cfg.new_statistical_min_quality:
                 why[k] = "single_low_quality"
-            elif single and cfg.new_single_max_rel_sigma is not None and obs[k].range_m is not None \
+            elif single and stereo_view and cfg.new_single_max_rel_sigma is not None \
+                    and obs[k].range_m is not None \
                     and obs[k].range_sigma_m > cfg.new_single_max_rel_sigma * obs[k].range_m:
                 why[k] = "single_wide_range"
             elif single and len(picked_at) and np.min(np.linalg.norm(picked_at - obs[k].p_world, axis=1)) \

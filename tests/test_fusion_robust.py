@@ -99,24 +99,30 @@ def test_low_quality_statistical_observation_starts_no_fruit_on_a_stereo_rig(tmp
 
 
 def test_wide_single_camera_range_starts_no_fruit_on_a_stereo_rig(tmp_path):
-    """A single-camera range with σ above ``new_single_max_rel_sigma`` of the range (here 15 %,
-    under the 20 % that rejects it outright) starts no fruit; it still measures a fruit the map
-    has.  A narrower one starts a fruit."""
+    """In a view with stereo observations, a single-camera range with σ above
+    ``new_single_max_rel_sigma`` of the range (here 15 %, under the 20 % that rejects it outright)
+    starts no fruit; it still measures a fruit the map has, and a narrower one starts a fruit.
+    In a view without stereo observations (the statistical method alone) it starts a fruit."""
     rig = thesis_rig()
     views = _views(2)
+    stereo, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(4))
     stat, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(5),
                                      method="statistical")
-    stat = [replace(o, range_sigma_m=rel * o.range_m) for o, rel in zip(stat, (0.05, 0.15, 0.15))]
+    narrow = replace(stat[1], range_sigma_m=0.05 * stat[1].range_m)
+    wide = replace(stat[2], range_sigma_m=0.15 * stat[2].range_m)
     config = MapperConfig(new_single_max_rel_sigma=0.1)
     with MapStore(tmp_path / "m.sqlite") as store:
         mapper = Mapper(store, rig, config=config)
-        r = mapper.ingest(views[0][0], stat)
-        assert (r.new, r.ignored, r.rejected) == (1, 2, 0)
-        assert r.reasons == {"single_wide_range": 2}
-        stereo, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
-        mapper.ingest(views[1][0], stereo)
-        wide = replace(stat[1], view_id="x", det_id=0)
-        assert mapper.ingest(replace(views[0][0], id="again"), [wide]).matched == 1
+        r = mapper.ingest(views[0][0], [stereo[0], narrow, wide])
+        assert (r.new, r.ignored, r.rejected) == (2, 1, 0)
+        assert r.reasons == {"single_wide_range": 1}
+        again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+        mapper.ingest(views[1][0], again)
+        r = mapper.ingest(replace(views[0][0], id="again"), [stereo[0], replace(wide, view_id="again")])
+        assert r.matched == 2 and r.ignored == 0
+    with MapStore(tmp_path / "statistical.sqlite") as store:
+        r = Mapper(store, rig, config=config).ingest(views[0][0], [narrow, wide])
+        assert (r.new, r.ignored) == (2, 0)
 
 
 def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
