@@ -48,8 +48,8 @@ REASONS = {
                           "that fruit with its range off",
     "single_low_quality": "single-camera on a stereo rig, gates with no fruit, quality below "
                           "new_statistical_min_quality",
-    "single_wide_range": "single-camera on a stereo rig, gates with no fruit, range σ above "
-                         "new_single_max_rel_sigma of the range",
+    "single_wide_range": "single-camera in a view with stereo observations, gates with no fruit, "
+                         "range σ above new_single_max_rel_sigma of the range",
     "single_near_picked": "single-camera on a stereo rig, gates with no fruit, within "
                           "picked_clear_radius_m of a picked fruit",
     # action 'absorbed'
@@ -112,13 +112,12 @@ class MapperConfig:
         quality 0.81 and 0.86 of a fully visible fruit).  It starts a fruit of its own.
     new_single_max_rel_sigma : in a view with stereo observations, a single-camera observation
         (statistical or dense, no right match) whose range σ exceeds this fraction of its range
-        starts no new fruit; it may still match one the map has (None: no such limit).  Views
-        without stereo observations (the statistical method alone) are left alone: there no
-        better measurement is coming (exp4 with the statistical method: fused depth error 1.08 %
-        either way, 1.47 % had the rule applied there too).  Such a range places a
-        fruit only to 10–30 cm: at 0.1 the development canopy maps lost 17 fruit, 15 of them
-        phantoms (the reported canopy sessions 8, 6 of them phantoms).  A stereo rig sees a real
-        one again, better.
+        starts no new fruit; it may still match one the map has (None: no such limit).  Such a
+        range places a fruit only to 10–30 cm, and a stereo rig sees a real fruit again, better:
+        at 0.1 the development canopy maps lost 17 fruit, 15 of them phantoms (the reported
+        canopy sessions 8, 6 of them phantoms).  Views without stereo observations (the
+        statistical method alone) are left alone, since no better measurement is coming there
+        (exp4, statistical method: fused depth error 1.08 %, against 1.47 % with the rule there).
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.
         The picked fruit's neighbours have just moved and are seen around its empty place, and a
