@@ -72,34 +72,46 @@ def test_bench_planner_chain_runs_the_map_command_with_its_own_defaults(tmp_path
 
 
 def test_honesty_pairs_each_detection_with_the_fruit_under_its_centre():
-    from eval_honesty import paired_detections
+    """The pairing eval_honesty.py scores with (perception_eval.assign_to_truth): one to one,
+    the nearer detection gets the fruit, and a fruit beyond 0.8 of a detection's semi-major axis
+    is not its fruit."""
+    from perception_eval import assign_to_truth
+    from pipeline.rig import thesis_rig
 
-    det = [SimpleNamespace(raw_centroid=np.array(c, float)) for c in ((100, 100), (104, 100), (300, 50))]
-    truth = [{"fruit": "f0", "u": 101.0, "v": 100.0, "full_px": int(np.pi * 20 ** 2)},
-             {"fruit": "f1", "u": 200.0, "v": 100.0, "full_px": int(np.pi * 20 ** 2)},
-             {"fruit": "f2", "u": 318.0, "v": 50.0, "full_px": int(np.pi * 20 ** 2)}]
-    # one to one (the nearer of the two detections on f0 gets it); 18 px is beyond half of r = 20 px
-    assert paired_detections(det, truth) == {0: "f0"}
-    assert paired_detections([], truth) == {} and paired_detections(det, []) == {}
+    rig = thesis_rig()
+    truth = {"f0": np.array([0.0, 0.0, 1.0]), "f1": np.array([0.2, 0.0, 1.0]), "f2": np.array([-0.2, 0.0, 1.0])}
+    uv = {k: rig.left.project(c[None], distort=False)[0] for k, c in truth.items()}
+
+    def obs(det_id, centre):
+        return SimpleNamespace(det_id=det_id, left=SimpleNamespace(centroid=np.asarray(centre, float),
+                                                                   semi_axes=np.array([20.0, 20.0])))
+
+    observations = [obs(0, uv["f0"] + [1.0, 0.0]), obs(1, uv["f0"] + [4.0, 0.0]), obs(2, uv["f2"] + [18.0, 0.0])]
+    assert assign_to_truth(observations, truth, rig) == {0: "f0"}
+    assert assign_to_truth([], truth, rig) == {} and assign_to_truth(observations, {}, rig) == {}
 
 
 def test_honesty_scores_estimates_in_the_true_camera_frame(tmp_path):
-    """The reported poses do not enter the score: moved by 5 cm, the records stay the same, and
-    the stereo estimates of exp2's fully visible fruit stay millimetres off (through the reported
-    poses they would be 5 cm off)."""
+    """The reported poses do not enter the score: moved by 5 cm, the errors and shares stay the
+    same, and the stereo estimates of exp2's fully visible fruit stay millimetres off (through the
+    reported poses they would be 5 cm off)."""
     import yaml
 
-    from eval_honesty import session_records
+    from eval_honesty import session_scores
+    from perception_eval import within_3sigma
     from pipeline.sim import simulate_session
 
     root = simulate_session("exp2", 5, tmp_path / "exp2", n_views=2, scale=0.5)
-    records = session_records(root)
-    stereo = np.array([e for m, _, e in records if m == "stereo"])
+    scored = session_scores(root)
+    stereo = np.array([np.linalg.norm(s.err_true_cam) for s in scored if s.source_method == "stereo"])
     assert len(stereo) >= 4 and np.median(stereo) < 0.003
-    assert {"stereo", "statistical"} <= {m for m, _, _ in records}
+    assert {"stereo", "statistical"} <= {s.source_method for s in scored}
 
     spec = yaml.safe_load((root / "session.yaml").read_text())
     for view in spec["views"]:
         view["pose"]["t"] = [float(x) + 0.05 for x in view["pose"]["t"]]
     (root / "session.yaml").write_text(yaml.safe_dump(spec))
-    assert session_records(root) == records
+    moved = session_scores(root)
+    assert [(s.source_method, s.target) for s in moved] == [(s.source_method, s.target) for s in scored]
+    assert all(np.array_equal(a.err_true_cam, b.err_true_cam) for a, b in zip(moved, scored))
+    assert within_3sigma(moved) == within_3sigma(scored)
