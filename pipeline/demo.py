@@ -138,7 +138,7 @@ class DemoResult:
     picked: list[str] = field(default_factory=list)          # map ids picked (real fruit)
     lost: list[str] = field(default_factory=list)            # map ids with no fruit there
     unreachable: dict = field(default_factory=dict)          # map id -> reason
-    reappeared: list[str] = field(default_factory=list)      # map fruit that came back where one was picked
+    reappeared: list[str] = field(default_factory=list)      # map fruit an emptied place gave rise to (final map)
     unconfirmed: list[str] = field(default_factory=list)     # tentative map fruit never reached for
     tried: list[str] = field(default_factory=list)           # unconfirmed candidates the arm tried at the end
     skipped_views: list[str] = field(default_factory=list)   # views fusion could not take

@@ -29,6 +29,34 @@ def _true_fruit_of(map_fruit, scene, gate: float = 0.045) -> str | None:
     return scene.fruits[k].id if d[k] <= gate else None
 
 
+def reappeared_at_empty_places(fruits, scene, picks, view_index: dict, gate: float = 0.045) -> list[str]:
+    """Map fruit that an emptied place gave rise to, judged on the map at the end of a run.
+
+    A map fruit counts when it was first seen in the pick's own view or later, its final position
+    lies within ``gate`` of the picked fruit's true centre, and at the end it is neither picked nor
+    live at a true fruit (a neighbour's estimate that first landed near the empty place and was
+    then placed on that neighbour is not the picked fruit come back; one the arm later found
+    empty is).
+
+    Parameters
+    ----------
+    fruits : map fruit (``fusion.model.MapFruit``) at the end, picked and lost ones included.
+    scene : the scene at the end (``pipeline.sim.scene.Scene``).
+    picks : [(view id of the view taken after the pick, (3,) true centre of the picked fruit, m)].
+    view_index : view id -> its position in the session's view order.
+    gate : metres.
+    """
+    out = []
+    for f in fruits:
+        if f.status == "picked" or (f.status != "lost" and _true_fruit_of(f, scene, gate) is not None):
+            continue
+        first = view_index.get(f.first_seen, -1)
+        if any(first >= view_index.get(vid, np.inf) and np.linalg.norm(f.position - np.asarray(c)) < gate
+               for vid, c in picks):
+            out.append(f.id)
+    return out
+
+
 def neighbour_displacements(scene, picked_center: np.ndarray, radius: float, lengths: tuple[float, float],
                             rng: np.random.Generator) -> dict:
     """Random offsets (metres) of the fruit within ``radius`` of a picked fruit: {id: (3,)}."""
@@ -386,8 +414,10 @@ class DemoRun:
         self.max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2 + config.max_sweeps
         self.step_no = len(manifest["steps"])
         self.sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
-        self.picked_places: list[np.ndarray] = [np.array(st["position"]) for st in manifest["steps"]
-                                                if st.get("truth_id")]
+        # the true centres of the picked fruit (a manifest written before 2026-12-18 has only
+        # the map fruit's position)
+        self.picked_places: list[np.ndarray] = [np.array(st.get("true_position", st["position"]))
+                                                for st in manifest["steps"] if st.get("truth_id")]
         self.verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
         # a continued run reports the whole run's picks, not only this invocation's
         picks = [st for st in manifest["steps"] if st.get("action") == "pick"]
@@ -453,18 +483,13 @@ class DemoRun:
             if moves:
                 self.scene = self.scene.with_displacements(moves)
             record["moved"] = {k: v.tolist() for k, v in moves.items()}
+            record["true_position"] = true_centre.tolist()
             self.picked_places.append(true_centre)
             # one new view: the emptied spot, from the side the rig saw the fruit from
             T_true = verification_pose(true_centre, self.scan_poses, config.view_distance_m)
-            before = {f.id for f in store.fruits(include_picked=True, include_lost=True)}
             self.render_and_see(T_true, f"p{step_no:03d}", rng, np.random.default_rng([self.seed, 4, step_no]),
                                 step_no)
             log.text(f"step {step_no}: picked {fid} (true {truth_id}); moved {len(moves)} neighbour(s)")
-            # a new fruit where one was picked means the picked one came back
-            for f in store.fruits(include_picked=False):
-                if f.id not in before and _true_fruit_of(f, self.scene) is None and any(
-                        np.linalg.norm(f.position - p) < 0.045 for p in self.picked_places):
-                    result.reappeared.append(f.id)
         if fid in self.trying:
             self.trying.discard(fid)
             record["last_try"] = True
@@ -599,6 +624,10 @@ class DemoRun:
 
         write_scene_ground_truth(self.session_dir, scene, "ground_truth_after_picking.csv")
         final_fruits = store.fruits(include_picked=True, include_lost=True)
+        view_index = {v.id: k for k, v in enumerate(self.session.views)}
+        picks = [(f"p{st['step']:03d}", st.get("true_position", st["position"]))
+                 for st in manifest["steps"] if st.get("action") == "pick" and st.get("truth_id")]
+        result.reappeared = reappeared_at_empty_places(final_fruits, scene, picks, view_index)
         self.log.log_map(final_fruits)
         manifest["status"] = "done"
         manifest["stage"] = "done"

@@ -232,7 +232,7 @@ def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
     for det in detections:
         if not (np.all(np.isfinite(det.raw_centroid)) and np.all(np.isfinite(det.semi_axes))):
             continue  # no ellipse to draw
-        count += detection_disc(count.shape, det, 1)
+        cv2.add(count, detection_disc(count.shape, det, 1), dst=count)  # saturates: no wrap at 256
     return np.where(count <= 1, fruit_mask, 0).astype(np.uint8)
 
 

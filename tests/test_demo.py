@@ -231,3 +231,28 @@ def test_last_tries_leave_out_only_a_picked_fruits_own_place():
     assert [f.id for f in run.last_try_candidates()] == ["neighbour", "far"]
     run.config = DemoConfig(try_clear_radii=2.0)  # the rule before 2026-12-14
     assert [f.id for f in run.last_try_candidates()] == ["far"]
+
+
+def test_reappeared_is_judged_on_the_final_map():
+    """A map fruit first seen after a pick and left near the emptied place counts (live off any
+    true fruit, or found empty later); one seen before the pick, one that ended on a real
+    neighbour, a picked one and one far away do not."""
+    from types import SimpleNamespace
+
+    from pipeline.demo_run import reappeared_at_empty_places
+
+    place = np.array([0.0, 0.0, 1.0])
+    neighbour = np.array([0.08, 0.0, 1.0])
+    scene = SimpleNamespace(fruits=[SimpleNamespace(id="f01", center=neighbour)])
+    fruits = [SimpleNamespace(id=i, status=s, position=np.array(p, float), first_seen=v) for i, s, p, v in (
+        ("phantom", "tentative", [0.01, 0, 1], "p001"),       # spawned by the empty place
+        ("found_empty", "lost", [0.0, 0.02, 1], "s02"),      # spawned later, then found empty
+        ("on_neighbour", "confirmed", [0.075, 0, 1], "p001"),  # first near the place, now on f01
+        ("before", "tentative", [0.01, 0, 1], "v03"),         # seen before the pick
+        ("the_pick", "picked", [0.0, 0, 1], "v01"),
+        ("far", "tentative", [0.5, 0, 1], "p001"))]
+    view_index = {v: k for k, v in enumerate(["v01", "v02", "v03", "p001", "s02"])}
+    got = reappeared_at_empty_places(fruits, scene, [("p001", place)], view_index)
+    assert got == ["phantom", "found_empty"]
+    # with no pick before their first sighting nothing counts
+    assert reappeared_at_empty_places(fruits, scene, [("s02", place + 1)], view_index) == []

@@ -304,6 +304,8 @@ def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
     assert not own[shared].any() and (own[ellipse(back) & ~shared] == fruit[ellipse(back) & ~shared]).all()
     broken = replace(back, raw_centroid=np.array([np.nan, 1.0]))  # a detection with no ellipse takes nothing
     assert np.array_equal(exclusive_fruit_mask(fruit, [back, front, broken]), own)
+    # 256 copies of one ellipse over the same pixels still count as shared (the count must not wrap)
+    assert not exclusive_fruit_mask(fruit, [back] * 256)[ellipse(back)].any()
 
     mixed = dense_estimate(back, fruit, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
     kept = dense_estimate(back, own, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
