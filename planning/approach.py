@@ -112,25 +112,35 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     r = float(fruit.radius)
     excl = target_exclusion(fruit, approach_distance, workspace)
     dirs = np.array(candidate_directions(fruit, fallback_towards=fallback_towards))
-    # every candidate (stand-off factor major, direction order within) checked in batches
-    factors = np.repeat(np.asarray(standoff_factors, float), len(dirs))
-    cand_dirs = np.tile(dirs, (len(standoff_factors), 1))
-    pre = p + cand_dirs * (r + approach_distance * factors)[:, None]
-    pre_ok = ~workspace.in_collision(pre)
-    ok = np.flatnonzero(pre_ok)
-    final_ok = workspace.segments_free(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
-    usable = ok[final_ok]
-    blocked = {"pregrasp": int((~pre_ok).sum()), "approach": int((~final_ok).sum())}
-    if len(usable):
-        out = (workspace.segments_free(pre[usable], pre[usable] + cand_dirs[usable] * retreat, step)
+    # Candidates in order: stand-off factor major, direction order within.  The first candidate
+    # of the best score wins, so a factor holding a candidate of the top score (a free retreat
+    # and room) ends the search: the factors after it cannot hold an earlier one.
+    blocked = {"pregrasp": 0, "approach": 0}
+    found, found_score = None, -1
+    for factor in standoff_factors:
+        pre = p + dirs * (r + approach_distance * factor)
+        pre_ok = ~workspace.in_collision(pre)
+        ok = np.flatnonzero(pre_ok)
+        final_ok = workspace.segments_free(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
+        usable = ok[final_ok]
+        blocked["pregrasp"] += int((~pre_ok).sum())
+        blocked["approach"] += int((~final_ok).sum())
+        if not len(usable):
+            continue
+        out = (workspace.segments_free(pre[usable], pre[usable] + dirs[usable] * retreat, step)
                if retreat > 0 else np.ones(len(usable), bool))
         roomy = (workspace.has_clearance(pre[usable], clearance) if clearance > 0
                  else np.ones(len(usable), bool))
         score = out.astype(int) + roomy.astype(int)
         best = int(np.argmax(score))          # first candidate with the best score
-        k = usable[best]
-        reason = "ok" if score[best] == 2 else "ok (tight: no free retreat or little room)"
-        return Approach(fruit.id, pre[k], p.copy(), cand_dirs[k]), reason
-    return None, (f"no collision-free approach: {len(pre)} candidate "
+        if score[best] > found_score:
+            k = usable[best]
+            found, found_score = Approach(fruit.id, pre[k], p.copy(), dirs[k]), int(score[best])
+        if found_score == 2:
+            break
+    if found is not None:
+        reason = "ok" if found_score == 2 else "ok (tight: no free retreat or little room)"
+        return found, reason
+    return None, (f"no collision-free approach: {len(dirs) * len(standoff_factors)} candidate "
                   f"pre-grasp points tried, {blocked['pregrasp']} inside obstacles, "
                   f"{blocked['approach']} with a blocked final approach")

@@ -68,6 +68,10 @@ class Workspace:
             raise WorkspaceError("fruit_ids, fruit_centres and fruit_radii differ in length")
         if not np.all(np.isfinite(self.canopy)):
             raise WorkspaceError("canopy cloud holds non-finite points")
+        # last-built search structures, keyed by what they were built from (see _fruit_tree,
+        # _exclusion_shell)
+        self._fruit_tree_memo: tuple = (None, None)
+        self._shell_memo: tuple = (None, None)
         self._build_index()
 
     # ----------------------------------------------------------------- construction
@@ -161,14 +165,33 @@ class Workspace:
         if near.any():
             # the obstacles that matter to the near queries: canopy points outside the ignored
             # ball but within reach of it (a thin shell; searched exactly with one small tree)
+            shell = self._exclusion_shell(exclude)
+            if shell is not None:
+                d, _ = shell.query(points[near], k=1, distance_upper_bound=self._search_radius)
+                hits[near] = np.isfinite(d)
+        return hits
+
+    def _exclusion_shell(self, exclude: Exclusion):
+        """cKDTree of the canopy points outside ``exclude``'s ball but within reach of it (None if
+        there are none). Kept for the next call: one fruit's approach checks query it in turn."""
+        key = (self.version, id(self.canopy), float(self.ee_radius), float(exclude.radius),
+               np.asarray(exclude.centre, float).tobytes())
+        if self._shell_memo[0] != key:
             from scipy.spatial import cKDTree
 
             dc = np.linalg.norm(self.canopy - exclude.centre, axis=1)
             shell = self.canopy[(dc > exclude.radius) & (dc < exclude.radius + 2.0 * self.ee_radius + 1e-6)]
-            if len(shell):
-                d, _ = cKDTree(shell).query(points[near], k=1, distance_upper_bound=self._search_radius)
-                hits[near] = np.isfinite(d)
-        return hits
+            self._shell_memo = (key, cKDTree(shell) if len(shell) else None)
+        return self._shell_memo[1]
+
+    def _fruit_tree(self):
+        """cKDTree of all fruit centres, rebuilt when the fruit bodies change."""
+        key = (self.version, id(self.fruit_centres), len(self.fruit_centres))
+        if self._fruit_tree_memo[0] != key:
+            from scipy.spatial import cKDTree
+
+            self._fruit_tree_memo = (key, cKDTree(self.fruit_centres))
+        return self._fruit_tree_memo[1]
 
     def fruit_hits(self, points: np.ndarray, exclude: Exclusion | str | None = None) -> np.ndarray:
         """(N,) bool: the end-effector sphere at each point overlaps a (non-excluded) fruit body."""
@@ -180,21 +203,24 @@ class Workspace:
             excl_ids = {exclude.fruit_id, *exclude.also_ids}
         else:
             excl_ids = set() if exclude is None else {exclude}
-        if excl_ids:
-            keep = np.array([fid not in excl_ids for fid in self.fruit_ids])
-            centres, radii = centres[keep], radii[keep]
-            if len(centres) == 0:
-                return np.zeros(len(points), bool)
-        from scipy.spatial import cKDTree
-
+        excluded = np.array([fid in excl_ids for fid in self.fruit_ids], bool) if excl_ids \
+            else np.zeros(len(centres), bool)
+        n_kept = len(centres) - int(excluded.sum())
+        if n_kept == 0:
+            return np.zeros(len(points), bool)
         # Fruit bodies do not overlap, so no more than a handful can be within reach of a
-        # point: the k nearest centres decide exactly.
-        k = min(len(centres), 8)
-        reach = float(radii.max() + self.ee_radius)
-        d, idx = cKDTree(centres).query(points, k=k, distance_upper_bound=reach)
-        d, idx = d.reshape(len(points), k), idx.reshape(len(points), k)
+        # point: the k nearest non-excluded centres decide exactly.  They are among the
+        # k + (number excluded) nearest of all centres, so one tree of every fruit serves.
+        k = min(n_kept, 8)
+        kq = min(len(centres), k + len(centres) - n_kept)
+        reach = float(radii[~excluded].max() + self.ee_radius)
+        d, idx = self._fruit_tree().query(points, k=kq, distance_upper_bound=reach)
+        d, idx = d.reshape(len(points), kq), idx.reshape(len(points), kq)
         valid = idx < len(centres)
-        r = np.where(valid, radii[np.minimum(idx, len(centres) - 1)], 0.0)
+        safe = np.minimum(idx, len(centres) - 1)
+        valid &= ~excluded[safe]
+        valid &= np.cumsum(valid, axis=1) <= k   # the k nearest non-excluded ones
+        r = np.where(valid, radii[safe], 0.0)
         return np.any(valid & (d < r + self.ee_radius), axis=1)
 
     def in_collision(self, points: np.ndarray, exclude: Exclusion | None = None) -> np.ndarray:
@@ -294,9 +320,8 @@ class Workspace:
         first = np.concatenate([[0], np.cumsum(n + 1)[:-1]])
         t = (np.arange(len(seg)) - first[seg]) / n[seg]
         samples = A[seg] + t[:, None] * (B[seg] - A[seg])
-        bad = np.zeros(len(A), bool)
-        np.logical_or.at(bad, seg, self.in_collision(samples, exclude))
-        return ~bad
+        return ~any_hit_per_segment(samples, seg, first, np.ones(len(samples), bool),
+                                    lambda pts: self.in_collision(pts, exclude), len(A))
 
     def path_free(self, waypoints: np.ndarray, step: float = 0.005, exclude: Exclusion | None = None) -> bool:
         """True if the polyline (K, 3) is free under dense sampling at ≤ ``step`` metres."""
@@ -307,6 +332,38 @@ class Workspace:
         """Write the canopy cloud as PLY (fruit bodies live in the map, not here)."""
         write_cloud_ply(path, self.canopy)
 
+
+def any_hit_per_segment(samples, seg, first, candidate, in_collision, n_segments: int,
+                        coarse: int = 8) -> np.ndarray:
+    """Which segments have a sample in collision, querying as few samples as it can.
+
+    Two passes over the exact query: every ``coarse``-th sample of each segment first, then the
+    other samples of only the segments still free. Most blocked segments are found in the first
+    pass, and the answer is the one a query of every candidate sample gives (a segment is blocked
+    when any of its samples is).
+
+    Parameters
+    ----------
+    samples : (N, 3) points along the segments, segment by segment, metres.
+    seg : (N,) int, the segment of each sample; ``first`` : (S,) index of each segment's first.
+    candidate : (N,) bool, the samples that need the exact query (the others are free).
+    in_collision : callable, (K, 3) points -> (K,) bool.
+    n_segments : S.
+
+    Returns
+    -------
+    (S,) bool, True for a blocked segment.
+    """
+    bad = np.zeros(n_segments, bool)
+    on_coarse = (np.arange(len(seg)) - first[seg]) % coarse == 0
+
+    def query(which):
+        if which.any():
+            np.logical_or.at(bad, seg[which], in_collision(samples[which]))
+
+    query(candidate & on_coarse)
+    query(candidate & ~on_coarse & ~bad[seg])
+    return bad
 
 def densify(waypoints, step: float) -> np.ndarray:
     """Sample a polyline (K, 3) so that consecutive samples are ≤ ``step`` metres apart."""

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .obstacles import Workspace, densify, polyline_length
+from .obstacles import Workspace, any_hit_per_segment, densify, polyline_length
 
 
 _SEEDED = False
@@ -194,12 +194,7 @@ class PathPlanner:
         inside = np.all((ijk >= 0) & (ijk < self._shape), axis=1)
         maybe = ~inside
         maybe[inside] = self.grid[tuple(ijk[inside].T)]
-        hit = np.zeros(len(samples), bool)
-        if maybe.any():
-            hit[maybe] = self.ws.in_collision(samples[maybe])
-        bad = np.zeros(len(A), bool)
-        np.logical_or.at(bad, seg, hit)
-        return ~bad
+        return ~any_hit_per_segment(samples, seg, first, maybe, self.ws.in_collision, len(A))
 
     def straight(self, a, b) -> PathResult | None:
         a, b = np.asarray(a, float), np.asarray(b, float)
@@ -374,3 +369,4 @@ class PathPlanner:
 def dense_samples(waypoints, step: float = 0.005) -> np.ndarray:
     """Samples every ≤ ``step`` m along a path (what validation checks)."""
     return densify(waypoints, step)
+

@@ -110,3 +110,97 @@ def test_fruit_buried_in_foliage_has_no_approach():
     ws = Workspace.from_fruits([f], canopy=blob, ee_radius=0.03)
     app, reason = find_approach(f, ws)
     assert app is None and "no collision-free approach" in reason
+
+
+def _spaced_fruit(n_side=4, spacing=0.1, radius=0.04):
+    g = np.arange(n_side) * spacing
+    centres = np.array([[x, y, z] for x in g for y in g for z in g[:2]], float)
+    return [f"F{i:02d}" for i in range(len(centres))], centres, np.full(len(centres), radius)
+
+
+def test_fruit_hits_with_exclusions_match_brute_force_and_follow_changes():
+    """One tree of all fruit serves every exclusion (the k nearest kept fruit decide), and the
+    kept trees follow the fruit bodies and the exclusion asked for."""
+    rng = np.random.default_rng(2)
+    ids, centres, radii = _spaced_fruit()
+    ws = Workspace(canopy=rng.uniform(-0.1, 0.4, (2000, 3)), fruit_ids=ids, fruit_centres=centres,
+                   fruit_radii=radii, ee_radius=0.03)
+    q = rng.uniform(-0.05, 0.35, (1500, 3))
+
+    def brute_fruit(exclude_ids):
+        d = np.linalg.norm(q[:, None] - ws.fruit_centres[None], axis=2)
+        kept = np.array([fid not in exclude_ids for fid in ws.fruit_ids])
+        return np.any((d < ws.fruit_radii + ws.ee_radius) & kept, axis=1)
+
+    for target in ("F05", "F12"):
+        i = ids.index(target)
+        ex = Exclusion(target, centres[i], 0.12, also_ids=(ids[i + 1],))
+        assert np.array_equal(ws.fruit_hits(q, ex), brute_fruit({target, ids[i + 1]}))
+        assert np.array_equal(ws.fruit_hits(q, target), brute_fruit({target}))
+        outside = np.linalg.norm(ws.canopy - ex.centre, axis=1) > ex.radius
+        canopy_hit = np.any(np.linalg.norm(q[:, None] - ws.canopy[outside][None], axis=2) < ws.ee_radius, axis=1)
+        assert np.array_equal(ws.in_collision(q, ex), canopy_hit | brute_fruit({target, ids[i + 1]}))
+    assert np.array_equal(ws.fruit_hits(q), brute_fruit(set()))
+    ws.set_fruits(ids, centres + [0.02, 0.0, 0.0], radii)   # moved: the tree must follow
+    assert np.array_equal(ws.fruit_hits(q), brute_fruit(set()))
+    ws.remove_fruit("F00")
+    assert np.array_equal(ws.fruit_hits(q), brute_fruit(set()))
+    assert not ws.fruit_hits(q, Exclusion("F01", centres[1], 0.1, also_ids=tuple(ws.fruit_ids))).any()
+
+
+def test_segments_free_finds_the_same_blocked_segments_as_every_sample():
+    """The coarse-then-fine query answers as a query of every sample would, with fruit bodies
+    and an exclusion too."""
+    rng = np.random.default_rng(3)
+    ids, centres, radii = _spaced_fruit()
+    ws = Workspace(canopy=rng.uniform(-0.2, 0.5, (1500, 3)), fruit_ids=ids, fruit_centres=centres,
+                   fruit_radii=radii, ee_radius=0.02)
+    A = rng.uniform(-0.3, 0.6, (300, 3))
+    B = np.vstack([rng.uniform(-0.3, 0.6, (150, 3)), A[150:] + rng.normal(0, 0.03, (150, 3))])
+    ex = Exclusion("F05", centres[5], 0.12)
+    for exclude in (None, ex):
+        every = np.array([ws.segment_free(a, b, exclude=exclude) for a, b in zip(A, B)])
+        assert 0 < every.sum() < len(every)
+        assert np.array_equal(ws.segments_free(A, B, exclude=exclude), every)
+    pp = PathPlanner(ws, bounds=(-np.ones(3) * 0.7, np.ones(3) * 0.7))
+    assert np.array_equal(pp.segments_free(A, B), np.array([ws.segment_free(a, b) for a, b in zip(A, B)]))
+
+
+def test_approach_search_stops_early_with_the_exhaustive_choice():
+    """find_approach stops at the first stand-off factor that holds a candidate of the top score;
+    that is the candidate a search of every candidate (factor-major order, first of the best
+    score) picks, including when it must settle for a tight one or finds none."""
+    from planning.approach import Approach, candidate_directions
+    from planning.synthetic import make_canopy
+
+    def exhaustive(fruit, ws, approach_distance=0.08, step=0.005, factors=(1.0, 1.5, 2.0, 3.0),
+                   retreat=0.25, clearance=0.03, towards=None):
+        p, r = np.asarray(fruit.position, float), float(fruit.radius)
+        excl = target_exclusion(fruit, approach_distance, ws)
+        dirs = np.array(candidate_directions(fruit, fallback_towards=towards))
+        cand = np.tile(dirs, (len(factors), 1))
+        pre = p + cand * (r + approach_distance * np.repeat(np.asarray(factors), len(dirs)))[:, None]
+        ok = np.flatnonzero(~ws.in_collision(pre))
+        usable = ok[ws.segments_free(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)]
+        if not len(usable):
+            return None
+        score = (ws.segments_free(pre[usable], pre[usable] + cand[usable] * retreat, step).astype(int)
+                 + ws.has_clearance(pre[usable], clearance).astype(int))
+        k = usable[int(np.argmax(score))]
+        return Approach(fruit.id, pre[k], p, cand[k]), int(score.max())
+
+    sc = make_canopy(30, seed=1)
+    outcomes = set()
+    for ee in (0.03, 0.07):
+        ws = Workspace.from_fruits(sc.fruits, canopy=sc.canopy, ee_radius=ee)
+        for f in sc.fruits:
+            got, reason = find_approach(f, ws, fallback_towards=sc.start)
+            ref = exhaustive(f, ws, towards=sc.start)
+            assert (got is None) == (ref is None), f.id
+            if got is None:
+                outcomes.add("none")
+                continue
+            np.testing.assert_array_equal(got.pregrasp, ref[0].pregrasp)
+            assert reason == ("ok" if ref[1] == 2 else "ok (tight: no free retreat or little room)")
+            outcomes.add(reason)
+    assert {"ok", "none"} <= outcomes
