@@ -95,8 +95,9 @@ def machine() -> str:
                 break
     except OSError:
         pass
+    from importlib.metadata import version
     return (f"{cpu}, {os.cpu_count()} logical cores (shared with other jobs), Python {platform.python_version()}, "
-            f"{platform.system()} {platform.release()}")
+            f"{platform.system()} {platform.release()}, GTSAM {version('gtsam')}, NumPy {np.__version__}")
 
 
 def markdown(results: list[dict], graph: GraphConfig) -> str:

@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     med = statistics.median(times)
     p90 = times[int(0.9 * (len(times) - 1))]
     remap_med = statistics.median(remap_times)
-    machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, 1 thread"
+    machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, NumPy {np.__version__}, 1 thread"
     lines = [
         f"scenario {args.scenario} (seed {args.seed}), {len(pairs)} pairs × {args.repeat} passes, "
         f"{np.mean(n_dets):.1f} detections (both images) and {np.mean(n_obs):.1f} observations per pair, "

@@ -15,15 +15,22 @@ from pipeline.frames import invert_transform, transform_points
 from pipeline.sim import read_true_poses, read_view_visibility  # noqa: F401  (read_true_poses: for the scripts)
 
 REPO = Path(__file__).resolve().parents[1]
-# regenerate (point elsewhere, or delete) after the renderer or a scenario changes
 CACHE = Path(os.environ.get("CITRUSMAP_EVAL_CACHE", "/tmp/citrusmap-perception-eval"))
 
 
+def simulator_fingerprint() -> str:
+    """Short hash of the simulator's source (``pipeline/sim``): a session cached by an earlier
+    renderer or scenario must not be scored as if it were the current one."""
+    import hashlib
+    files = sorted((REPO / "pipeline" / "sim").rglob("*.py"))
+    return hashlib.sha1(b"".join(f.read_bytes() for f in files)).hexdigest()[:8]
+
+
 def session_dir(name: str, seed: int, **overrides) -> Path:
-    """A simulated session (cached in /tmp by name, seed and options)."""
+    """A simulated session, cached in ``CACHE/<simulator fingerprint>/`` by name, seed and options."""
     from pipeline.sim import simulate_session
     tag = "-".join(f"{k}{v}" for k, v in sorted(overrides.items()))
-    out = CACHE / f"{name}-s{seed}{'-' + tag if tag else ''}"
+    out = CACHE / simulator_fingerprint() / f"{name}-s{seed}{'-' + tag if tag else ''}"
     if not (out / "session.yaml").is_file():
         simulate_session(name, seed, out, overwrite=True, **overrides)
     return out

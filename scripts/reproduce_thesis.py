@@ -16,7 +16,7 @@ Draws docs/thesis-error-vs-distance.png (Fig. 5-9 analogue) and
 docs/thesis-estimated-vs-actual.png (Figs. 5-26 … 5-31 analogue).
 
 Usage:  .venv/bin/python scripts/reproduce_thesis.py [--quick] [--no-figures]
-Sessions are cached in /tmp/citrusmap-perception-eval.
+Sessions are cached in /tmp/citrusmap-perception-eval/<simulator fingerprint>/.
 """
 from __future__ import annotations
 

@@ -17,5 +17,9 @@ fi
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e '.[test]'
+# the package versions the docs' figures were measured with (configs/constraints.txt), unless
+# CITRUSMAP_UNPINNED=1 asks for the newest that pyproject.toml allows
+PIN=(-c configs/constraints.txt)
+[ "${CITRUSMAP_UNPINNED:-0}" = "1" ] && PIN=()
+.venv/bin/python -m pip install -q -e '.[test]' "${PIN[@]}"
 echo "citrusmap is set up in $(pwd)/.venv  (run: .venv/bin/citrusmap --help)"

@@ -115,3 +115,31 @@ def test_honesty_scores_estimates_in_the_true_camera_frame(tmp_path):
     assert [(s.source_method, s.target) for s in moved] == [(s.source_method, s.target) for s in scored]
     assert all(np.array_equal(a.err_true_cam, b.err_true_cam) for a, b in zip(moved, scored))
     assert within_3sigma(moved) == within_3sigma(scored)
+
+
+def test_cached_sessions_are_keyed_by_the_simulator_source(tmp_path, monkeypatch):
+    """A session simulated by an earlier renderer or scenario is not reused: the cache folder
+    carries a fingerprint of ``pipeline/sim``, which any change to its source moves."""
+    import perception_eval
+    import pipeline.sim
+
+    repo = tmp_path / "repo"
+    (repo / "pipeline" / "sim").mkdir(parents=True)
+    source = repo / "pipeline" / "sim" / "scene.py"
+    source.write_text("LEAVES = 10\n")
+    monkeypatch.setattr(perception_eval, "REPO", repo)
+    monkeypatch.setattr(perception_eval, "CACHE", tmp_path / "cache")
+    made = []
+
+    def fake_simulate(name, seed, out, overwrite=False, **overrides):
+        made.append(out)
+        Path(out).mkdir(parents=True)
+        (Path(out) / "session.yaml").write_text("views: []\n")
+
+    monkeypatch.setattr(pipeline.sim, "simulate_session", fake_simulate)
+    first = perception_eval.session_dir("exp4", 1)
+    assert perception_eval.session_dir("exp4", 1) == first and len(made) == 1  # cached
+    source.write_text("LEAVES = 12\n")
+    second = perception_eval.session_dir("exp4", 1)
+    assert second != first and len(made) == 2
+    assert second.parent.parent == first.parent.parent == tmp_path / "cache"
