@@ -365,6 +365,7 @@ def any_hit_per_segment(samples, seg, first, candidate, in_collision, n_segments
     query(candidate & ~on_coarse & ~bad[seg])
     return bad
 
+
 def densify(waypoints, step: float) -> np.ndarray:
     """Sample a polyline (K, 3) so that consecutive samples are ≤ ``step`` metres apart."""
     w = np.asarray(waypoints, float).reshape(-1, 3)
