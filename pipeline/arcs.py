@@ -24,6 +24,7 @@ Everything is in pixels; the caller maps contour points to ideal pixels for the 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,7 +81,24 @@ def circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray):
     return centres, radii
 
 
-def refine_circles(points: np.ndarray, weights: np.ndarray):
+def circle_features(points: np.ndarray):
+    """(mean (2,), (M, 9) features) of points (M, 2) for :func:`refine_circles`; a caller fitting
+    the same points twice builds them once."""
+    # centred coordinates keep the normal equations well conditioned (pixel coordinates in the
+    # hundreds square to sums that nearly cancel).  The mean as np.mean computes it (the sum
+    # over axis 0, then the division by the count) without its per-call overhead
+    mean = np.add.reduce(points, axis=0) / len(points) if len(points) else np.zeros(2)
+    x, y = points[:, 0] - mean[0], points[:, 1] - mean[1]
+    z = x * x + y * y
+    # columns filled in place: np.column_stack costs more than the arithmetic on short contours
+    feats = np.empty((len(x), 9))
+    feats[:, 0], feats[:, 1], feats[:, 2] = x * x, x * y, x
+    feats[:, 3], feats[:, 4], feats[:, 5] = y * y, y, 1.0
+    feats[:, 6], feats[:, 7], feats[:, 8] = x * z, y * z, z
+    return mean, feats
+
+
+def refine_circles(points: np.ndarray, weights: np.ndarray, features=None):
     """Kåsa least-squares circles, one per row of ``weights``.
 
     Minimises Σ w (x² + y² + D x + E y + F)² for each hypothesis at once.
@@ -89,22 +107,16 @@ def refine_circles(points: np.ndarray, weights: np.ndarray):
     ----------
     points : (M, 2).
     weights : (H, M) non-negative (0/1 inlier masks).
+    features : :func:`circle_features` of ``points`` when already built, else None.
 
     Returns
     -------
     centres (H, 2), radii (H,); NaN where fewer than 3 points or degenerate.
     """
-    # centred coordinates keep the normal equations well conditioned (pixel coordinates in the
-    # hundreds square to sums that nearly cancel)
-    mean = points.mean(axis=0) if len(points) else np.zeros(2)
-    x, y = points[:, 0] - mean[0], points[:, 1] - mean[1]
-    z = x * x + y * y
-    # columns filled in place: np.column_stack costs more than the arithmetic on short contours
-    feats = np.empty((len(x), 9))
-    feats[:, 0], feats[:, 1], feats[:, 2] = x * x, x * y, x
-    feats[:, 3], feats[:, 4], feats[:, 5] = y * y, y, 1.0
-    feats[:, 6], feats[:, 7], feats[:, 8] = x * z, y * z, z
+    mean, feats = circle_features(points) if features is None else features
     s = weights @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
+    if len(s) == 1 and (one := _solve_one(s[0].tolist(), float(mean[0]), float(mean[1]))) is not None:
+        return np.array([one[:2]]), np.array([one[2]])
     a, b, c, d, e, n = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4], s[:, 5]
     r0, r1, r2 = -s[:, 6], -s[:, 7], -s[:, 8]
     # the symmetric 3 × 3 normal equations [[a b c] [b d e] [c e n]] solved by cofactors: one
@@ -123,6 +135,29 @@ def refine_circles(points: np.ndarray, weights: np.ndarray):
     centres = np.empty((len(cx), 2))
     centres[:, 0], centres[:, 1] = cx + mean[0], cy + mean[1]
     return centres, radii
+
+
+def _solve_one(s, mx: float, my: float):
+    """:func:`refine_circles`' solve for one hypothesis (``s`` its 9 sums) on Python floats:
+    the same IEEE operations in the same order as the array code (bitwise the same result),
+    without the cost of some 40 NumPy calls on length-1 arrays.  Returns (x, y, radius), or
+    None when the circle is degenerate or not finite (the array code handles those)."""
+    a, b, c, d, e, n, s6, s7, s8 = s
+    r0, r1, r2 = -s6, -s7, -s8
+    c00, c01, c02 = d * n - e * e, c * e - b * n, b * e - c * d
+    c11, c12, c22 = a * n - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    if not (n >= 3 and abs(det) > 1e-9):
+        return None
+    inv = 1.0 / det
+    D = (c00 * r0 + c01 * r1 + c02 * r2) * inv
+    E = (c01 * r0 + c11 * r1 + c12 * r2) * inv
+    F = (c02 * r0 + c12 * r1 + c22 * r2) * inv
+    cx, cy = -D / 2, -E / 2
+    q = cx * cx + cy * cy - F
+    if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(q) and q >= 0):
+        return None
+    return cx + mx, cy + my, math.sqrt(q)
 
 
 def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:
@@ -227,10 +262,12 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
         return inl
 
     xy32 = as_float32_columns(contour)
+    feats = circle_features(contour)  # the same points in both rounds
 
     # two rounds of refinement: loose inliers, then normal ones
     for loose in (2.0, 1.0):
-        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose).astype(float))
+        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose).astype(float),
+                                        feats)
         ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
         centres, radii = centres[ok], radii[ok]
         if len(radii) == 0:

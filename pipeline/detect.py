@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 
 from .observation import Detection
-from .segment import LDAModel, finite_median, load_model, median_green_red, pixel_scores, segment
+from .segment import (LDAModel, channel_scores, channels_green_red, finite_median, load_model, median_green_red,
+                      pixel_scores, segment)
 
 # Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
 # measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
@@ -232,9 +233,16 @@ def _ellipse_frame(points, centre, angle) -> tuple[np.ndarray, np.ndarray]:
     :func:`_angular_coverage` rotates its points once (:func:`_frame_distance`,
     :func:`_frame_coverage` take the result).
     """
-    p = np.asarray(points, float).reshape(-1, 2) - centre
+    p = np.asarray(points, float).reshape(-1, 2)
+    return _frame_of_columns(p[:, 0], p[:, 1], centre, angle)
+
+
+def _frame_of_columns(x: np.ndarray, y: np.ndarray, centre, angle) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_ellipse_frame` of points given as x and y columns (N,) (contiguous columns, made
+    once by a caller rotating the same points for several shapes, cost less per rotation)."""
+    px, py = x - centre[0], y - centre[1]
     c, s = np.cos(angle), np.sin(angle)
-    return p[:, 0] * c + p[:, 1] * s, -p[:, 0] * s + p[:, 1] * c
+    return px * c + py * s, -px * s + py * c
 
 
 def _frame_distance(u: np.ndarray, v: np.ndarray, axes) -> np.ndarray:
@@ -566,13 +574,19 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
 def _blobs_near(mask: np.ndarray, u: float, v: float, radius: float) -> np.ndarray:
     """``mask`` with only the blobs that reach into the disc (u, v, radius) (processing pixels)."""
     n_labels, labels = cv2.connectedComponents(mask, connectivity=8)
-    disc = np.zeros(mask.shape, np.uint8)
-    cv2.circle(disc, (int(round(u)), int(round(v))), max(1, int(round(radius))), 255, -1)
+    cx, cy, r = int(round(u)), int(round(v)), max(1, int(round(radius)))
+    # the disc drawn in its box (the square of side 2r + 1 about its centre, clipped to the
+    # mask), not in an image of the whole window: the same pixels
+    x0, y0 = max(0, cx - r), max(0, cy - r)
+    x1, y1 = min(mask.shape[1], cx + r + 1), min(mask.shape[0], cy + r + 1)
     # a lookup table over the labels is much cheaper than np.isin on the whole window
     wanted = np.zeros(n_labels, np.uint8)
-    wanted[labels[(disc > 0) & (mask > 0)]] = 255
+    if x1 > x0 and y1 > y0:
+        disc = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(disc, (cx - x0, cy - y0), r, 255, -1)
+        wanted[labels[y0:y1, x0:x1][(disc > 0) & (mask[y0:y1, x0:x1] > 0)]] = 255
     wanted[0] = 0
-    return wanted[labels]
+    return np.take(wanted, labels)
 
 
 def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tuple[float, float]:
@@ -591,8 +605,15 @@ def region_colour(image, mask, det: Detection, px_scale, model: LDAModel) -> tup
     sel = (disc > 0) & (mask[roi] > 0)
     if not sel.any():
         return -np.inf, np.inf
-    px = image[roi][sel]
-    return float(model.fruit_z(finite_median(pixel_scores(px, model)))), median_green_red(px)
+    box = image[roi]
+    if box.ndim != 3 or box.shape[2] != 3:
+        px = box[sel]
+        return float(model.fruit_z(finite_median(pixel_scores(px, model)))), median_green_red(px)
+    # a BGR image's pixels channel by channel: a 2-D selection of each channel costs far less
+    # than gathering (N, 3) pixels through a 2-D mask
+    b, g, r = box[..., 0][sel], box[..., 1][sel], box[..., 2][sel]
+    scores = channel_scores(*(np.asarray(c, np.uint8) for c in (b, g, r)), model)
+    return float(model.fruit_z(finite_median(scores))), channels_green_red(g, r)
 
 
 def _to_processing(uv, px_scale) -> np.ndarray:
@@ -702,7 +723,8 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         return []
     # every contour point belongs to the arc whose circle it lies closest to (relative);
     # an arc then grows over its points with a tolerance loose enough for ellipses
-    rel = np.stack([np.abs(np.hypot(*(pts - a.centre).T) - a.radius) / a.radius for a in arcs])
+    px, py = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous columns, once for all arcs
+    rel = np.stack([np.abs(np.hypot(px - a.centre[0], py - a.centre[1]) - a.radius) / a.radius for a in arcs])
     owner = np.argmin(rel, axis=0)
     raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
     ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
@@ -721,14 +743,18 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         # stops changing (elongated fruit need a few rounds to reach their ends), then
         # once more within 0.04 a
         own = ideal_all[usable & (owner == j)]
+        # the owned points are rotated and fitted for every shape tried: their columns and their
+        # float32 copy (what fitEllipseDirect takes) are made once
+        own_x, own_y = own[:, 0].copy(), own[:, 1].copy()
+        own32 = own.astype(np.float32)
 
         def refit(tol_frac, centre, axes, angle):
             """Fitzgibbon on the owned points near the current shape, or None."""
-            u, v = _ellipse_frame(own, centre, angle)  # rotated once for both tests
+            u, v = _frame_of_columns(own_x, own_y, centre, angle)  # rotated once for both tests
             sel = np.abs(_frame_distance(u, v, axes)) <= max(1.2 * k, tol_frac * axes[0])
             if np.count_nonzero(sel) < 8 or _frame_coverage(u[sel], v[sel], axes) < 0.4:
                 return None, sel
-            fit = fit_ellipse_direct(own[sel])
+            fit = fit_ellipse_direct(own32[sel])
             if fit is None:
                 return None, sel
             c_e, a_e, _ = fit
@@ -736,7 +762,7 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
                   and a_e[0] / a_e[1] <= config.max_aspect)
             return (fit if ok else None), sel
 
-        whole = arc.coverage >= 1.0 and (fit := fit_ellipse_direct(own)) is not None
+        whole = arc.coverage >= 1.0 and (fit := fit_ellipse_direct(own32)) is not None
         if whole:  # the whole outline is one ellipse (see _whole_ellipse): nothing to grow
             centre, axes, angle = fit
         prev = None
@@ -753,7 +779,7 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
             centre, axes, angle = fit
         # the final shape's distances and rotated points serve the selection, the residual and
         # the coverage alike
-        u, v = _ellipse_frame(own, centre, angle)
+        u, v = _frame_of_columns(own_x, own_y, centre, angle)
         d = _frame_distance(u, v, axes)
         keep = np.abs(d) <= max(1.2 * k, 0.04 * axes[0])
         ideal = own[keep]

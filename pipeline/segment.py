@@ -472,7 +472,9 @@ def segment(image_bgr: np.ndarray, model: LDAModel | None = None) -> np.ndarray:
         return np.zeros(img.shape[:2], np.uint8)
     if img.dtype != np.uint8:
         img = np.clip(img, 0, 255).astype(np.uint8)
-    img = img[:, :, :3]
+    # cv2.split of a crop (a strided view, as pipeline.track's windows are) costs more than
+    # copying it first; a whole image is already contiguous and not copied
+    img = np.ascontiguousarray(img[:, :, :3])
     b, g, r = cv2.split(img)
     # per-channel tables give each channel's share of the LUT index; OR-ing them is the index
     t_b, t_g, t_r = _INDEX_TABLES
@@ -482,8 +484,16 @@ def segment(image_bgr: np.ndarray, model: LDAModel | None = None) -> np.ndarray:
 
 def median_green_red(bgr_pixels: np.ndarray) -> float:
     """Median G / (R + 1) of (N, 3) BGR pixels (8-bit values): how yellow a region is."""
-    px = np.asarray(bgr_pixels, float).reshape(-1, 3)
-    return float(finite_median(px[:, 1] / (px[:, 2] + 1.0))) if len(px) else float("nan")
+    px = np.asarray(bgr_pixels).reshape(-1, 3)
+    return channels_green_red(px[:, 1], px[:, 2])
+
+
+def channels_green_red(green: np.ndarray, red: np.ndarray) -> float:
+    """:func:`median_green_red` of pixels given as their G and R values (N,) apart (picking two
+    channels of an image region costs less than gathering (N, 3) pixels)."""
+    if not len(green):
+        return float("nan")
+    return float(finite_median(np.asarray(green, float) / (np.asarray(red, float) + 1.0)))
 
 
 def finite_median(values: np.ndarray):
@@ -517,8 +527,13 @@ def region_green_red_bound(images_bgr, fruit_ids, min_pixels: int = 200, margin:
 def pixel_scores(bgr_pixels: np.ndarray, model: LDAModel) -> np.ndarray:
     """(N,) projections ``wᵀx`` of (N, 3) uint8 BGR pixels through the model's table."""
     px = np.asarray(bgr_pixels, np.uint8).reshape(-1, 3)
+    return channel_scores(px[:, 0], px[:, 1], px[:, 2], model)
+
+
+def channel_scores(blue: np.ndarray, green: np.ndarray, red: np.ndarray, model: LDAModel) -> np.ndarray:
+    """:func:`pixel_scores` of uint8 pixels given as their B, G and R values (N,) apart."""
     t_b, t_g, t_r = _INDEX_TABLES
-    return np.take(model.score_lut(), t_b[px[:, 0]] | t_g[px[:, 1]] | t_r[px[:, 2]])
+    return np.take(model.score_lut(), t_b[blue] | t_g[green] | t_r[red])
 
 
 _levels = np.arange(256, dtype=np.int32) >> (8 - LUT_BITS)
