@@ -48,6 +48,17 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def python_loop_seconds(n: int = 3_000_000) -> float:
+    """Seconds for a plain Python loop of ``n`` additions: a yardstick of the machine's speed at
+    the time (shared and virtual machines change speed with their neighbours' load), to compare
+    runs made at different times or on different machines."""
+    t0 = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i
+    return time.perf_counter() - t0
+
+
 def load_pairs(scenario: str, n: int, seed: int):
     """(rig, [(view_id, left, right, world_T_left)], session folder) from the simulator, decoded
     up front."""
@@ -158,6 +169,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
+    loop_before = python_loop_seconds()
     from perception_eval import detector_model
     model, model_source = detector_model()
     rig, pairs, root = load_pairs(args.scenario, args.pairs, args.seed)
@@ -209,7 +221,9 @@ def main(argv=None) -> int:
         f"median {statistics.median(est_times):.2f} ms; the rest is detection in both images (pipeline.detect)",
         f"as `citrusmap map` perceives (method best with dense estimates: + half-scale SGBM of the pair): "
         f"median {statistics.median(map_times):.2f} ms per pair",
-        f"load average (1 min) at the end of the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} logical cores (shared machine)",
+        f"load average (1 min) at the end of the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} logical cores (shared machine); "
+        f"this machine's speed: a Python loop of 3 million additions took {loop_before:.2f} s before the run "
+        f"and {python_loop_seconds():.2f} s after it",
         f"for reference, whole-image rectification of both images (cv2.remap, not on the pipeline's path): "
         f"median {remap_med:.2f} ms",
         f"machine: {machine}",
