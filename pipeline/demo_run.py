@@ -57,6 +57,19 @@ def reappeared_at_empty_places(fruits, scene, picks, view_index: dict, gate: flo
     return out
 
 
+def pick_view_id(step_no: int) -> str:
+    """Id of the view taken of the emptied place after pick step ``step_no``."""
+    return f"p{step_no:03d}"
+
+
+def picked_places(steps) -> list[tuple[str, np.ndarray]]:
+    """(view id after the pick, (3,) true centre of the picked fruit) of each pick that found a
+    fruit, from a run manifest's steps (one written before 2026-12-18 has only the map fruit's
+    position)."""
+    return [(pick_view_id(st["step"]), np.array(st.get("true_position", st["position"])))
+            for st in steps if st.get("action") == "pick" and st.get("truth_id")]
+
+
 def neighbour_displacements(scene, picked_center: np.ndarray, radius: float, lengths: tuple[float, float],
                             rng: np.random.Generator) -> dict:
     """Random offsets (metres) of the fruit within ``radius`` of a picked fruit: {id: (3,)}."""
@@ -414,10 +427,7 @@ class DemoRun:
         self.max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2 + config.max_sweeps
         self.step_no = len(manifest["steps"])
         self.sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
-        # the true centres of the picked fruit (a manifest written before 2026-12-18 has only
-        # the map fruit's position)
-        self.picked_places: list[np.ndarray] = [np.array(st.get("true_position", st["position"]))
-                                                for st in manifest["steps"] if st.get("truth_id")]
+        self.picked_places: list[np.ndarray] = [c for _, c in picked_places(manifest["steps"])]
         self.verified: set[str] = {i for st in manifest["steps"] for i in st.get("verified", [])}
         # a continued run reports the whole run's picks, not only this invocation's
         picks = [st for st in manifest["steps"] if st.get("action") == "pick"]
@@ -487,7 +497,7 @@ class DemoRun:
             self.picked_places.append(true_centre)
             # one new view: the emptied spot, from the side the rig saw the fruit from
             T_true = verification_pose(true_centre, self.scan_poses, config.view_distance_m)
-            self.render_and_see(T_true, f"p{step_no:03d}", rng, np.random.default_rng([self.seed, 4, step_no]),
+            self.render_and_see(T_true, pick_view_id(step_no), rng, np.random.default_rng([self.seed, 4, step_no]),
                                 step_no)
             log.text(f"step {step_no}: picked {fid} (true {truth_id}); moved {len(moves)} neighbour(s)")
         if fid in self.trying:
@@ -625,9 +635,8 @@ class DemoRun:
         write_scene_ground_truth(self.session_dir, scene, "ground_truth_after_picking.csv")
         final_fruits = store.fruits(include_picked=True, include_lost=True)
         view_index = {v.id: k for k, v in enumerate(self.session.views)}
-        picks = [(f"p{st['step']:03d}", st.get("true_position", st["position"]))
-                 for st in manifest["steps"] if st.get("action") == "pick" and st.get("truth_id")]
-        result.reappeared = reappeared_at_empty_places(final_fruits, scene, picks, view_index)
+        result.reappeared = reappeared_at_empty_places(final_fruits, scene, picked_places(manifest["steps"]),
+                                                       view_index)
         self.log.log_map(final_fruits)
         manifest["status"] = "done"
         manifest["stage"] = "done"

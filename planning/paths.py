@@ -369,4 +369,3 @@ class PathPlanner:
 def dense_samples(waypoints, step: float = 0.005) -> np.ndarray:
     """Samples every ≤ ``step`` m along a path (what validation checks)."""
     return densify(waypoints, step)
-

@@ -62,8 +62,9 @@ def perceive_all(session, root: Path):
             "dense_config": dataclasses.asdict(config.dense_config or DenseConfig()),
             "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
     # … and by perception's code: a change that moves estimates must not reuse old ones either
-    source = Path(__file__).resolve().parents[1] / "pipeline"
-    what["code"] = hashlib.sha1(b"".join(f.read_bytes() for f in sorted(source.rglob("*.py")))).hexdigest()
+    from perception_eval import source_hash  # on the path since detector_model()
+
+    what["code"] = source_hash(Path(__file__).resolve().parents[1] / "pipeline")
     key = hashlib.sha1(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()[:10]
     cache = root / f".fusion_obs-{key}.pkl"
     if cache.exists():

@@ -18,12 +18,17 @@ REPO = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("CITRUSMAP_EVAL_CACHE", "/tmp/citrusmap-perception-eval"))
 
 
+def source_hash(folder: Path) -> str:
+    """SHA-1 of the Python source under ``folder`` (every ``*.py``, in path order): what cached
+    results are keyed by, so that a changed module does not reuse them."""
+    import hashlib
+    return hashlib.sha1(b"".join(f.read_bytes() for f in sorted(Path(folder).rglob("*.py")))).hexdigest()
+
+
 def simulator_fingerprint() -> str:
     """Short hash of the simulator's source (``pipeline/sim``): a session cached by an earlier
     renderer or scenario must not be scored as if it were the current one."""
-    import hashlib
-    files = sorted((REPO / "pipeline" / "sim").rglob("*.py"))
-    return hashlib.sha1(b"".join(f.read_bytes() for f in files)).hexdigest()[:8]
+    return source_hash(REPO / "pipeline" / "sim")[:8]
 
 
 def session_dir(name: str, seed: int, **overrides) -> Path:
