@@ -21,6 +21,11 @@ phantom, the first that applies
                                       not), else ``no fruit on its rays`` (a false detection)
   each phantom cause ends with the methods of its estimates and its status
 
+For each missed fruit it also counts the views with an estimate whose *ray* passes within
+``RAY_M`` of the fruit's centre, at any range, kept or left out, and not one that fed a map fruit
+matched to another true fruit (``ray_views``): how many views give its bearing, which a fruit
+placed from the bearings of several views would need.
+
 Usage::
 
     python scripts/diagnose_map.py SESSION [SESSION …] [--method best|stereo|statistical] [--dense] [-v]
@@ -46,13 +51,16 @@ from fusion.synthetic import score_map  # noqa: E402
 MATCH_GATE_M = 0.04   # as scripts/eval_fusion.py scores maps
 NEAR_M = 0.05         # an estimate "of" a fruit
 OFF_M = 0.09          # a map fruit this near is that fruit mislocated
+RAY_M = 0.015         # an estimate's ray this near a fruit's centre gives that fruit's bearing
 
 
 def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str]) -> dict:
     """Causes of the misses and phantoms of the map in ``store`` against true ``centres`` (N, 3).
 
-    Returns ``{"missed": {fruit id: cause}, "phantoms": {map fruit id: cause}, "recall": …,
-    "precision": …}``; recall is over ``half_visible``, precision over live map fruit.
+    Returns ``{"missed": {fruit id: cause}, "phantoms": {map fruit id: cause}, "ray_views":
+    {missed fruit id: (views with an estimate on its ray, True when all those estimates are
+    single-camera ones left out of the map)}, "recall": …, "precision": …}``; recall is over
+    ``half_visible``, precision over live map fruit.
     """
     centres = np.asarray(centres, float).reshape(-1, 3)
     live = store.fruits(include_picked=True, include_lost=False)
@@ -60,18 +68,27 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
     score = score_map(live, centres, MATCH_GATE_M)
     fruit_of_truth = {c: live[f].id for f, c in score["matched"]}
     truth_of_fruit = {live[f].id: c for f, c in score["matched"]}
-    rows = store.db.execute("SELECT action, fruit_id, reason, px, py, pz FROM observations").fetchall()
-    obs_pos = np.array([r[3:] for r in rows], float).reshape(-1, 3)
+    rows = store.db.execute("SELECT action, fruit_id, reason, px, py, pz, view_idx, method FROM observations").fetchall()
+    obs_pos = np.array([r[3:6] for r in rows], float).reshape(-1, 3)
     cameras = {v.index: v.reported_pose[:3, 3] for v in store.views()}
+    obs_cam = np.array([cameras[r[6]] for r in rows], float).reshape(-1, 3)
+    obs_ray = obs_pos - obs_cam
+    obs_ray /= np.maximum(np.linalg.norm(obs_ray, axis=1, keepdims=True), 1e-12)
     used_by = {}  # map fruit → [(method, camera centre, estimate)] of the estimates it took
     for fid, method, view_idx, *p in store.db.execute(
             "SELECT fruit_id, method, view_idx, px, py, pz FROM observations WHERE action IN ('new', 'match', 'move')"):
         used_by.setdefault(fid, []).append((method, cameras[view_idx], np.array(p, float)))
 
-    missed = {}
+    missed, ray_views = {}, {}
     for c, fid in enumerate(ids):
         if fid not in half_visible or c in fruit_of_truth:
             continue
+        rel = centres[c] - obs_cam
+        along = np.einsum("ij,ij->i", rel, obs_ray)
+        on_ray = [i for i in np.flatnonzero((along > 0) & (np.linalg.norm(rel - along[:, None] * obs_ray, axis=1) < RAY_M))
+                  if truth_of_fruit.get(rows[i][1], c) == c]  # not an estimate of the fruit in front or behind
+        ray_views[fid] = (len({rows[i][6] for i in on_ray}), bool(len(on_ray)) and all(
+            rows[i][7] != "stereo" and rows[i][0] in ("ignored", "rejected") for i in on_ray))
         near = [rows[i] for i in np.flatnonzero(np.linalg.norm(obs_pos - centres[c], axis=1) < NEAR_M)]
         fed = {r[1] for r in near if r[1] is not None and r[1] in every}
         dist = {f: float(np.linalg.norm(every[f].position - centres[c])) for f in fed}
@@ -107,7 +124,7 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
     n_half = len(half_visible & set(ids))
     recall = sum(1 for c in fruit_of_truth if ids[c] in half_visible) / n_half if n_half else float("nan")
     precision = len(truth_of_fruit) / len(live) if live else float("nan")
-    return {"missed": missed, "phantoms": phantoms, "recall": recall, "precision": precision}
+    return {"missed": missed, "phantoms": phantoms, "ray_views": ray_views, "recall": recall, "precision": precision}
 
 
 def _ray_distance(camera: np.ndarray, point: np.ndarray, centres: np.ndarray) -> float:
@@ -152,7 +169,7 @@ def main(argv=None) -> int:
 
     if args.dense:
         eval_fusion.PERCEPTION_OVERRIDES["dense"] = True
-    missed, phantoms = Counter(), Counter()
+    missed, phantoms, on_rays = Counter(), Counter(), Counter()
     for root in args.sessions:
         d = diagnose_session(root, args.method)
         print(f"{root.name} ({args.method}): recall ½-visible {d['recall']:.2f}, precision {d['precision']:.2f}, "
@@ -161,11 +178,21 @@ def main(argv=None) -> int:
             for fid, cause in sorted(table.items()):
                 total[cause] += 1
                 if args.verbose:
-                    print(f"  {what} {fid}: {cause}")
+                    extra = ""
+                    if what == "missed":
+                        n, left_out = d["ray_views"][fid]
+                        extra = f"; on the ray of estimates in {n} view(s)" + (", all left out" if left_out else "")
+                    print(f"  {what} {fid}: {cause}{extra}")
+        for n, left_out in d["ray_views"].values():
+            on_rays["none" if n == 0 else "one view" if n == 1 else
+                    "two or more views, all left-out single-camera" if left_out else "two or more views"] += 1
     for title, total in (("missed half-visible fruit", missed), ("phantoms (live map fruit matching no fruit)", phantoms)):
         print(f"\n| {title} | count |\n|---|---:|")
         for cause, n in total.most_common():
             print(f"| {cause} | {n} |")
+    print(f"\n| missed fruit: views with an estimate on its ray (≤ {100 * RAY_M:.1f} cm) | count |\n|---|---:|")
+    for what in ("none", "one view", "two or more views", "two or more views, all left-out single-camera"):
+        print(f"| {what} | {on_rays[what]} |")
     return 0
 
 

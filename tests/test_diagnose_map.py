@@ -34,6 +34,8 @@ def test_causes_of_misses_and_phantoms(tmp_path):
             mapper.ingest(view, keep)
         d = diagnose(store, centres, ids, set(ids))
     assert d["missed"] == {"f0": "no observation within 5 cm", "f1": "observations left out: single_low_quality"}
+    # f0 was never observed; f1's poor single-camera fits, all left out, lie on its rays in every view
+    assert d["ray_views"] == {"f0": (0, False), "f1": (len(views), True)}
     assert d["recall"] == 6 / 8
     assert list(d["phantoms"].values()) == ["nothing within 9 cm, no fruit on its rays (stereo, tentative)"]
     assert d["precision"] == 6 / 7
