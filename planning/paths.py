@@ -93,21 +93,25 @@ class PathPlanner:
 
     # ----------------------------------------------------------------- OMPL glue
     def _make_validity_checker(self):
-        """Plain callable for OMPL.  It captures only numpy arrays, never ``self``: a bound
+        """Plain callable for OMPL.  It captures only plain values, never ``self``: a bound
         method would form a reference cycle through C++ (SpaceInformation) that Python cannot
         collect, keeping the Open3D index alive past interpreter exit."""
-        grid, lo, v = self.grid, self.lo.copy(), self.voxel
-        sh = grid.shape
+        # OMPL calls this some 10⁵ times per roadmap: Python floats and a bytes lookup cost half
+        # what numpy scalars and array indexing do, for the same answers
+        occupied = np.ascontiguousarray(self.grid, dtype=bool).tobytes()  # C order: (i·ny + j)·nz + k
+        lo0, lo1, lo2 = (float(x) for x in self.lo)
+        v = float(self.voxel)
+        nx, ny, nz = (int(n) for n in self.grid.shape)
         counter = self._calls
 
         def valid(state) -> bool:
             counter[0] += 1
-            i = int((state[0] - lo[0]) / v)
-            j = int((state[1] - lo[1]) / v)
-            k = int((state[2] - lo[2]) / v)
-            if not (0 <= i < sh[0] and 0 <= j < sh[1] and 0 <= k < sh[2]):
+            i = int((state[0] - lo0) / v)
+            j = int((state[1] - lo1) / v)
+            k = int((state[2] - lo2) / v)
+            if not (0 <= i < nx and 0 <= j < ny and 0 <= k < nz):
                 return False
-            return not grid[i, j, k]
+            return not occupied[(i * ny + j) * nz + k]
 
         return valid
 
@@ -264,12 +268,14 @@ class PathPlanner:
         pd = ob.PlannerData(self.si)
         planner.getPlannerData(pd)
         nv = pd.numVertices()
-        verts = np.array([[pd.getVertex(i).getState()[j] for j in range(3)] for i in range(nv)]).reshape(-1, 3)
+        # one binding call per vertex and per edge list (these loops ran once per coordinate and edge)
+        states = [pd.getVertex(i).getState() for i in range(nv)]
+        verts = np.array([(s[0], s[1], s[2]) for s in states], float).reshape(-1, 3)
         rows, cols = [], []
         for i in range(nv):
-            for j in pd.getEdges(i):
-                rows.append(i)
-                cols.append(j)
+            out = pd.getEdges(i)
+            rows.extend([i] * len(out))
+            cols.extend(out)
         rows, cols = np.array(rows, int), np.array(cols, int)
         w = np.linalg.norm(verts[rows] - verts[cols], axis=1) if len(rows) else np.zeros(0)
         graph = csr_matrix((w, (rows, cols)), shape=(nv, nv))

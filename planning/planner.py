@@ -175,12 +175,43 @@ class _Entry:
     finished: bool = False          # simplified + validated
 
 
-def _segment_point_distance(w: np.ndarray, c: np.ndarray) -> float:
-    """Smallest distance from point c (3,) to polyline w (K, 3)."""
-    a, b = w[:-1], w[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", c - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - c, axis=1)))
+class _Polylines:
+    """Many polylines' segments in flat arrays, for the distance from a point to each polyline.
+
+    One body against every cached leg is then a few array operations instead of a Python call
+    per leg. Each segment's distance comes from the same operations, in the same order, as in
+    the per-leg loop this replaced, so the answers are bitwise the same
+    (``tests/test_planning_planner.py`` checks them against that loop's formula).
+    """
+
+    def __init__(self, lines):
+        # a polyline of one point is a segment from it to itself
+        lines = [np.asarray(w, float).reshape(-1, 3) for w in lines]
+        lines = [w if len(w) >= 2 else np.vstack([w, w]) for w in lines]
+        self.n = len(lines)
+        if not lines:
+            return
+        self.a = np.vstack([w[:-1] for w in lines])
+        self.ab = np.vstack([w[1:] for w in lines]) - self.a
+        self.ab2 = np.maximum(np.einsum("ij,ij->i", self.ab, self.ab), 1e-12)
+        self.starts = np.cumsum([0] + [len(w) - 1 for w in lines[:-1]])
+
+    def distances(self, c: np.ndarray) -> np.ndarray:
+        """(n,) smallest distance from point c (3,) to each polyline."""
+        if self.n == 0:
+            return np.zeros(0)
+        t = np.clip(np.einsum("ij,ij->i", c - self.a, self.ab) / self.ab2, 0, 1)
+        return np.minimum.reduceat(np.linalg.norm(self.a + t[:, None] * self.ab - c, axis=1), self.starts)
+
+    def near_any(self, bodies, margin: float, extra: float = 0.0) -> np.ndarray:
+        """(n,) bool: the polyline passes within ``radius + margin + extra`` (summed in that order)
+        of a body [(centre (3,), radius)]."""
+        near = np.zeros(self.n, bool)
+        for c, r in bodies:
+            if near.all():
+                break
+            near |= self.distances(np.asarray(c, float)) < r + margin + extra
+        return near
 
 
 class PickingPlanner:
@@ -231,24 +262,19 @@ class PickingPlanner:
         if not bodies:
             return
         reach = self.ws.ee_radius + 1e-3
-        dead = []
-        for k, e in self._cache.items():
-            if e.waypoints is None:
-                continue
-            for c, r in bodies:
-                if _segment_point_distance(e.waypoints, c) < r + reach:
-                    dead.append(k)
-                    break
-        for k in dead:
-            del self._cache[k]
+        legs = [k for k, e in self._cache.items() if e.waypoints is not None]
+        near = _Polylines([self._cache[k].waypoints for k in legs]).near_any(bodies, reach)
+        for k, hit in zip(legs, near):
+            if hit:
+                del self._cache[k]
         # unreachable entries may become reachable elsewhere; new bodies do not change that,
         # but the roadmap and its grid no longer match the obstacles
         self._paths = None
-        for fid in list(self._approach_cache):
-            a = self._approach_cache[fid][1]
-            if a is None:
-                continue
-            if any(_segment_point_distance(np.vstack([a.pregrasp, a.grasp]), c) < r + reach + 0.05 for c, r in bodies):
+        fids = [fid for fid, hit in self._approach_cache.items() if hit[1] is not None]
+        near = _Polylines([np.vstack([self._approach_cache[fid][1].pregrasp, self._approach_cache[fid][1].grasp])
+                           for fid in fids]).near_any(bodies, reach, 0.05)
+        for fid, hit in zip(fids, near):
+            if hit:
                 del self._approach_cache[fid]
 
     def obstacles_changed(self, canopy_points: np.ndarray | None = None) -> None:

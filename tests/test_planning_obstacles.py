@@ -76,6 +76,29 @@ def test_wall_forces_planned_path_that_is_dense_valid():
     assert r2 is None or ws.path_free(r2.waypoints, 0.005)
 
 
+def test_validity_checker_answers_as_the_occupancy_grid():
+    # the OMPL callback reads the grid from bytes with Python floats; it must answer exactly as
+    # indexing the numpy grid with numpy arithmetic does (the callback's form before)
+    rng = np.random.default_rng(4)
+    wall = rng.uniform(-0.3, 0.3, (400, 3))
+    ws = Workspace(canopy=wall, ee_radius=0.03)
+    lo, hi = np.array([-0.5, -0.4, -0.6]), np.array([0.5, 0.45, 0.6])
+    pp = PathPlanner(ws, bounds=(lo, hi))
+    valid = pp._make_validity_checker()
+    grid, glo, v = pp.grid, pp.lo.copy(), pp.voxel
+    assert 0.05 < grid.mean() < 0.95  # both answers occur
+
+    def before(state):
+        i, j, k = (int((state[a] - glo[a]) / v) for a in range(3))
+        if not (0 <= i < grid.shape[0] and 0 <= j < grid.shape[1] and 0 <= k < grid.shape[2]):
+            return False
+        return not grid[i, j, k]
+
+    states = rng.uniform(lo - 0.05, hi + 0.05, (20000, 3))
+    states[:50] = glo + v * rng.integers(0, 40, (50, 3))  # exactly on voxel boundaries
+    assert [valid(list(s)) for s in states] == [bool(before(s)) for s in states]
+
+
 def _fruit(fid, pos, seen):
     return MapFruit(fid, np.asarray(pos, float), np.eye(3) * 1e-5, "confirmed", 1, "v0", "v0",
                     np.asarray(seen, float).reshape(-1, 3), 0.04)

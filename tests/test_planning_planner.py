@@ -184,3 +184,32 @@ def test_planner_drops_fruit_surface_points_from_the_cloud():
     ws_keep = Workspace(canopy=cloud, ee_radius=0.03)
     PickingPlanner(ws_keep, PlannerConfig(fruit_cloud_margin=None)).plan([f], np.array([0.0, -0.6, 1.0]))
     assert len(ws_keep.canopy) == len(cloud)
+
+
+def _old_segment_point_distance(w, c):
+    """The per-leg formula obstacles_appeared used before it batched the legs (the reference)."""
+    a, b = w[:-1], w[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", c - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0, 1)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - c, axis=1)))
+
+
+def test_batched_leg_distances_are_bitwise_the_per_leg_ones():
+    from planning.planner import _Polylines
+
+    rng = np.random.default_rng(3)
+    # legs of 2-7 waypoints, one degenerate (a repeated point), bodies near and far
+    lines = [rng.uniform(-0.5, 0.5, (rng.integers(2, 8), 3)) for _ in range(300)]
+    lines[7][1] = lines[7][0]
+    bodies = [(rng.uniform(-0.6, 0.6, 3), float(rng.uniform(0.0, 0.06))) for _ in range(40)]
+    poly = _Polylines(lines)
+    for c, r in bodies:
+        got = poly.distances(c)
+        want = np.array([_old_segment_point_distance(w, c) for w in lines])
+        assert np.array_equal(got, want)
+    reach = 0.031
+    for extra in (0.0, 0.05):
+        old = np.array([any(_old_segment_point_distance(w, c) < r + reach + extra for c, r in bodies) for w in lines])
+        assert np.array_equal(poly.near_any(bodies, reach, extra), old)
+        assert 0 < old.sum() < len(lines)  # both outcomes occur
+    assert _Polylines([]).near_any(bodies, reach).shape == (0,)
