@@ -59,7 +59,7 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
 
     Returns ``{"missed": {fruit id: cause}, "phantoms": {map fruit id: cause}, "ray_views":
     {missed fruit id: (views with an estimate on its ray, True when all those estimates are
-    single-camera ones left out of the map)}, "recall": …, "precision": …}``; recall is over
+    single-camera ones the map ignored or rejected)}, "recall": …, "precision": …}``; recall is over
     ``half_visible``, precision over live map fruit.
     """
     centres = np.asarray(centres, float).reshape(-1, 3)
