@@ -276,8 +276,11 @@ class Workspace:
         # p in voxel X, obstacle point q in voxel Y: |p - q| >= |cX - cY| - 2 * half_diag
         slack = np.sqrt(3.0) * voxel
         reach_max = self.ee_radius + inflate + max([0.0, *self.fruit_radii])
-        pad = int(np.ceil((reach_max + slack) / voxel)) + 1
-        padded = np.zeros(shape + 2 * pad, bool)   # padding: flat offsets never wrap
+        k_max = int(np.ceil((reach_max + slack) / voxel))
+        # padding: an obstacle up to k_max cells outside the grid still reaches into it, and its
+        # stamp, up to k_max cells further out, must not wrap; anything further out cannot reach
+        pad = 2 * k_max + 1
+        padded = np.zeros(shape + 2 * pad, bool)
 
         def stamp(centres, reach):
             if len(centres) == 0:

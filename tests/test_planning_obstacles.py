@@ -76,6 +76,28 @@ def test_wall_forces_planned_path_that_is_dense_valid():
     assert r2 is None or ws.path_free(r2.waypoints, 0.005)
 
 
+@pytest.mark.parametrize("ee_radius", [0.03, 0.09])
+def test_occupancy_grid_is_conservative_up_to_its_edges(ee_radius):
+    # a free voxel must mean a free position, also next to obstacles just outside the grid's box
+    # (the grid once dropped canopy points more than a few cells outside it, which an
+    # end-effector wider than the fruit still reached)
+    rng = np.random.default_rng(6)
+    lo, hi = np.zeros(3), np.full(3, 0.5)
+    canopy = rng.uniform(-0.15, 0.65, (3000, 3))
+    canopy = canopy[np.any((canopy < lo) | (canopy > hi), axis=1)]
+    # a sparse layer 6.5–9 cm below the box (the band the grid once dropped) and nothing nearer there
+    canopy = canopy[canopy[:, 0] > 0.0]
+    layer = np.column_stack([rng.uniform(-0.09, -0.065, 300), rng.uniform(0, 0.5, (300, 2))])
+    ws = Workspace(canopy=np.vstack([canopy, layer]), ee_radius=ee_radius)
+    ws.set_fruits(["a"], [np.full(3, 0.25)], [0.04])
+    voxel = 0.01
+    grid = ws.occupancy_grid(lo, hi, voxel, inflate=0.0)
+    pts = rng.uniform(lo, hi - 1e-9, (20000, 3))
+    free_in_grid = ~grid[tuple(np.floor((pts - lo) / voxel).astype(int).T)]
+    hit = ws.in_collision(pts[free_in_grid])
+    assert free_in_grid.any() and not hit.any()
+
+
 def test_validity_checker_answers_as_the_occupancy_grid():
     # the OMPL callback reads the grid from bytes with Python floats; it must answer exactly as
     # indexing the numpy grid with numpy arithmetic does (the callback's form before)
