@@ -85,7 +85,7 @@ def test_occupancy_grid_is_conservative_up_to_its_edges(ee_radius):
     lo, hi = np.zeros(3), np.full(3, 0.5)
     canopy = rng.uniform(-0.15, 0.65, (3000, 3))
     canopy = canopy[np.any((canopy < lo) | (canopy > hi), axis=1)]
-    # a sparse layer 6.5–9 cm below the box (the band the grid once dropped) and nothing nearer there
+    # on the low-x side only a sparse layer 6.5–9 cm outside the box (the band the grid once dropped)
     canopy = canopy[canopy[:, 0] > 0.0]
     layer = np.column_stack([rng.uniform(-0.09, -0.065, 300), rng.uniform(0, 0.5, (300, 2))])
     ws = Workspace(canopy=np.vstack([canopy, layer]), ee_radius=ee_radius)
