@@ -83,9 +83,7 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
     for c, fid in enumerate(ids):
         if fid not in half_visible or c in fruit_of_truth:
             continue
-        rel = centres[c] - obs_cam
-        along = np.einsum("ij,ij->i", rel, obs_ray)
-        on_ray = [i for i in np.flatnonzero((along > 0) & (np.linalg.norm(rel - along[:, None] * obs_ray, axis=1) < RAY_M))
+        on_ray = [i for i in np.flatnonzero(_off_ray(obs_cam, obs_ray, centres[c]) < RAY_M)
                   if truth_of_fruit.get(rows[i][1], c) == c]  # not an estimate of the fruit in front or behind
         ray_views[fid] = (len({rows[i][6] for i in on_ray}), bool(len(on_ray)) and all(
             rows[i][7] != "stereo" and rows[i][0] in ("ignored", "rejected") for i in on_ray))
@@ -130,10 +128,16 @@ def diagnose(store, centres: np.ndarray, ids: list[str], half_visible: set[str])
 def _ray_distance(camera: np.ndarray, point: np.ndarray, centres: np.ndarray) -> float:
     """Least distance (m) of the true ``centres`` from the ray camera → point, in front of the camera."""
     ray = (point - camera) / np.linalg.norm(point - camera)
-    rel = centres - camera
-    along = rel @ ray
-    across = np.linalg.norm(rel - along[:, None] * ray, axis=1)
-    return float(np.min(np.where(along > 0, across, np.inf))) if len(centres) else float("inf")
+    return float(np.min(_off_ray(camera, ray, centres))) if len(centres) else float("inf")
+
+
+def _off_ray(origins: np.ndarray, rays: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Distance (m) of ``points`` from the rays from ``origins`` along unit ``rays`` (each (3,) or
+    (N, 3), broadcast against each other); inf for a point behind its ray's origin."""
+    rel = points - origins
+    along = np.einsum("...i,...i->...", rel, rays)
+    across = np.linalg.norm(rel - along[..., None] * rays, axis=-1)
+    return np.where(along > 0, across, np.inf)
 
 
 def diagnose_session(root: Path, method: str) -> dict:
