@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusion.mapper import Mapper  # noqa: E402
+from fusion.mapper import Mapper, MapperConfig  # noqa: E402
 from fusion.store import MapStore  # noqa: E402
 from fusion.synthetic import score_map  # noqa: E402
 from pipeline.frames import invert_transform, transform_points  # noqa: E402
@@ -36,6 +36,7 @@ from pipeline.session import load_session  # noqa: E402
 
 
 NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
+MAPPER_OVERRIDES: dict = {}  # MapperConfig fields, from --mapper
 PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
 
 
@@ -199,7 +200,7 @@ def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
-        mapper = Mapper(store, session.rig, session=root.name)
+        mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**MAPPER_OVERRIDES))
         update = []
         for v in session.views:
             r = mapper.ingest(v, select(obs_by_view[v.id], method))
@@ -266,12 +267,20 @@ def main(argv=None) -> int:
                     help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
     ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
                     "'{\"stereo_disparity\": \"centres\"}'")
+    ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, e.g. "
+                    "'{\"confirm_views\": 3}'")
     ap.add_argument("--exact-measurements", action="store_true",
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
     import json
     NOISE_OVERRIDES.update(json.loads(args.noise))
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
+    import dataclasses
+    mapper = json.loads(args.mapper)
+    unknown = sorted(set(mapper) - {f.name for f in dataclasses.fields(MapperConfig)})
+    if unknown:
+        ap.error(f"--mapper: no MapperConfig field {', '.join(unknown)}")
+    MAPPER_OVERRIDES.update(mapper)
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []
