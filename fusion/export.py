@@ -29,6 +29,19 @@ class ExportError(CitrusmapError):
 STDOUT = "-"  # as a path: standard output (``citrusmap export --csv - | …``)
 
 
+def check_output_path(path: str | Path) -> None:
+    """ExportError when ``path`` cannot be an export file (its folder is missing, or it is a
+    folder); ``-`` (standard output) is always fine.  Callers writing several files check them
+    all first, so that a bad last path does not leave the first files overwritten."""
+    if str(path) == STDOUT:
+        return
+    path = Path(path)
+    if not path.parent.exists():
+        raise ExportError(f"{path}: folder {path.parent} does not exist")
+    if path.is_dir():
+        raise ExportError(f"{path}: is a folder, expected a file name")
+
+
 def _atomic_write(path: Path, write) -> Path:
     if str(path) == STDOUT:
         import sys
@@ -36,9 +49,8 @@ def _atomic_write(path: Path, write) -> Path:
         write(sys.stdout)
         sys.stdout.flush()
         return Path(STDOUT)
+    check_output_path(path)
     path = Path(path)
-    if not path.parent.exists():
-        raise ExportError(f"{path}: folder {path.parent} does not exist")
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "w", newline="") as f:

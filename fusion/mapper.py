@@ -30,7 +30,7 @@ from .associate import AssociationConfig, MapCandidate, associate
 from .graph import LANDMARK_PRIOR_SIGMA, FruitGraph, GraphConfig, GraphError, ObsRecord, RigModel, \
     landmark_link_factor, landmark_prior_factor, observation_factors, pose_prior_factor, rig_model
 from .model import CENTRE_BIAS_SIGMA_M, sigma_3d
-from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json
+from .store import MapStore, MapStoreError, cov_to_json, pose_to_json, rig_to_json, same_rig
 
 #: Why an observation was left out of the graph: the code stored in ``observations.reason`` (before
 #: a colon; details may follow) and counted in :attr:`IngestResult.reasons`.
@@ -228,7 +228,13 @@ class Mapper:
         self.store = store
         self.config = config or MapperConfig()
         self.session = session
-        self.rig = rig if rig is not None else store.session_rig(session)
+        stored = store.session_rig(session)
+        if rig is not None and stored is not None and not same_rig(rig, stored):
+            # the stored views' observations are re-read through the stored rig; another one would
+            # move every fruit already mapped
+            raise MapStoreError(f"{store.path}: the rig given for session '{session}' differs from the one "
+                                f"the map holds for it; a changed calibration is a new session")
+        self.rig = rig if rig is not None else stored
         self._models: dict[str, RigModel] = {}
         self._rebuild()
 

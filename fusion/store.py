@@ -13,10 +13,12 @@ Tables
 ``links``         Point3 between factors (epoch links, duplicate merges) and the view that added them
 ``fruits``        current state: position, covariance, status, first/last seen, n_views, epoch …
 ``clouds``        named point clouds (N×3 float32 blobs) for the planner
-``meta``          counters and settings
+``meta``          counters and settings; ``cloud_views:NAME`` lists the (session, view) pairs cloud
+                  NAME was built from
 
 ``PRAGMA user_version`` holds the schema version; opening a newer map fails with a clear error,
-an older one is migrated.  Every view is written in one transaction (``BEGIN IMMEDIATE`` …
+an older one is migrated, a file that is not a map is refused before anything is written to it,
+and one that lacks a table is refused as damaged.  Every view is written in one transaction (``BEGIN IMMEDIATE`` …
 ``COMMIT``), so a crash mid-write leaves the map as it was before that view.
 """
 from __future__ import annotations
@@ -73,6 +75,10 @@ CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
 # Migrations from version v to v+1, applied in order when an older map is opened.
+#: The tables every map has (read from the schema, so the two cannot disagree).
+_SCHEMA_TABLES = tuple(stmt.split("CREATE TABLE", 1)[1].split("(", 1)[0].strip()
+                       for stmt in _SCHEMA.split(";") if "CREATE TABLE" in stmt)
+
 _MIGRATIONS: dict[int, str] = {
     # 2: the correlation of an edge-disparity stereo observation's two columns (NULL: independent)
     1: "ALTER TABLE observations ADD COLUMN stereo_rho REAL",
@@ -127,6 +133,21 @@ def rig_to_json(rig: StereoRig) -> str:
                        "T": np.asarray(rig.T).ravel().tolist()})
 
 
+def same_rig(a: StereoRig, b: StereoRig) -> bool:
+    """Whether two rigs have the same cameras (K, D, size) and extrinsics, to float precision as
+    the map stores them (JSON)."""
+    a, b = rig_from_json(rig_to_json(a)), rig_from_json(rig_to_json(b))
+
+    def close(x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        return x.shape == y.shape and np.allclose(x, y, rtol=1e-9, atol=1e-12)
+
+    def same_camera(c, d):
+        return (c is None) == (d is None) and (c is None or (
+            close(c.K, d.K) and close(c.D, d.D) and (c.width, c.height) == (d.width, d.height)))
+    return same_camera(a.left, b.left) and same_camera(a.right, b.right) and close(a.R, b.R) and close(a.T, b.T)
+
+
 def rig_from_json(text: str) -> StereoRig:
     d = json.loads(text)
 
@@ -140,17 +161,26 @@ class MapStore:
 
     Parameters
     ----------
-    path : the SQLite file; created with the current schema when absent.
+    path : the SQLite file; created with the current schema when absent (or empty).
+    create : False for commands that only use an existing map: an absent or empty file is then
+        an error, not a new map.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, create: bool = True):
         self.path = Path(path)
+        self.db = None
         if self.path.exists() and self.path.is_dir():
             raise MapStoreError(f"{self.path}: is a directory, expected a map file (.sqlite)")
         if not self.path.parent.exists():
             raise MapStoreError(f"{self.path}: folder {self.path.parent} does not exist")
+        if not create and (not self.path.is_file() or self.path.stat().st_size == 0):
+            raise MapStoreError(f"{self.path}: map file not found" if not self.path.is_file()
+                                else f"{self.path}: empty file, not a citrusmap map")
         try:
             self.db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
+            # look before changing anything: switching to WAL rewrites the file's header, and a
+            # file that is not a map must be left as it was
+            self._refuse_foreign()
             self.db.execute("PRAGMA journal_mode=WAL")
             # NORMAL is durable against a killed process in WAL mode (only power loss may drop
             # the last commit, never corrupt the file).
@@ -158,7 +188,11 @@ class MapStore:
             self.db.execute("PRAGMA foreign_keys=ON")
             self._check_schema()
         except sqlite3.DatabaseError as exc:
+            self.close()
             raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
+        except BaseException:
+            self.close()
+            raise
 
     @classmethod
     def open(cls, path: str | Path) -> "MapStore":
@@ -176,6 +210,16 @@ class MapStore:
         self.close()
 
     # -- schema ---------------------------------------------------------------------------
+    def _refuse_foreign(self) -> None:
+        """MapStoreError for an SQLite file that holds tables but no citrusmap schema."""
+        version = self.db.execute("PRAGMA user_version").fetchone()[0]
+        tables = self._tables()
+        if version == 0 and tables:
+            raise MapStoreError(f"{self.path}: an SQLite file without a citrusmap schema (tables {sorted(tables)})")
+
+    def _tables(self) -> set[str]:
+        return {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+
     def _check_schema(self) -> None:
         version = self.db.execute("PRAGMA user_version").fetchone()[0]
         tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
@@ -186,8 +230,6 @@ class MapStore:
                         self.db.execute(stmt)
                 self.db.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             return
-        if version == 0:
-            raise MapStoreError(f"{self.path}: an SQLite file without a citrusmap schema (tables {sorted(tables)})")
         if version > SCHEMA_VERSION:
             raise MapStoreError(f"{self.path}: map schema version {version} is newer than this citrusmap "
                                 f"understands ({SCHEMA_VERSION}); upgrade citrusmap")
@@ -200,6 +242,10 @@ class MapStore:
                         self.db.execute(stmt)
                 version += 1
                 self.db.execute(f"PRAGMA user_version={version}")
+        missing = sorted(set(_SCHEMA_TABLES) - self._tables())
+        if missing:
+            raise MapStoreError(f"{self.path}: damaged map file: table(s) {', '.join(missing)} missing "
+                                f"(schema version {version})")
 
     @contextmanager
     def transaction(self):
@@ -269,8 +315,13 @@ class MapStore:
     def fruit_status(self) -> dict[str, str]:
         return dict(self.db.execute("SELECT id, status FROM fruits").fetchall())
 
-    def mark_picked(self, fruit_id: str) -> None:
+    def mark_picked(self, fruit_id: str) -> bool:
         """Mark a fruit picked: no longer planned for; its empty place spawns no new fruit.
+
+        Returns
+        -------
+        True when the fruit was marked now, False when it was already picked (its pick time,
+        ``picked_at``, stays the first one).
 
         Raises
         ------
@@ -281,7 +332,10 @@ class MapStore:
             row = self.db.execute("SELECT status FROM fruits WHERE id=?", (fruit_id,)).fetchone()
             if row is None:
                 raise MapStoreError(f"{self.path}: no fruit '{fruit_id}' in the map")
+            if row[0] == "picked":
+                return False
             self.db.execute("UPDATE fruits SET status='picked', picked_at=? WHERE id=?", (time.time(), fruit_id))
+        return True
 
     def set_status(self, fruit_id: str, status: str) -> None:
         if status not in STATUSES:
@@ -291,12 +345,33 @@ class MapStore:
                 raise MapStoreError(f"{self.path}: no fruit '{fruit_id}' in the map")
 
     # -- clouds ---------------------------------------------------------------------------
-    def put_cloud(self, name: str, points: np.ndarray) -> None:
-        """Store (replace) a named (N, 3) point cloud, world metres, as float32."""
+    def put_cloud(self, name: str, points: np.ndarray, views: list[tuple[str, str]] | None = None) -> None:
+        """Store (replace) a named (N, 3) point cloud, world metres, as float32.
+
+        ``views``: the (session, view id) pairs the cloud is built from, kept with it in the same
+        transaction (:meth:`cloud_views`), so that views ingested without their part of the cloud
+        (an interrupted run) can be found and added later.
+        """
         pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
         with self.transaction():
             self.db.execute("INSERT OR REPLACE INTO clouds(name, n, points) VALUES (?, ?, ?)",
                             (name, len(pts), pts.tobytes()))
+            if views is not None:
+                self._set_cloud_views(name, views)
+
+    def set_cloud_views(self, name: str, views) -> None:
+        """Record the (session, view id) pairs cloud ``name`` is built from (:meth:`put_cloud`)."""
+        with self.transaction():
+            self._set_cloud_views(name, views)
+
+    def _set_cloud_views(self, name: str, views) -> None:
+        self.set_meta(f"cloud_views:{name}", json.dumps(sorted({(str(a), str(b)) for a, b in views})))
+
+    def cloud_views(self, name: str) -> set[tuple[str, str]] | None:
+        """The (session, view id) pairs cloud ``name`` was built from; None when the map does not
+        say (a cloud stored without them, e.g. by an older citrusmap)."""
+        text = self.get_meta(f"cloud_views:{name}")
+        return None if text is None else {(a, b) for a, b in json.loads(text)}
 
     def get_cloud(self, name: str) -> np.ndarray | None:
         """The (N, 3) float32 cloud stored under ``name``, or None."""

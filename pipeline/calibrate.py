@@ -229,12 +229,29 @@ def _collect_corners(paths: list[Path], board, half_window: int, desc: str):
             size = this_size
         elif this_size != size:
             raise CalibrationError(f"{path}: image is {this_size[0]}×{this_size[1]}, the others {size[0]}×{size[1]}")
+        _check_half_window(half_window, this_size, path)
         corners = find_corners(gray, board, half_window)
         if corners is None:
             skipped.append((str(path), f"board {board[0]}x{board[1]} not found"))
         else:
             found[path] = corners
     return found, size, skipped
+
+
+def _check_half_window(half_window: int, size: tuple[int, int], path: Path) -> None:
+    """cornerSubPix fails on a window that does not fit the image; say so by the option's name."""
+    largest = (min(size) - 5) // 2
+    if half_window > largest:
+        raise CalibrationError(f"--subpix-window {half_window} is too large for {path} ({size[0]}×{size[1]}): "
+                               f"cornerSubPix needs 2·PX + 5 ≤ {min(size)}, so at most {largest}")
+
+
+def _require_board(found: dict, paths: list[Path], board, side: str) -> None:
+    """No board in any image is most often a wrong --board; name the size looked for."""
+    if not found:
+        names = ", ".join(p.name for p in paths[:3]) + (", …" if len(paths) > 3 else "")
+        raise DegenerateCalibrationError(f"no {board[0]}x{board[1]} chessboard (inner corners) found in "
+                                         f"the {len(paths)} {side} image(s) ({names}); check --board")
 
 
 def _align_symmetric(left: np.ndarray, right: np.ndarray, board) -> np.ndarray:
@@ -271,10 +288,15 @@ def calibrate(left_images: list[Path], right_images: list[Path] | None, board: t
         raise CalibrationError(f"--square must be a positive length in metres, got {square}")
     if stereo_mode not in ("refine", "fixed"):
         raise ValueError(f"stereo_mode must be 'refine' or 'fixed', got {stereo_mode!r}")
+    # 0 picks the window per image; a negative one is no window (cornerSubPix asserts)
+    if not (isinstance(half_window, (int, np.integer)) and half_window >= 0):
+        raise CalibrationError(f"--subpix-window must be a whole number of pixels ≥ 0 (0 picks it), "
+                               f"got {half_window!r}")
     objp = board_points(board, square)
     left_found, size, skipped = _collect_corners(list(left_images), board, half_window, "corners left")
     if size is None:
         raise CalibrationError(f"{left_images[0]}: none of the left images can be read")
+    _require_board(left_found, list(left_images), board, "left")
     left_cal = calibrate_camera([objp] * len(left_found), list(left_found.values()), size,
                                 [p.name for p in left_found])
     issues = degeneracy_issues(left_cal, "left camera")
@@ -288,6 +310,9 @@ def calibrate(left_images: list[Path], right_images: list[Path] | None, board: t
     if right_size is not None and right_size != size:
         raise CalibrationError(f"{right_images[0]}: right images are {right_size[0]}×{right_size[1]}, "
                                f"left images {size[0]}×{size[1]}")
+    if right_size is None:
+        raise CalibrationError(f"{right_images[0]}: none of the right images can be read")
+    _require_board(right_found, list(right_images), board, "right")
     right_cal = calibrate_camera([objp] * len(right_found), list(right_found.values()), size,
                                  [p.name for p in right_found])
     issues += degeneracy_issues(right_cal, "right camera")

@@ -59,14 +59,33 @@ from .observation import Detection
 from .rig import Rectification, StereoRig, rectify_images, rectify_points
 
 
-def disparity_range(fx_baseline: float, min_depth: float) -> tuple[int, int]:
+def disparity_range(fx_baseline: float, min_depth: float, width: float | None = None) -> tuple[int, int]:
     """(minDisparity, numDisparities) for SGBM covering depths [min_depth, ∞) metres.
 
     The search starts at disparity 0 even though far points may be dropped afterwards: a far
     background forced into a shorter range is matched at a wrong, nearer depth.
+
+    Parameters
+    ----------
+    fx_baseline : rectified focal length (pixels) × baseline (metres), > 0.
+    min_depth : nearest depth searched, metres, > 0.
+    width : width of the images SGBM matches, pixels.  When given, numDisparities is capped at
+        it rounded up to a multiple of 16: no disparity can exceed the image width, and a
+        larger range (a baseline in millimetres asks for ~10⁵) crashes cv2.StereoSGBM.
+
+    Raises
+    ------
+    ValueError
+        If ``fx_baseline`` or ``min_depth`` is not a positive finite number.
     """
+    if not (np.isfinite(fx_baseline) and fx_baseline > 0 and np.isfinite(min_depth) and min_depth > 0):
+        raise ValueError(f"disparity range needs fx·baseline > 0 and min_depth > 0, "
+                         f"got {fx_baseline} px·m and {min_depth} m")
     d_max = int(np.ceil(fx_baseline / min_depth))
-    return 0, int(16 * np.ceil((d_max + 1) / 16))
+    n = int(16 * np.ceil((d_max + 1) / 16))
+    if width is not None:
+        n = min(n, int(16 * np.ceil(width / 16)))  # SGBM wants a multiple of 16
+    return 0, n
 
 
 def sgbm_matcher(min_disparity: int, num_disparities: int, block_size: int = 5):
@@ -239,5 +258,6 @@ def exclusive_fruit_mask(fruit_mask: np.ndarray, detections) -> np.ndarray:
 def depth_for_pair(left_bgr: np.ndarray, right_bgr: np.ndarray, rect: Rectification,
                    config: DenseConfig = DenseConfig()) -> np.ndarray:
     """The pair's rectified-left depth map at ``config.scale``, for fruit ≥ ``config.min_depth_m``."""
-    d0, nd = disparity_range(rect.fx * config.scale * rect.baseline, config.min_depth_m)
+    d0, nd = disparity_range(rect.fx * config.scale * rect.baseline, config.min_depth_m,
+                             width=rect.image_size[0] * config.scale)
     return rectified_depth(left_bgr, right_bgr, rect, sgbm_matcher(d0, nd), scale=config.scale)

@@ -468,7 +468,7 @@ def load_and_evaluate(session_root: str | Path, db: str | Path, gate: float = DE
     db = Path(db)
     if not db.is_file():
         raise EvaluationError(f"{db}: map database not found")
-    store = MapStore(db)
+    store = MapStore(db, create=False)
     try:
         fruits = list(store.fruits())
     finally:

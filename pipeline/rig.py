@@ -17,6 +17,17 @@ from .errors import CitrusmapError
 from .frames import invert_transform, make_transform
 
 VALID_DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
+# |K[1,0]|, |K[2,0]|, |K[2,1]|, |K[2,2] - 1| above this are not a pinhole camera matrix; below it
+# they are round-off of a file written with few digits
+CAMERA_MATRIX_TOL = 1e-6
+# max |R·Rᵀ - I| of a rotation read from a file (OpenCV writes 17 digits; hand-typed files fewer)
+ROTATION_TOL = 1e-5
+# baseline limits, metres: no stereo rig is shorter than 1 mm, and a rig that looks at fruit from
+# a harvester is not 5 m wide: a T outside [1 mm, 5 m] is a placeholder or in other units
+MIN_BASELINE_M = 1e-3
+MAX_BASELINE_M = 5.0
+# the keys every calibration has; a file with none of them at top level is not a calibration
+_REQUIRED_KEYS = ("image_width", "image_height", "K1")
 
 
 class CalibrationError(CitrusmapError):
@@ -183,6 +194,105 @@ def _read_distortion(fs, key, path, optional=False):
     return D
 
 
+def _check_camera_matrix(K: np.ndarray, key: str, path: Path) -> None:
+    """Raise CalibrationError unless ``K`` is a pinhole camera matrix.
+
+    That is ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0 and a finite principal
+    point: a negative or zero focal length mirrors or collapses the image and every range
+    computed from it, without any error further down.
+    """
+    def bad(what):
+        return CalibrationError(f"{path}: key '{key}' is not a camera matrix: {what}")
+
+    for (i, j), name in (((0, 0), "fx"), ((1, 1), "fy")):
+        if not K[i, j] > 0:
+            raise bad(f"{name} = {key}[{i},{j}] = {K[i, j]:g}, must be > 0 (pixels)")
+    for i, j in ((1, 0), (2, 0), (2, 1)):
+        if abs(K[i, j]) > CAMERA_MATRIX_TOL:
+            raise bad(f"{key}[{i},{j}] = {K[i, j]:g}, must be 0")
+    if abs(K[2, 2] - 1.0) > CAMERA_MATRIX_TOL:
+        raise bad(f"{key}[2,2] = {K[2, 2]:g}, must be 1")
+    if not np.all(np.isfinite(K[:2, 2])):
+        raise bad(f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) is not finite")
+
+
+def _check_rotation(R: np.ndarray, path: Path) -> None:
+    """Raise CalibrationError unless ``R`` is orthonormal with determinant +1 (no reflection)."""
+    off = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOL or det < 0:
+        raise CalibrationError(
+            f"{path}: key 'R' is not a rotation matrix (max |R·Rᵀ - I| = {off:.3g}, det = {det:.6g}; "
+            f"a rotation has 0 and +1)")
+
+
+def _check_baseline(T: np.ndarray, path: Path) -> None:
+    """Raise CalibrationError unless ‖T‖ is a baseline in metres (``MIN_BASELINE_M``–``MAX_BASELINE_M``).
+
+    A zero T makes cv2.stereoRectify fail an assertion; a T in millimetres makes SGBM search
+    hundreds of thousands of disparities.
+    """
+    b = float(np.linalg.norm(T))
+    if not np.isfinite(b) or b < MIN_BASELINE_M:
+        raise CalibrationError(
+            f"{path}: key 'T' = {np.round(T, 9).tolist()} gives a baseline ‖T‖ = {b:g} m, "
+            f"shorter than {MIN_BASELINE_M * 1e3:g} mm: stereo needs two camera centres apart")
+    if b > MAX_BASELINE_M:
+        raise CalibrationError(
+            f"{path}: key 'T' = {np.round(T, 6).tolist()} gives a baseline ‖T‖ = {b:.4g} m, longer than "
+            f"{MAX_BASELINE_M:g} m: T is probably not in metres (read as millimetres it is {b / 1000:.4g} m); "
+            f"calibration.yaml wants T in metres")
+
+
+def _check_right_of_left(R: np.ndarray, T: np.ndarray, path: Path) -> None:
+    """Raise CalibrationError when the right camera's centre (−Rᵀ·T in the left frame) is not to
+    the right of the left camera (x > 0): the two cameras' images, or K1/K2, are swapped, and
+    every disparity would come out negative."""
+    centre = -np.asarray(R, float).T @ np.asarray(T, float).ravel()
+    if not centre[0] > 0:
+        raise CalibrationError(
+            f"{path}: key 'T' = {np.round(T, 6).tolist()} puts the right camera's centre at x = {centre[0]:.4g} m "
+            f"in the left camera's frame, not to its right (x > 0): are left and right swapped?")
+
+
+def _check_has_calibration_keys(fs: cv2.FileStorage, path: Path) -> None:
+    """Raise CalibrationError if the file has none of the keys every calibration has.
+
+    OpenCV's YAML parser is lenient: text that is not YAML (``this: is: not [ yaml``) may
+    still open, as a map of junk keys or as nothing at all, and would otherwise be reported
+    as a calibration that lacks ``image_width``.
+    """
+    root = fs.root()
+    keys = list(root.keys()) if root.isMap() else []
+    if any(k in keys for k in _REQUIRED_KEYS):
+        return
+    found = f"top-level keys found: {', '.join(repr(k) for k in keys[:5])}" if keys else "no top-level keys"
+    raise CalibrationError(
+        f"{path}: not a valid OpenCV FileStorage/YAML calibration file: none of the keys "
+        f"{', '.join(_REQUIRED_KEYS)} ({found})")
+
+
+def _describe_node(node: cv2.FileNode) -> str:
+    """A FileNode's value as the user wrote it, for error messages."""
+    if node.isString():
+        return repr(node.string())
+    if node.isMap() or node.isSeq():
+        return "a map" if node.isMap() else "a sequence"
+    return f"{node.real():g}"
+
+
+def _read_size(fs: cv2.FileStorage, key: str, path: Path) -> int:
+    """``image_width`` or ``image_height``: a positive integer (pixels) that fits OpenCV's int."""
+    node = fs.getNode(key)
+    if node.empty():
+        raise CalibrationError(f"{path}: key '{key}' is missing")
+    # node.real() of a string is DBL_MAX, not an error: check the node's type first
+    value = node.real() if (node.isInt() or node.isReal()) else None
+    if value is None or not (0 < value < 2 ** 31) or value != int(value):
+        raise CalibrationError(f"{path}: key '{key}' must be a positive integer, got {_describe_node(node)}")
+    return int(value)
+
+
 def load_calibration(path: str | Path) -> StereoRig:
     """Read a ``calibration.yaml`` (OpenCV FileStorage) into a :class:`StereoRig`.
 
@@ -207,25 +317,21 @@ def load_calibration(path: str | Path) -> StereoRig:
     if not fs.isOpened():
         raise CalibrationError(f"{path}: not a readable OpenCV FileStorage file")
     try:
-        sizes = {}
-        for key in ("image_width", "image_height"):
-            node = fs.getNode(key)
-            if node.empty():
-                raise CalibrationError(f"{path}: key '{key}' is missing")
-            value = node.real()
-            if not np.isfinite(value) or value <= 0 or value != int(value):
-                raise CalibrationError(f"{path}: key '{key}' must be a positive integer, got {value}")
-            sizes[key] = int(value)
-        w, h = sizes["image_width"], sizes["image_height"]
-        left = Camera(_read_matrix(fs, "K1", path, (3, 3)), _read_distortion(fs, "D1", path), w, h)
+        _check_has_calibration_keys(fs, path)
+        w, h = _read_size(fs, "image_width", path), _read_size(fs, "image_height", path)
+        K1 = _read_matrix(fs, "K1", path, (3, 3))
+        _check_camera_matrix(K1, "K1", path)
+        left = Camera(K1, _read_distortion(fs, "D1", path), w, h)
         K2 = _read_matrix(fs, "K2", path, (3, 3), optional=True)
         if K2 is None:
             return StereoRig(left=left, right=None)
+        _check_camera_matrix(K2, "K2", path)
         right = Camera(K2, _read_distortion(fs, "D2", path), w, h)
         R = _read_matrix(fs, "R", path, (3, 3))
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
-            raise CalibrationError(f"{path}: key 'R' is not a rotation matrix")
+        _check_rotation(R, path)
         T = _read_matrix(fs, "T", path, (3, 1)).ravel()
+        _check_baseline(T, path)
+        _check_right_of_left(R, T, path)
         return StereoRig(left=left, right=right, R=R, T=T)
     finally:
         fs.release()

@@ -435,17 +435,69 @@ def masks_from_boxes(shape: tuple[int, int], boxes: np.ndarray, shrink: float = 
     return fruit, ignore
 
 
-def read_boxes(path: str | Path, scale: float = 1.0) -> np.ndarray:
-    """Read a ``[{label, x0, y0, x1, y1}, …]`` JSON box file into (N, 4), scaled by ``scale``."""
+_BOX_KEYS = ("x0", "y0", "x1", "y1")
+
+
+def read_boxes(path: str | Path, scale: float = 1.0, image_shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a ``[{label, x0, y0, x1, y1}, …]`` JSON box file into (N, 4), scaled by ``scale``.
+
+    Every box must have finite numbers with x0 < x1 and y0 < y1; with ``image_shape`` (H, W)
+    of the image the file annotates, it must also overlap that image (a box partly outside is
+    kept: :func:`masks_from_boxes` clips it). A bad box is a CitrusmapError naming the file,
+    the box's index and the value.
+    """
     path = Path(path)
     try:
         items = json.loads(path.read_text())
-        boxes = np.array([[b["x0"], b["y0"], b["x1"], b["y1"]] for b in items], float).reshape(-1, 4)
     except FileNotFoundError:
         raise CitrusmapError(f"{path}: box file not found") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CitrusmapError(f"{path}: not a list of {{x0,y0,x1,y1}} boxes ({exc})") from None
+    if not isinstance(items, list):
+        kind = {dict: "an object", str: "a string", bool: "a boolean", type(None): "null"}.get(type(items), "a number")
+        raise CitrusmapError(f"{path}: not a list of {{x0,y0,x1,y1}} boxes (the file holds {kind})")
+    boxes = np.array([_read_box(b, f"{path}: box [{i}]") for i, b in enumerate(items)], float).reshape(-1, 4)
+    if image_shape is not None:
+        _check_boxes_overlap(boxes, image_shape, path)
     return boxes * scale
+
+
+def _read_box(item, where: str) -> list[float]:
+    """One box's [x0, y0, x1, y1]; ``where`` (file and index) prefixes the error."""
+    if not isinstance(item, dict):
+        raise CitrusmapError(f"{where}: not a {{x0,y0,x1,y1}} object: {item!r}")
+    coords = []
+    for key in _BOX_KEYS:
+        if key not in item:
+            raise CitrusmapError(f"{where}: key '{key}' is missing")
+        coords.append(_box_coordinate(item[key], f"{where}: '{key}'"))
+    for lo, hi in ((0, 2), (1, 3)):
+        # an inverted or empty box is an annotation error; it would mark no fruit pixel
+        if not coords[lo] < coords[hi]:
+            raise CitrusmapError(f"{where}: inverted or empty box: {_BOX_KEYS[lo]} {coords[lo]:g} is not less "
+                                 f"than {_BOX_KEYS[hi]} {coords[hi]:g}")
+    return coords
+
+
+def _box_coordinate(value, where: str) -> float:
+    """A coordinate as float; numeric strings pass as they always did."""
+    try:
+        # JSON true/false would pass float() as 1/0
+        number = float("nan") if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not np.isfinite(number):  # Python's json reads NaN and Infinity
+        raise CitrusmapError(f"{where} is {value!r}, not a finite number of pixels")
+    return number
+
+
+def _check_boxes_overlap(boxes: np.ndarray, image_shape: tuple[int, int], path: Path) -> None:
+    """A box wholly outside its image marks no pixel: the annotation is for another image or size."""
+    h, w = image_shape[:2]
+    for i, (x0, y0, x1, y1) in enumerate(boxes):
+        if x1 <= 0 or y1 <= 0 or x0 >= w or y0 >= h:
+            raise CitrusmapError(f"{path}: box [{i}] ({x0:g}, {y0:g})–({x1:g}, {y1:g}) lies wholly outside "
+                                 f"the {w}×{h} image")
 
 
 # --------------------------------------------------------------------------------------------

@@ -123,7 +123,7 @@ def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_dept
         except KeyError as e:
             raise WorkspaceError(f"session {session.root}: no view {e.args[0]!r}") from None
     rect = rigmod.rectify(rig)
-    d_min, n_disp = disparity_range(rect.fx * rect.baseline, min_depth)
+    d_min, n_disp = disparity_range(rect.fx * rect.baseline, min_depth, width=rect.image_size[0])
     matcher = sgbm_matcher(d_min, n_disp, block_size)
     depths, poses, clouds = [], [], []
     for view in progress(chosen, desc=progress_desc):

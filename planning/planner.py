@@ -31,6 +31,10 @@ from .obstacles import Workspace, polyline_length
 from .order import drop_order, greedy_order, path_cost, solve_order
 
 ACTIVE_STATUSES = ("tentative", "confirmed")
+#: the start and drop-off must lie within this of the box around canopy and fruit, metres: the
+#: planner's voxel grid spans all of them, and a point far off (a typo, millimetres for metres)
+#: would make it huge; an arm reaches a metre or two
+MAX_OFFSET_M = 5.0
 
 
 def placed_fruits(fruits, max_sigma_m: float) -> tuple[list, list]:
@@ -466,8 +470,18 @@ class PickingPlanner:
         # every mapped fruit that is still on the tree is an obstacle for the others
         self._sync_fruit_bodies(active)
 
+        lo, hi = self.ws.bounds(0.0)
         for name, p in (("start", start), ("drop", drop)):
-            if p is not None and self.ws.in_collision(p[None])[0]:
+            if p is None:
+                continue
+            if not np.all(np.isfinite(p)):
+                raise PlanningInputError(f"{name} position {p.tolist()} is not finite")
+            off = float(np.linalg.norm(np.maximum(lo - p, 0.0) + np.maximum(p - hi, 0.0)))
+            if off > MAX_OFFSET_M:
+                raise PlanningInputError(f"{name} position {p.tolist()} is {off:.3g} m from the fruit and canopy "
+                                         f"(box {np.round(lo, 3).tolist()}–{np.round(hi, 3).tolist()}); "
+                                         f"expected within {MAX_OFFSET_M:g} m (world metres)")
+            if self.ws.in_collision(p[None])[0]:
                 raise PlanningInputError(f"{name} position {p.tolist()} is inside an obstacle")
 
         t0 = time.perf_counter()

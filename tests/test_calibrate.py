@@ -169,3 +169,38 @@ def test_small_inputs_rejected(tmp_path, opencv_set):
     shutil.copy(opencv_set / "left01.jpg", tmp_path / "left01.jpg")
     with pytest.raises(DegenerateCalibrationError, match="only 1 view"):
         calibrate(expand_pattern(tmp_path / "left*.jpg"), None, (9, 6))
+
+
+def _chessboard_images(folder, n=1, board=(9, 6), square=20, margin=30):
+    """``n`` copies of a synthetic chessboard with ``board`` inner corners, left01.png …"""
+    cols, rows = board[0] + 1, board[1] + 1
+    img = np.full((rows * square + 2 * margin, cols * square + 2 * margin), 255, np.uint8)
+    for r in range(rows):
+        for c in range(cols):
+            if (r + c) % 2 == 0:
+                y, x = margin + r * square, margin + c * square
+                img[y:y + square, x:x + square] = 0
+    for i in range(1, n + 1):
+        cv2.imwrite(str(folder / f"left{i:02d}.png"), img)
+    return img.shape
+
+
+@pytest.mark.parametrize("window, words", [
+    ("-3", ["--subpix-window must be a whole number of pixels ≥ 0", "got -3"]),
+    ("10000", ["--subpix-window 10000 is too large for", "left01.png (260×200)", "at most 97"]),
+])
+def test_cli_rejects_bad_subpix_window(tmp_path, capsys, window, words):
+    _chessboard_images(tmp_path)
+    code = main(["calibrate", "--left", str(tmp_path / "left*.png"), "--subpix-window", window,
+                 "-o", str(tmp_path / "c.yaml")])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_no_board_found_names_the_board_size(tmp_path):
+    _chessboard_images(tmp_path, n=2, board=(7, 5))
+    with pytest.raises(DegenerateCalibrationError,
+                       match=r"no 9x6 chessboard .* found in the 2 left image\(s\) \(left01.png, left02.png\)"):
+        calibrate(expand_pattern(tmp_path / "left*.png"), None, (9, 6))

@@ -2,10 +2,12 @@
 import numpy as np
 import pytest
 
-from pipeline.dense import DenseConfig, dense_estimate, depth_for_pair
+from pipeline import dense
+from pipeline.dense import DenseConfig, dense_estimate, depth_for_pair, disparity_range
 from pipeline.estimate import DEFAULT_FRUIT, DEFAULT_NOISE, MatchGates, rectified_rig
 from pipeline.frames import invert_transform, transform_points
 from pipeline.perceive import PerceptionConfig, perceive_images
+from pipeline.rig import StereoRig, rectify, thesis_rig
 from pipeline.segment import load_model
 
 
@@ -311,3 +313,31 @@ def test_exclusive_pixels_keep_a_fruit_behind_another_at_its_own_depth(view):
     kept = dense_estimate(back, own, covered, rect, rig, DEFAULT_FRUIT, DEFAULT_NOISE, config, config.scale)
     assert mixed is None or np.linalg.norm(mixed.p - c) > 0.05
     assert kept is not None and np.linalg.norm(kept.p - c) < 0.03
+
+
+def test_disparity_range_is_capped_at_the_image_width():
+    """No disparity exceeds the image width; asking SGBM for more (a baseline in millimetres asks
+    for ~500 000) makes cv2.StereoSGBM crash the process."""
+    f_b = 869.86 * 0.1518  # the thesis rig, pixels × metres
+    assert disparity_range(f_b, 0.25, width=640) == disparity_range(f_b, 0.25) == (0, 544)
+    assert disparity_range(1000 * f_b, 0.25, width=640) == (0, 640)
+    assert disparity_range(1000 * f_b, 0.25, width=630) == (0, 640)  # rounded up to a multiple of 16
+    assert disparity_range(1000 * f_b, 0.25, width=320.5) == (0, 336)
+    with pytest.raises(ValueError, match="fx·baseline > 0"):
+        disparity_range(float("nan"), 0.25)  # a negative focal length rectifies to NaN
+
+
+def test_depth_for_pair_asks_sgbm_for_at_most_the_image_width(monkeypatch):
+    rig = thesis_rig()
+    rect = rectify(StereoRig(rig.left, rig.right, rig.R, rig.T * 1000))  # T written in millimetres
+    asked = []
+
+    def matcher(min_disparity, num_disparities, block_size=5):
+        asked.append(num_disparities)
+        raise RuntimeError("stop before matching")
+
+    monkeypatch.setattr(dense, "sgbm_matcher", matcher)
+    config = DenseConfig()
+    with pytest.raises(RuntimeError, match="stop before matching"):
+        depth_for_pair(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640, 3), np.uint8), rect, config)
+    assert asked == [int(16 * np.ceil(640 * config.scale / 16))]

@@ -90,3 +90,13 @@ def test_plots_written(tmp_path):
     for name in files.values():
         assert (tmp_path / name).stat().st_size > 5000
     assert ev.summary()["within_3sigma_mahalanobis"] > 0.8
+
+
+@pytest.mark.parametrize("gate", ["-1", "0", "nan", "inf", "wide"])
+def test_cli_rejects_a_gate_that_is_not_a_positive_distance(tmp_path, capsys, gate):
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit) as exc:  # argparse, before any file is opened
+        main(["evaluate", str(tmp_path), "--db", str(tmp_path / "map.sqlite"), "--gate", gate])
+    assert exc.value.code == 2 and "argument --gate" in capsys.readouterr().err
+    assert not (tmp_path / "map.sqlite").exists()

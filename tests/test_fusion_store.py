@@ -215,3 +215,90 @@ def test_view_range_of_the_map_command():
                        ("a:b", "expected FIRST:LAST")):
         with pytest.raises(CitrusmapError, match=re.escape(says)):
             parse_view_range(text, 8)
+
+
+def test_files_that_are_not_maps_are_left_as_they_were(tmp_path):
+    # an SQLite file of another program: refused, and its header (journal mode bytes 18–19) unchanged
+    other = tmp_path / "other.sqlite"
+    con = sqlite3.connect(other)
+    con.execute("CREATE TABLE foo(a)")
+    con.commit()
+    con.close()
+    before = other.read_bytes()
+    with pytest.raises(MapStoreError, match="without a citrusmap schema"):
+        MapStore(other)
+    assert other.read_bytes() == before
+    # commands that only read a map neither create one nor fill an empty file with a schema
+    empty = tmp_path / "empty.sqlite"
+    empty.touch()
+    with pytest.raises(MapStoreError, match="empty file"):
+        MapStore(empty, create=False)
+    assert empty.stat().st_size == 0
+    with pytest.raises(MapStoreError, match="not found"):
+        MapStore(tmp_path / "absent.sqlite", create=False)
+    assert not (tmp_path / "absent.sqlite").exists()
+    assert main(["export", "--db", str(empty), "--csv", "-"]) == 2
+    assert empty.stat().st_size == 0
+
+
+@pytest.mark.parametrize("table", ["fruits", "clouds", "views"])
+def test_a_map_without_one_of_its_tables_is_reported_damaged(tmp_path, table):
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    con = sqlite3.connect(db)
+    con.execute(f"DROP TABLE {table}")
+    con.commit()
+    con.close()
+    with pytest.raises(MapStoreError, match=f"damaged map file: table\\(s\\) {table} missing"):
+        MapStore(db)
+    assert main(["export", "--db", str(db), "--csv", "-"]) == 2
+
+
+def test_picking_twice_keeps_the_first_pick_time(tmp_path, capsys):
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    with MapStore(db) as store:
+        fid = sorted(store.fruit_status())[0]
+        assert store.mark_picked(fid) is True
+        first = store.db.execute("SELECT picked_at FROM fruits WHERE id=?", (fid,)).fetchone()[0]
+        time.sleep(0.01)
+        assert store.mark_picked(fid) is False
+        assert store.db.execute("SELECT picked_at FROM fruits WHERE id=?", (fid,)).fetchone()[0] == first
+    capsys.readouterr()
+    assert main(["pick", fid, "--db", str(db)]) == 0
+    assert "already picked (unchanged) " + fid in capsys.readouterr().out
+
+
+def test_export_checks_every_output_before_writing_any(tmp_path):
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    old = tmp_path / "fruits.csv"
+    old.write_text("kept\n")
+    assert main(["export", "--db", str(db), "--csv", str(old), "--ply", str(tmp_path / "nodir" / "m.ply")]) == 2
+    assert old.read_text() == "kept\n"
+
+
+def test_a_changed_rig_for_a_mapped_session_is_refused(tmp_path):
+    import dataclasses
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    rig, _, _ = synthetic_scenario(seed=7, n_fruits=10, n_views=3)
+    K = rig.left.K.copy()
+    K[0, 0] *= 1.2
+    other = dataclasses.replace(rig, left=dataclasses.replace(rig.left, K=K))
+    with MapStore(db) as store:
+        before = {f.id: f.position for f in store.fruits()}
+        with pytest.raises(MapStoreError, match="differs from the one the map holds"):
+            Mapper(store, other)
+        Mapper(store, rig)  # the same rig is fine
+        assert {f.id: f.position for f in store.fruits()}.keys() == before.keys()
+        assert all(np.array_equal(f.position, before[f.id]) for f in store.fruits())
+
+
+def test_cloud_records_the_views_it_is_built_from(tmp_path):
+    with MapStore(tmp_path / "m.sqlite") as store:
+        assert store.cloud_views("canopy") is None
+        store.put_cloud("canopy", np.zeros((3, 3)), views=[("s", "v001"), ("s", "v000")])
+        assert store.cloud_views("canopy") == {("s", "v000"), ("s", "v001")}
+        store.put_cloud("canopy", np.zeros((4, 3)))  # without views: the record stays as it was
+        assert store.cloud_views("canopy") == {("s", "v000"), ("s", "v001")}

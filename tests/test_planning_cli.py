@@ -65,6 +65,13 @@ def test_cli_plan_bad_start_is_clean_error(tmp_path, capsys):
     assert rc == 2
     assert "--start" in capsys.readouterr().err
     assert main(["plan", "--db", str(tmp_path / "missing.sqlite"), "-o", str(tmp_path / "p.json")]) == 2
+    # not finite, or so far off that the planner's grid would not fit in memory (a value in mm)
+    for start, what in (("nan,0,1", "not finite"), ("inf,0,1", "not finite"),
+                        ("1e9,0,1", "m from the fruit and canopy")):
+        capsys.readouterr()
+        assert main(["plan", "--db", str(db), "--start", start, "-o", str(tmp_path / "p.json")]) == 2
+        assert what in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()
 
 
 def test_cli_unwritable_outputs_are_clean_errors(tmp_path, capsys):

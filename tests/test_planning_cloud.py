@@ -114,3 +114,84 @@ def test_map_command_stores_canopy_cloud(small_canopy, tmp_path, monkeypatch):
     both = run(db, "1:1")            # merged with the stored cloud on one voxel grid
     assert len(one) < len(both) < 2 * len(one)
     assert len(run(db, None)) == len(both)   # nothing new to ingest: the cloud stays
+
+
+def _run_map(session_root, db, views=None, session_name=None):
+    import argparse
+
+    import pipeline.commands.map as map_cmd
+
+    args = argparse.Namespace(session=str(session_root), db=str(db), method="both", views=views, batch=False,
+                              session_name=session_name, model=None, no_cloud=False, dense=False)
+    return map_cmd.run(args)
+
+
+def test_map_command_adds_the_cloud_of_views_a_failed_run_left_without(small_canopy, tmp_path, monkeypatch):
+    """A run that fails after committing view 0 (view 1's image cannot be read) leaves view 0 in the
+    map without its part of the canopy cloud; the next run adds it, so the cloud is the one an
+    uninterrupted run builds."""
+    import argparse
+
+    from fusion.store import MapStore
+    from pipeline.errors import CitrusmapError
+
+    session, _ = small_canopy
+    monkeypatch.setattr("pipeline.segment.load_model", lambda *a, **k: None)
+
+    def perceive(view, *a, **k):
+        if view.id == session.views[1].id and fail[0]:
+            raise CitrusmapError(f"{view.id}: image cannot be read")
+        return argparse.Namespace(observations=[])
+
+    monkeypatch.setattr("pipeline.perceive.perceive_view", perceive)
+    fail = [True]
+    db = tmp_path / "map.sqlite"
+    with pytest.raises(CitrusmapError):
+        _run_map(session.root, db)
+    with MapStore(db) as store:
+        assert [v.view_id for v in store.views()] == [session.views[0].id]
+        assert store.get_cloud("canopy") is None
+    fail[0] = False
+    assert _run_map(session.root, db) == 0
+    assert _run_map(session.root, tmp_path / "clean.sqlite") == 0
+    with MapStore(db) as store, MapStore(tmp_path / "clean.sqlite") as clean:
+        assert len(store.get_cloud("canopy")) == len(clean.get_cloud("canopy"))
+        assert store.cloud_views("canopy") == {(session.root.name, v.id) for v in session.views}
+
+
+def test_map_command_refuses_a_changed_calibration_and_notes_a_changed_pose(small_canopy, tmp_path, monkeypatch,
+                                                                          capsys):
+    import argparse
+    import shutil
+
+    import yaml
+
+    from fusion.store import MapStore, MapStoreError
+    from pipeline.rig import load_calibration, save_calibration
+
+    session, _ = small_canopy
+    monkeypatch.setattr("pipeline.segment.load_model", lambda *a, **k: None)
+    monkeypatch.setattr("pipeline.perceive.perceive_view", lambda *a, **k: argparse.Namespace(observations=[]))
+    db = tmp_path / "map.sqlite"
+    assert _run_map(session.root, db, "0:0", session_name="s") == 0
+    with MapStore(db) as store:
+        before = store.db.execute("SELECT count(*) FROM views").fetchone()
+    changed = tmp_path / "changed"
+    shutil.copytree(session.root, changed)
+    rig = load_calibration(changed / "calibration.yaml")
+    rig.left.K[0, 0] *= 1.2
+    save_calibration(rig, changed / "calibration.yaml")
+    with pytest.raises(MapStoreError, match="differs from the calibration the map .* holds for session 's'"):
+        _run_map(changed, db, session_name="s")
+    with MapStore(db) as store:
+        assert store.db.execute("SELECT count(*) FROM views").fetchone() == before
+    assert _run_map(changed, db, session_name="s-recalibrated") == 0  # as another session: fine
+    # a view already in the map whose pose the session now gives differently: kept, and said so
+    moved = tmp_path / "moved"
+    shutil.copytree(session.root, moved)
+    doc = yaml.safe_load((moved / "session.yaml").read_text())
+    doc["views"][0]["pose"]["t"][0] += 0.5
+    (moved / "session.yaml").write_text(yaml.safe_dump(doc))
+    capsys.readouterr()
+    assert _run_map(moved, db, "0:0", session_name="s") == 0
+    assert "already in the map with another pose (0.5 m away)" in capsys.readouterr().err

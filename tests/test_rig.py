@@ -1,6 +1,8 @@
 """Rig model: calibration file round trip, projection, rectification, fundamental matrix."""
 from __future__ import annotations
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -215,3 +217,101 @@ def test_eight_point_needs_normalisation():
 def test_eight_point_rejects_too_few():
     with pytest.raises(ValueError, match="at least 8"):
         eight_point_fundamental(np.zeros((7, 2)), np.zeros((7, 2)))
+
+
+# ----------------------------------------------------------------------------------------
+# load_calibration rejects values that parse but cannot be a rig
+# ----------------------------------------------------------------------------------------
+
+def _save_modified(tmp_path, *, K1=None, K2=None, R=None, T=None):
+    """The thesis rig's calibration.yaml in ``tmp_path`` with some entries replaced."""
+    rig = thesis_rig()
+    rig.left.K, rig.right.K = (rig.left.K if K1 is None else K1), (rig.right.K if K2 is None else K2)
+    rig.R, rig.T = (rig.R if R is None else R), (rig.T if T is None else T)
+    path = tmp_path / "calibration.yaml"
+    save_calibration(rig, path)
+    return path
+
+
+def _with_entry(K, ij, value):
+    K = np.array(K, float)
+    K[ij] = value
+    return K
+
+
+@pytest.mark.parametrize("which, ij, value, message", [
+    ("K1", (0, 0), -869.86, r"key 'K1' is not a camera matrix: fx = K1\[0,0\] = -869.86, must be > 0"),
+    ("K1", (0, 0), 0.0, r"key 'K1' is not a camera matrix: fx = K1\[0,0\] = 0, must be > 0"),
+    ("K1", (2, 2), 0.0, r"key 'K1' is not a camera matrix: K1\[2,2\] = 0, must be 1"),
+    ("K1", (1, 0), 3.0, r"key 'K1' is not a camera matrix: K1\[1,0\] = 3, must be 0"),
+    ("K2", (1, 1), -878.88, r"key 'K2' is not a camera matrix: fy = K2\[1,1\] = -878.88, must be > 0"),
+    ("K2", (2, 1), 0.01, r"key 'K2' is not a camera matrix: K2\[2,1\] = 0.01, must be 0"),
+], ids=["K1_negative_fx", "K1_zero_fx", "K1_k22_zero", "K1_k10", "K2_negative_fy", "K2_k21"])
+def test_camera_matrix_must_be_a_pinhole_matrix(tmp_path, which, ij, value, message):
+    K = thesis_rig().left.K if which == "K1" else thesis_rig().right.K
+    path = _save_modified(tmp_path, **{which: _with_entry(K, ij, value)})
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: " + message):
+        load_calibration(path)
+
+
+def test_camera_matrix_tolerates_round_off(tmp_path):
+    K = _with_entry(_with_entry(thesis_rig().left.K, (2, 2), 1 + 1e-9), (1, 0), 1e-9)
+    assert load_calibration(_save_modified(tmp_path, K1=K)).left.K[2, 2] == pytest.approx(1)
+
+
+def test_a_zero_baseline_is_rejected(tmp_path):
+    # cv2.stereoRectify fails an assertion (nt > 0) on it
+    path = _save_modified(tmp_path, T=np.zeros(3))
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'T' = \[0.0, 0.0, 0.0\] gives a baseline "
+                                               r"‖T‖ = 0 m, shorter than 1 mm"):
+        load_calibration(path)
+
+
+def test_a_baseline_in_millimetres_is_rejected(tmp_path):
+    # 152 m: cv2.StereoSGBM would be asked for ~500 000 disparities and crash
+    path = _save_modified(tmp_path, T=thesis_rig().T * 1000)
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'T' = .* gives a baseline ‖T‖ = 151.8 m, "
+                                               r"longer than 5 m: T is probably not in metres"):
+        load_calibration(path)
+
+
+def test_swapped_cameras_are_rejected(tmp_path):
+    # the right camera to the left of the left one: every disparity would be negative
+    path = _save_modified(tmp_path, T=-thesis_rig().T)
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'T' = .* puts the right camera's centre at "
+                                               r"x = -0.15.* not to its right .*swapped"):
+        load_calibration(path)
+
+
+@pytest.mark.parametrize("R", [2 * thesis_rig().R, thesis_rig().R @ np.diag([-1.0, 1.0, 1.0])],
+                         ids=["scaled", "reflection"])
+def test_R_must_be_a_rotation(tmp_path, R):
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: key 'R' is not a rotation matrix \(.*det = "):
+        load_calibration(_save_modified(tmp_path, R=R))
+
+
+@pytest.mark.parametrize("key, written, shown", [
+    ("image_width", "wide", "'wide'"), ("image_width", "640.5", "640.5"), ("image_width", "-640", "-640"),
+    ("image_height", "0", "0"), ("image_height", "[480]", "a sequence"),
+])
+def test_image_size_must_be_a_positive_integer(tmp_path, key, written, shown):
+    # OpenCV reads a string node's real() as DBL_MAX, so 'wide' used to pass as a width
+    path = tmp_path / "calibration.yaml"
+    save_calibration(thesis_rig(), path)
+    old = f"{key}: {640 if key == 'image_width' else 480}\n"
+    path.write_text(path.read_text().replace(old, f"{key}: {written}\n", 1))
+    with pytest.raises(CalibrationError, match=rf"calibration.yaml: key '{key}' must be a positive integer, "
+                                               rf"got {re.escape(shown)}$"):
+        load_calibration(path)
+
+
+@pytest.mark.parametrize("text, found", [("this: is: not [ yaml\n", "top-level keys found: 'this'"),
+                                         ("%YAML:1.0\n---\n", "no top-level keys")],
+                         ids=["not_yaml", "no_keys"])
+def test_a_file_that_is_not_a_calibration_says_so(tmp_path, text, found):
+    # OpenCV's lenient parser opens both; neither is a calibration that only lacks image_width
+    path = tmp_path / "calibration.yaml"
+    path.write_text(text)
+    with pytest.raises(CalibrationError, match=r"calibration.yaml: not a valid OpenCV FileStorage/YAML calibration "
+                                               rf"file: none of the keys image_width, image_height, K1 \({found}\)"):
+        load_calibration(path)

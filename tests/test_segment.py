@@ -130,3 +130,76 @@ def test_model_for_session_picks_the_simulator_model_for_simulated_sessions(tmp_
     assert model_for_session(sim) is load_model("sim")
     assert model_for_session(sim) is not load_model(None)
     assert model_for_session(sim, "default") is load_model("default")
+
+
+def _box_file(tmp_path, boxes, name="img.boxes.json"):
+    """A box file whose box [0] is good and the rest are ``boxes`` (dicts or raw JSON text)."""
+    good = '{"label": "orange", "x0": 10, "y0": 10, "x1": 30, "y1": 30}'
+    path = tmp_path / name
+    path.write_text("[" + ", ".join([good] + [b if isinstance(b, str) else json.dumps(b) for b in boxes]) + "]")
+    return path
+
+
+@pytest.mark.parametrize("box, words", [
+    ('{"x0": 40, "y0": 40, "x1": "abc", "y1": 60}', ["'x1'", "'abc'"]),
+    ('{"x0": NaN, "y0": 40, "x1": 60, "y1": 60}', ["'x0'", "nan"]),
+    ('{"x0": 40, "y0": 40, "x1": 60, "y1": Infinity}', ["'y1'", "inf"]),
+    ('{"x0": 40, "y0": 40, "x1": true, "y1": 60}', ["'x1'", "True"]),
+    ('{"x0": 40, "y0": 40, "x1": 60}', ["'y1'", "missing"]),
+    ('[40, 40, 60, 60]', ["not a {x0,y0,x1,y1} object"]),
+    ('{"x0": 60, "y0": 40, "x1": 40, "y1": 60}', ["inverted", "x0 60", "x1 40"]),
+    ('{"x0": 40, "y0": 60, "x1": 60, "y1": 60}', ["inverted or empty", "y0 60", "y1 60"]),
+])
+def test_read_boxes_names_file_box_and_value(tmp_path, box, words):
+    from pipeline.segment import read_boxes
+
+    path = _box_file(tmp_path, [box])
+    with pytest.raises(CitrusmapError) as err:
+        read_boxes(path)
+    for w in [str(path), "box [1]"] + words:
+        assert w in str(err.value), (w, str(err.value))
+
+
+def test_read_boxes_outside_the_image(tmp_path):
+    from pipeline.segment import read_boxes
+
+    partly = {"x0": 90, "y0": 40, "x1": 130, "y1": 60}  # clipped by masks_from_boxes, as before
+    path = _box_file(tmp_path, [partly])
+    np.testing.assert_array_equal(read_boxes(path, 0.5, image_shape=(80, 100)),
+                                  [[5, 5, 15, 15], [45, 20, 65, 30]])
+    for outside in ({"x0": 100, "y0": 10, "x1": 120, "y1": 30}, {"x0": 10, "y0": -30, "x1": 30, "y1": 0}):
+        path = _box_file(tmp_path, [partly, outside])
+        assert read_boxes(path).shape == (3, 4)  # without the image size nothing to check against
+        with pytest.raises(CitrusmapError, match=r"img\.boxes\.json: box \[2\] .* wholly outside the 100×80 image"):
+            read_boxes(path, image_shape=(80, 100))
+
+
+def _train_cli(tmp_path, boxes, *extra):
+    """Run ``citrusmap train-detector`` on one 100×80 image with ``boxes``; (exit code, stderr)."""
+    import cv2
+
+    from pipeline.cli import main
+
+    img = np.full((80, 100, 3), (50, 120, 60), np.uint8)
+    img[10:30, 10:30] = (30, 110, 220)
+    cv2.imwrite(str(tmp_path / "img.png"), img)
+    _box_file(tmp_path, boxes)
+    return main(["train-detector", "--images", str(tmp_path / "*.png"), "--boxes-suffix", ".boxes.json",
+                 "--features", "rgb", "-o", str(tmp_path / "m.json"), *extra])
+
+
+def test_train_detector_cli_rejects_bad_boxes(tmp_path, capsys):
+    assert _train_cli(tmp_path, [{"x0": 40, "y0": 40, "x1": "abc", "y1": 60}]) == 2
+    assert "img.boxes.json: box [1]: 'x1' is 'abc'" in capsys.readouterr().err
+    assert _train_cli(tmp_path, [{"x0": 500, "y0": 500, "x1": 600, "y1": 600}], "--scale", "0.5") == 2
+    assert "img.boxes.json: box [1] (500, 500)–(600, 600) lies wholly outside the 100×80 image" \
+        in capsys.readouterr().err
+    assert not (tmp_path / "m.json").exists()
+    assert _train_cli(tmp_path, [], "--scale", "0.5") == 0
+
+
+@pytest.mark.parametrize("scale", ["-1", "0", "nan", "inf", "half"])
+def test_train_detector_cli_rejects_bad_scale(tmp_path, capsys, scale):
+    with pytest.raises(SystemExit) as exc:
+        _train_cli(tmp_path, [], "--scale", scale)
+    assert exc.value.code == 2 and "argument --scale" in capsys.readouterr().err

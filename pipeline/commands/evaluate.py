@@ -1,6 +1,8 @@
 """``citrusmap evaluate SESSION --db map.sqlite [--out DIR]``."""
 from __future__ import annotations
 
+from . import positive_number
+
 HELP = "score a map against the session's ground_truth.csv: thesis-style tables and plots"
 DESCRIPTION = (
     "Match the map's fruits to the session's true fruits (Hungarian on distance, gated), then "
@@ -13,7 +15,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("session", help="session folder (with ground_truth.csv)")
     parser.add_argument("--db", required=True, help="map store (SQLite) to evaluate")
     parser.add_argument("--out", default="evaluation", help="folder for report.md and the plots")
-    parser.add_argument("--gate", type=float, default=0.045, help="matching gate, metres")
+    parser.add_argument("--gate", type=positive_number("metres"), default=0.045, help="matching gate, metres")
     parser.add_argument("--confirmed-only", action="store_true",
                         help="evaluate confirmed fruit only (default: confirmed and tentative)")
 

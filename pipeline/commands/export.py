@@ -21,16 +21,19 @@ def run(args) -> int:
 
     import sys
 
-    from fusion.export import STDOUT, ExportError, write_fruits_csv, write_json, write_ply
+    from fusion.export import STDOUT, ExportError, check_output_path, write_fruits_csv, write_json, write_ply
     from fusion.store import MapStore, MapStoreError
 
     to_stdout = [flag for flag, value in (("--csv", args.csv), ("--ply", args.ply), ("--json", args.json))
                  if value == STDOUT]
     if len(to_stdout) > 1:
         raise ExportError(f"{' and '.join(to_stdout)} both ask for standard output; give one of them a file")
+    for out in (args.csv, args.ply, args.json):  # all of them before any is written
+        if out:
+            check_output_path(out)
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
-    with MapStore(args.db) as store:
+    with MapStore(args.db, create=False) as store:
         fruits = store.fruits(include_picked=True, include_lost=not args.exclude_lost)
         views = store.views()
     written = [write_fruits_csv(args.csv, fruits)]

@@ -64,16 +64,20 @@ def view_bounds(text: str | None, n: int) -> tuple[range, int]:
 
 
 def run(args) -> int:
+    import sys
     from pathlib import Path
 
     from fusion.mapper import Mapper
     from fusion.store import MapStore
     from pipeline.perceive import PerceptionConfig, perceive_view
     from pipeline.progress import progress
+    from pipeline.errors import CitrusmapError
     from pipeline.segment import model_for_session
     from pipeline.session import load_session
 
     session = load_session(args.session)
+    if args.session_name is not None and not args.session_name.strip():
+        raise CitrusmapError("--session-name: must not be empty")
     name = args.session_name or Path(args.session).resolve().name
     chosen, asked_last = view_bounds(args.views, len(session.views))
     views = [session.views[i] for i in chosen]
@@ -92,15 +96,26 @@ def run(args) -> int:
     update_s = []
     ingested_ids = []
     with MapStore(args.db) as store:
+        _check_session_rig(store, name, session)
+        cloud_covers = _cloud_coverage(store)
         mapper = Mapper(store, session.rig, session=name)
+        stored_poses = {v.view_id: v.reported_pose for v in store.views(name)}
         for view in progress(views, desc="map"):
             if store.has_view(name, view.id):
                 totals["skipped"] += 1
+                _warn_if_pose_changed(view, stored_poses.get(view.id), args.db)
                 continue
-            observations = perceive_view(view, session.rig, model, config).observations
+            try:
+                observations = perceive_view(view, session.rig, model, config).observations
+                r = mapper.ingest(view, observations)
+            except BaseException:
+                if ingested_ids:  # they stay: each view was its own transaction
+                    print(f"{args.db}: view(s) {', '.join(ingested_ids)} were ingested before this and stay "
+                          f"in the map; their canopy cloud is added by the next `citrusmap map` of this session",
+                          file=sys.stderr)
+                raise
             for o in observations:
                 methods[o.method] = methods.get(o.method, 0) + 1
-            r = mapper.ingest(view, observations)
             ingested_ids.append(view.id)
             totals["ingested"] += 1
             totals["observations"] += r.n_observations
@@ -111,7 +126,7 @@ def run(args) -> int:
             update_s.append(r.update_seconds)
         if args.batch:
             mapper.optimize_batch()
-        cloud_note = _update_canopy_cloud(store, session, views, ingested_ids, args)
+        cloud_note = _update_canopy_cloud(store, session, name, cloud_covers, args)
         fruits = store.fruits(include_lost=True)
         n_views = len(store.views())
     by_status = {s: sum(f.status == s for f in fruits) for s in ("confirmed", "tentative", "picked", "lost")}
@@ -138,9 +153,54 @@ def run(args) -> int:
     return 0
 
 
-def _update_canopy_cloud(store, session, views, ingested_ids, args) -> str | None:
-    """Dense-stereo canopy cloud of the newly ingested views, merged into the map's 'canopy' cloud."""
-    if args.no_cloud or not ingested_ids or not session.rig.is_stereo:
+def _warn_if_pose_changed(view, stored_pose, db) -> None:
+    """A view already in the map is skipped; if the session now gives it another pose, say that the
+    map keeps the one it was ingested with (to map the new one, use a new session name or map)."""
+    import sys
+
+    import numpy as np
+
+    if stored_pose is None:
+        return
+    T = np.asarray(view.world_T_left, float)
+    dt = float(np.linalg.norm(T[:3, 3] - stored_pose[:3, 3]))
+    dr = float(np.linalg.norm(T[:3, :3] - stored_pose[:3, :3]))
+    if dt > 1e-6 or dr > 1e-6:
+        print(f"{db}: view '{view.id}' is already in the map with another pose ({dt:.3g} m away); the map "
+              f"keeps the pose it was ingested with", file=sys.stderr)
+
+
+def _check_session_rig(store, name: str, session) -> None:
+    """Refuse a session whose calibration is not the one the map holds for that session name: the
+    map re-reads its stored observations through the stored session's rig, and a different one
+    would move every fruit already mapped (a changed calibration is a new session)."""
+    from fusion.store import MapStoreError, same_rig
+
+    stored = store.session_rig(name)
+    if stored is not None and not same_rig(stored, session.rig):
+        raise MapStoreError(f"{session.root / 'calibration.yaml'}: differs from the calibration the map "
+                            f"{store.path} holds for session '{name}'; map it as another session "
+                            f"(--session-name) or into a new map file")
+
+
+def _cloud_coverage(store) -> set[tuple[str, str]]:
+    """The (session, view id) pairs the map's canopy cloud is built from, read before ingesting."""
+    from planning.obstacles import CANOPY_CLOUD_NAME
+
+    covered = store.cloud_views(CANOPY_CLOUD_NAME)
+    if covered is None and CANOPY_CLOUD_NAME in store.cloud_names():
+        # a cloud stored before maps kept its views covers what the map holds now; written down
+        # at once, so that a view this run ingests and then loses its cloud to is not taken as covered
+        covered = {(v.session, v.view_id) for v in store.views()}
+        store.set_cloud_views(CANOPY_CLOUD_NAME, covered)
+    return covered or set()
+
+
+def _update_canopy_cloud(store, session, name: str, covered: set[tuple[str, str]], args) -> str | None:
+    """Dense-stereo canopy cloud of the session's views in the map that the map's 'canopy' cloud
+    does not cover (``covered``: the views just ingested, and any an interrupted run left
+    without), merged into it."""
+    if args.no_cloud or not session.rig.is_stereo:
         return None
     import time
 
@@ -148,14 +208,17 @@ def _update_canopy_cloud(store, session, views, ingested_ids, args) -> str | Non
 
     from planning.obstacles import CANOPY_CLOUD_NAME, canopy_cloud_from_session, clean_cloud
 
-    t0 = time.perf_counter()
-    new = [v for v in views if v.id in set(ingested_ids)]
-    points = canopy_cloud_from_session(session, new)
+    in_map = {v.view_id for v in store.views(name)}
     old = store.get_cloud(CANOPY_CLOUD_NAME)
+    new = [v for v in session.views if v.id in in_map and (name, v.id) not in covered]
+    if not new:
+        return None
+    t0 = time.perf_counter()
+    points = canopy_cloud_from_session(session, new)
     if old is not None and len(old):
         # one voxel grid over both keeps the density even where the scans overlap
         points = clean_cloud(np.vstack([np.asarray(old, float), points]), nb_neighbors=1_000_000_000)
-    store.put_cloud(CANOPY_CLOUD_NAME, points)
+    store.put_cloud(CANOPY_CLOUD_NAME, points, views=covered | {(name, v.id) for v in new})
     return (f"canopy cloud '{CANOPY_CLOUD_NAME}': {len(points)} points "
             f"({'merged with the stored cloud, ' if old is not None and len(old) else ''}"
             f"dense stereo over {len(new)} views in {time.perf_counter() - t0:.1f} s)")

@@ -16,12 +16,15 @@ def run(args) -> int:
 
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
-    with MapStore(args.db) as store:
+    with MapStore(args.db, create=False) as store:
         known = store.fruit_status()
         unknown = [f for f in args.fruit_ids if f not in known]
         if unknown:
             raise MapStoreError(f"{args.db}: no fruit {', '.join(repr(u) for u in unknown)} in the map; nothing marked")
-        for fid in args.fruit_ids:
-            store.mark_picked(fid)
-    print(f"{args.db}: marked picked " + ", ".join(args.fruit_ids))
+        newly = [fid for fid in dict.fromkeys(args.fruit_ids) if store.mark_picked(fid)]
+    already = [fid for fid in dict.fromkeys(args.fruit_ids) if fid not in newly]
+    if newly:
+        print(f"{args.db}: marked picked " + ", ".join(newly))
+    if already:
+        print(f"{args.db}: already picked (unchanged) " + ", ".join(already))
     return 0

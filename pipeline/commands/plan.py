@@ -65,7 +65,7 @@ def run(args) -> int:
                     ("max-sigma", args.max_sigma)):
         if not v > 0:
             raise PlanningInputError(f"--{name} {v}: must be > 0")
-    with MapStore(args.db) as store:
+    with MapStore(args.db, create=False) as store:
         every = store.fruits(include_picked=True)
         fruits, unplaced = placed_fruits([f for f in every if f.status in ACTIVE_STATUSES], args.max_sigma)
         ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)

@@ -5,6 +5,7 @@ import glob
 from pathlib import Path
 
 from ..errors import CitrusmapError
+from . import positive_number
 
 HELP = "train the fruit-colour (Fisher LDA) detector model from images with boxes or masks"
 DESCRIPTION = (
@@ -24,7 +25,8 @@ def add_arguments(parser) -> None:
     ann.add_argument("--masks", help="glob of fruit masks, one per image, same sorted order")
     parser.add_argument("--features", default="quad", help="feature space: rgb, nrgb, ohta, logchroma, quad, quadlog, quadmix")
     parser.add_argument("--prior", default="0.2", help="fruit prior for the threshold, or 'empirical'")
-    parser.add_argument("--scale", type=float, default=1.0, help="resize images by this factor first (as the detector will)")
+    parser.add_argument("--scale", type=positive_number(), default=1.0,
+                        help="resize images by this factor first (as the detector will)")
     parser.add_argument("--shrink", type=float, default=0.8, help="inscribed-ellipse semi-axis factor for boxes")
     parser.add_argument("--margin", type=float, default=0.15, help="ignored ring around boxes, fraction of box size")
     parser.add_argument("--max-per-class", type=int, default=200_000, help="pixel samples per class per image")
@@ -42,6 +44,11 @@ def _expand(pattern: str, what: str) -> list[Path]:
     if not paths:
         raise CitrusmapError(f"{what} '{pattern}' matches no files")
     return paths
+
+
+def _box_path(image: Path, boxes_suffix: str) -> Path:
+    """The box file of an image: its name without the extension, plus ``boxes_suffix``."""
+    return image.with_suffix("").with_name(image.stem + boxes_suffix)
 
 
 def read_images(images) -> list:
@@ -78,7 +85,7 @@ def train_from_files(images, boxes_suffix=None, masks=None, feature_space="quad"
     anns = []
     for i, (path, img) in enumerate(zip(images, imgs)):
         if boxes_suffix is not None:
-            anns.append(read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix)))
+            anns.append(read_boxes(_box_path(path, boxes_suffix), image_shape=img.shape[:2]))
         else:
             m = cv2.imread(str(masks[i]), cv2.IMREAD_GRAYSCALE)
             if m is None:
@@ -168,7 +175,7 @@ def train_verifier_from_files(model, images, boxes_suffix: str, config, box_scal
     samples = []
     paths = [Path(p) for p in images]
     for path, img in zip(paths, read_images(paths) if decoded is None else decoded):
-        truth = read_boxes(path.with_suffix("").with_name(path.stem + boxes_suffix))
+        truth = read_boxes(_box_path(path, boxes_suffix), image_shape=img.shape[:2])
         dets, X = detection_candidates(img, None, model, config)
         samples.append((X, detection_boxes(dets, scale=box_scale), truth))
     model.verifier = train_verifier(samples, CANDIDATE_GATES, l2=l2, training={
