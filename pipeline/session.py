@@ -31,8 +31,9 @@ _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 QUATERNION_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted (then renormalised): 4-decimal hand-typed q pass
 
 
-def image_header(path: Path) -> tuple[str, int, int, int]:
-    """``(kind, width, height, bits per channel)`` of a PNG or JPEG file from its first bytes.
+def image_header(path: Path) -> tuple[str, int, int, int, int]:
+    """``(kind, width, height, bits per channel, colour channels)`` of a PNG or JPEG file from its
+    first bytes; channels is 1 for a grey image, 3 for a colour one (alpha not counted).
 
     Reads at most the JPEG segments before the first frame header, so it costs one small
     read per image instead of decoding it (a 2000-view session opens in well under a second).
@@ -48,7 +49,8 @@ def image_header(path: Path) -> tuple[str, int, int, int]:
             if len(head) < 25 or head[12:16] != b"IHDR":
                 raise ValueError("PNG without an IHDR header (truncated or corrupt)")
             width, height = struct.unpack(">II", head[16:24])
-            return "png", width, height, head[24]
+            colour_type = head[25] if len(head) > 25 else 2
+            return "png", width, height, head[24], 1 if colour_type in (0, 4) else 3  # 0, 4: grey (+ alpha)
         if head[:2] != b"\xff\xd8":
             raise ValueError(f"not a PNG or JPEG file (starts with {head[:8]!r})")
         f.seek(2)
@@ -70,11 +72,11 @@ def image_header(path: Path) -> tuple[str, int, int, int]:
                 raise ValueError("JPEG segment truncated")
             length = struct.unpack(">H", length_bytes)[0]
             if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # SOFn
-                sof = f.read(5)
-                if len(sof) < 5:
+                sof = f.read(6)
+                if len(sof) < 6:
                     raise ValueError("JPEG frame header truncated")
-                precision, height, width = struct.unpack(">BHH", sof)
-                return "jpeg", width, height, precision
+                precision, height, width, components = struct.unpack(">BHHB", sof)
+                return "jpeg", width, height, precision, 1 if components == 1 else 3
             f.seek(length - 2, os.SEEK_CUR)
 
 
@@ -218,12 +220,15 @@ def _check_image(path: Path, vid: str, which: str, size: tuple[int, int] | None,
     if not path.is_file():
         raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
     try:
-        kind, w, h, bits = image_header(path)
+        kind, w, h, bits, channels = image_header(path)
     except (OSError, ValueError) as exc:
         raise SessionError(f"{path}: view '{vid}', key '{which}': unreadable image: {exc}") from None
     if bits != 8:
         raise SessionError(f"{path}: view '{vid}', key '{which}': {bits}-bit {kind.upper()}, "
                            f"the format wants 8 bits per channel")
+    if channels == 1:  # decoded as colour it would pass, and no fruit would be found in it
+        raise SessionError(f"{path}: view '{vid}', key '{which}': a grey (1-channel) {kind.upper()}; the format "
+                           f"wants colour images (8-bit BGR/RGB): fruit are told from leaves by their colour")
     if size is not None and (w, h) != tuple(size):
         raise SessionError(f"{path}: view '{vid}', key '{which}': image is {w}×{h}, "
                            f"calibration {calib_path.name} says {size[0]}×{size[1]}")
@@ -294,6 +299,9 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
             right = root / rv["right"]
             if rig.right is None:
                 raise SessionError(f"{where}: key 'right': the calibration {calib_path} has no right camera")
+            if right.resolve() == left.resolve():
+                raise SessionError(f"{where}: keys 'left' and 'right' name the same file {rv['left']!r}; "
+                                   f"a stereo view needs the two cameras' images")
         for which, path in (("left", left), ("right", right)):
             if path is None:
                 continue

@@ -79,7 +79,7 @@ def test_mono_and_jpeg(tmp_path):
     s = load_session(tmp_path)
     assert s.rig.right is None and s.views[0].right is None and s.views[0].load_right() is None
     assert s.views[0].load_left().shape == (H, W, 3)
-    assert image_header(s.views[0].left) == ("jpeg", W, H, 8)
+    assert image_header(s.views[0].left) == ("jpeg", W, H, 8, 3)
 
 
 def test_views_load_lazily(tmp_path, monkeypatch):
@@ -173,6 +173,21 @@ def test_sixteen_bit_png_rejected(tmp_path):
     path = tmp_path / "right/v000.png"
     cv2.imwrite(str(path), np.zeros((H, W, 3), np.uint16))
     _expect(tmp_path, [str(path), "view 'v000'", "key 'right'", "16-bit"])
+
+
+@pytest.mark.parametrize("ext", ["png", "jpg"])
+def test_grey_image_rejected(tmp_path, ext):
+    # decoded as colour it would pass, and the colour detector would find nothing in it
+    make_session(tmp_path, ext=ext)
+    path = tmp_path / f"left/v002.{ext}"
+    cv2.imwrite(str(path), np.full((H, W), 128, np.uint8))
+    _expect(tmp_path, [str(path), "view 'v002'", "key 'left'", "grey (1-channel)", "colour"])
+
+
+def test_left_and_right_the_same_file_rejected(tmp_path):
+    make_session(tmp_path)
+    _edit(tmp_path, lambda m: m["views"][1].update(right=m["views"][1]["left"]))
+    _expect(tmp_path, ["view 'v001'", "keys 'left' and 'right' name the same file"])
 
 
 @pytest.mark.parametrize("q", [[1.0, 0.0, 0.0, 0.1], [0.0, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]])
