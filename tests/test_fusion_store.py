@@ -211,7 +211,7 @@ def test_view_range_of_the_map_command():
     assert parse_view_range("2:4", 8) == range(2, 5) and parse_view_range("3", 8) == range(3, 4)
     assert parse_view_range(":2", 8) == range(0, 3) and parse_view_range("5:", 8) == range(5, 8)
     assert parse_view_range("6:99", 8) == range(6, 8)  # views still to come: what is there so far
-    for text, says in (("5:2", "LAST (2) is before FIRST (5)"), ("8:9", "views 0..7"), ("-1:2", "views 0..7"),
+    for text, says in (("5:2", "LAST (2) is before FIRST (5)"), ("8:9", "views 0..7"), ("8:", "views 0..7"), ("-1:2", "views 0..7"),
                        ("a:b", "expected FIRST:LAST")):
         with pytest.raises(CitrusmapError, match=re.escape(says)):
             parse_view_range(text, 8)

@@ -146,6 +146,9 @@ def test_map_command_adds_the_cloud_of_views_a_failed_run_left_without(small_can
     monkeypatch.setattr("pipeline.perceive.perceive_view", perceive)
     fail = [True]
     db = tmp_path / "map.sqlite"
+    with pytest.raises(CitrusmapError):  # the first view fails: no empty map file is left behind
+        _run_map(session.root, db, views="1:1")
+    assert not db.exists()
     with pytest.raises(CitrusmapError):
         _run_map(session.root, db)
     with MapStore(db) as store:

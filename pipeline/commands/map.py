@@ -56,21 +56,17 @@ def view_bounds(text: str | None, n: int) -> tuple[range, int]:
             raise ValueError
     except ValueError:
         raise CitrusmapError(f"--views {text!r}: expected FIRST:LAST with integers, e.g. 0:7") from None
+    if first < 0 or first >= n:  # before the order check: '8:' on 8 views is past the end, not reversed
+        raise CitrusmapError(f"--views {text!r}: the session has views 0..{n - 1}")
     if last < first:
         raise CitrusmapError(f"--views {text!r}: LAST ({last}) is before FIRST ({first})")
-    if first < 0 or first >= n:
-        raise CitrusmapError(f"--views {text!r}: the session has views 0..{n - 1}")
     return range(first, min(last, n - 1) + 1), last
 
 
 def run(args) -> int:
-    import sys
     from pathlib import Path
 
-    from fusion.mapper import Mapper
-    from fusion.store import MapStore
-    from pipeline.perceive import PerceptionConfig, perceive_view
-    from pipeline.progress import progress
+    from pipeline.perceive import PerceptionConfig
     from pipeline.errors import CitrusmapError
     from pipeline.segment import model_for_session
     from pipeline.session import load_session
@@ -89,12 +85,32 @@ def run(args) -> int:
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
     config = PerceptionConfig(method=perception_method, dense=args.dense)
     model = model_for_session(session.root, args.model)
+    ingested_ids: list[str] = []
+    new_file = not Path(args.db).exists()
+    try:
+        return _map_views(args, session, name, views, model, config, ingested_ids)
+    except BaseException:
+        if new_file and not ingested_ids:  # nothing was mapped: leave no empty map file behind
+            for suffix in ("", "-wal", "-shm"):
+                Path(str(args.db) + suffix).unlink(missing_ok=True)
+        raise
+
+
+def _map_views(args, session, name: str, views, model, config, ingested_ids: list[str]) -> int:
+    """Ingest ``views`` into the map file and print what happened; ``ingested_ids`` collects the
+    views committed, for the caller to know when one fails."""
+    import sys
+
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+    from pipeline.perceive import perceive_view
+    from pipeline.progress import progress
+
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
               "absorbed": 0, "merged": 0, "ignored": 0, "rejected": 0}
     reasons: dict[str, int] = {}
     methods: dict[str, int] = {}  # which estimator made each observation perception gave fusion
     update_s = []
-    ingested_ids = []
     with MapStore(args.db) as store:
         _check_session_rig(store, name, session)
         cloud_covers = _cloud_coverage(store)
