@@ -30,6 +30,9 @@ from .rig import CalibrationError, Camera, StereoRig, save_calibration
 # fx, fy, cx, cy ≤ 0.5 % and board normals 65° apart; the one-pose webcam set has σ(fx)/fx
 # up to 280 % in one camera and board normals within 0.4° in both.
 MAX_RELATIVE_STD = 0.05
+#: an RMS reprojection error above this (pixels) means the corners or the lens model are wrong
+#: (good 640×480 calibrations have 0.1–0.5 px; a corner window too large for the squares gave 9.5)
+MAX_RMS_PX = 2.0
 MIN_BOARD_SPREAD_DEG = 10.0
 MIN_VIEWS = 3
 
@@ -191,6 +194,26 @@ def calibrate_camera(object_points: list[np.ndarray], image_points: list[np.ndar
                              _board_spread_deg(rvecs), list(rvecs), list(tvecs))
 
 
+def stereo_issues(rig: StereoRig, rms_stereo: float, square: float) -> list[str]:
+    """Reasons why a stereo fit is not to be used ([] if none): citrusmap's calibration reader
+    (:func:`pipeline.rig.load_calibration`) would refuse the rig, or the fit does not match the
+    corners."""
+    from .rig import MAX_BASELINE_M, MIN_BASELINE_M
+
+    issues = []
+    if not rms_stereo <= MAX_RMS_PX:
+        issues.append(f"stereo: RMS reprojection error {rms_stereo:.3g} px above {MAX_RMS_PX:g} px: the corners were "
+                      f"found badly (blur; a --subpix-window too large for the squares) or the pairs do not match")
+    b = rig.baseline
+    if not MIN_BASELINE_M <= b <= MAX_BASELINE_M:
+        issues.append(f"stereo: baseline {b:.4g} m outside {MIN_BASELINE_M * 1e3:g} mm – {MAX_BASELINE_M:g} m: "
+                      f"is --square ({square:g}) in metres?")
+    if not (-rig.R.T @ rig.T)[0] > 0:
+        issues.append("stereo: the 'right' camera sits to the left of the 'left' one (T_x > 0): --left and "
+                      "--right look swapped")
+    return issues
+
+
 def degeneracy_issues(cal: CameraCalibration, name: str = "camera",
                       max_relative_std: float = MAX_RELATIVE_STD,
                       min_spread_deg: float = MIN_BOARD_SPREAD_DEG) -> list[str]:
@@ -209,6 +232,9 @@ def degeneracy_issues(cal: CameraCalibration, name: str = "camera",
     if bad:
         listed = ", ".join(f"{n} = {v:.2f} ± {s:.2f} px ({100 * r:.0f} %)" for n, v, s, r in bad)
         issues.append(f"{name}: {listed}: standard deviation above {100 * max_relative_std:.0f} % of the value")
+    if not cal.rms <= MAX_RMS_PX:
+        issues.append(f"{name}: RMS reprojection error {cal.rms:.3g} px above {MAX_RMS_PX:g} px: the corners were "
+                      f"found badly (blur; a --subpix-window too large for the squares)")
     if cal.board_spread_deg < min_spread_deg:
         issues.append(f"{name}: the board's orientation varies by only {cal.board_spread_deg:.1f}° across "
                       f"{len(cal.view_names)} views (need ≥ {min_spread_deg:.0f}°; tilt the board "
@@ -335,6 +361,7 @@ def calibrate(left_images: list[Path], right_images: list[Path] | None, board: t
     rms, K1, D1, K2, D2, R, T = chosen[:7]
     rig = StereoRig(left=Camera(K1, D1.ravel(), *size), right=Camera(K2, D2.ravel(), *size),
                     R=R, T=T.ravel())
+    issues += stereo_issues(rig, float(rms), square)
     return CalibrationResult(
         rig, left_cal, right_cal, rms_stereo=float(rms), rms_stereo_fixed=float(fixed[0]),
         per_pair_rms=np.asarray(chosen[11]).reshape(-1, 2),
@@ -377,7 +404,8 @@ def check_result(result: CalibrationResult) -> None:
     """Raise :class:`DegenerateCalibrationError` listing ``result.issues``, if any."""
     if result.issues:
         raise DegenerateCalibrationError(
-            "these views do not pin the camera intrinsics down:\n  " + "\n  ".join(result.issues) +
+            "this calibration cannot be trusted (the views do not pin the camera intrinsics down, or the fit "
+            "is poor):\n  " + "\n  ".join(result.issues) +
             "\nRe-take the images with the board tilted 30–45° in several directions, at several distances "
             "and covering the image corners (or pass --force to write the file anyway).")
 
@@ -416,9 +444,6 @@ def report(result: CalibrationResult) -> str:
         lines.append(f"  R (Rodrigues, rad) {np.array2string(rvec, precision=5)}")
         lines.append(f"  T {np.array2string(result.rig.T, precision=5)} (square = {result.square:g} m), "
                      f"baseline {result.rig.baseline:.5g}")
-        if result.rig.T[0] > 0:
-            lines.append("  note: T_x > 0, the 'right' camera sits to the left of the 'left' one; "
-                         "check that --left and --right are not swapped")
     for f, why in result.skipped:
         lines.append(f"skipped {f}: {why}")
     for issue in result.issues:

@@ -204,3 +204,25 @@ def test_no_board_found_names_the_board_size(tmp_path):
     with pytest.raises(DegenerateCalibrationError,
                        match=r"no 9x6 chessboard .* found in the 2 left image\(s\) \(left01.png, left02.png\)"):
         calibrate(expand_pattern(tmp_path / "left*.png"), None, (9, 6))
+
+
+def test_stereo_fits_the_reader_would_refuse_are_issues():
+    from pipeline.calibrate import stereo_issues
+    from pipeline.rig import StereoRig, thesis_rig
+
+    rig = thesis_rig()
+    assert stereo_issues(rig, 0.2, 0.025) == []
+    assert "RMS reprojection error 9.5 px above 2 px" in " ".join(stereo_issues(rig, 9.5, 0.025))
+    in_mm = StereoRig(rig.left, rig.right, rig.R, rig.T * 1000)
+    assert "is --square (25) in metres?" in " ".join(stereo_issues(in_mm, 0.2, 25))
+    swapped = StereoRig(rig.left, rig.right, rig.R, -rig.T)
+    assert "look swapped" in " ".join(stereo_issues(swapped, 0.2, 0.025))
+
+
+def test_a_corner_window_too_large_for_the_squares_is_refused(opencv_set, tmp_path, capsys):
+    # 30 px on the 9x6 set's ~25 px squares: RMS 9.5 px, and the file used to be written
+    out = tmp_path / "calibration.yaml"
+    rc = main(["calibrate", "--left", str(opencv_set / "left*.jpg"), "--board", "9x6", "--square", "0.025",
+               "--subpix-window", "30", "-o", str(out)])
+    assert rc == 2 and not out.exists()
+    assert "px above 2 px" in capsys.readouterr().err
