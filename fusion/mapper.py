@@ -207,6 +207,14 @@ def _record_from_row(row) -> ObsRecord:
     return ObsRecord(view_idx, landmark, method, np.array([bu, bv]), bs, stereo, stereo_sigma, rm, rs, rho)
 
 
+#: how often a view is fused again when other processes keep committing to the same map first
+MAX_INGEST_ATTEMPTS = 5
+
+
+class _MapChanged(Exception):
+    """Another process committed to the map while this view was being fused."""
+
+
 class FusionError(CitrusmapError):
     """A view could not be fused; the map is unchanged (the view's transaction was rolled back)
     and the caller may skip the view."""
@@ -248,8 +256,16 @@ class Mapper:
         return self._models[session]
 
     def _rebuild(self) -> None:
-        """Replay every stored view into a fresh graph and load the fruits' state."""
+        """Replay every stored view into a fresh graph and load the fruits' state, all from one
+        snapshot of the file (another process may commit meanwhile: its views come next time)."""
         db = self.store.db
+        db.execute("BEGIN")  # a read transaction: in WAL mode it sees one state of the file throughout
+        try:
+            self._replay(db)
+        finally:
+            db.execute("COMMIT")
+
+    def _replay(self, db) -> None:
         self.graph = FruitGraph(self.config.graph)
         self._view_index = {}
         views = db.execute("SELECT idx, session, view_id, reported_pose, sigma_t, sigma_r FROM views ORDER BY idx").fetchall()
@@ -313,6 +329,11 @@ class Mapper:
     def ingest(self, view, observations: list[Observation], on_before_commit=None) -> IngestResult:
         """Add one view and its observations to the map, in one store transaction.
 
+        Another process may write to the same map file between two ingests (a second
+        ``citrusmap map``, a ``citrusmap pick``).  Before each view the mapper reloads its state
+        when the file has views it has not seen, and if another process commits while this view
+        is being fused, the view is fused again on the new state (up to a few times).
+
         Parameters
         ----------
         view : a :class:`pipeline.session.View` (id, reported ``world_T_left``, ``pose_sigma``, ``stamp``).
@@ -325,7 +346,25 @@ class Mapper:
         -------
         IngestResult ; ``skipped`` is True (and nothing changed) when the view was already in the map.
         """
+        for _ in range(MAX_INGEST_ATTEMPTS - 1):
+            try:
+                return self._ingest_once(view, observations, on_before_commit)
+            except _MapChanged:
+                continue  # another process committed first: fused again on the map it left
+        try:
+            return self._ingest_once(view, observations, on_before_commit)
+        except _MapChanged:
+            raise FusionError(f"{self.store.path}: view '{view.id}' not fused: other processes kept writing to "
+                              f"the map ({MAX_INGEST_ATTEMPTS} tries); the map is unchanged by it") from None
+
+    def _sync_with_store(self) -> None:
+        """Reload the graph and the fruits when another process has added views since."""
+        if int(self.store.get_meta("next_view", "0")) != self._next_view:
+            self._rebuild()
+
+    def _ingest_once(self, view, observations: list[Observation], on_before_commit=None) -> IngestResult:
         t0 = time.perf_counter()
+        self._sync_with_store()
         if self.store.has_view(self.session, view.id):
             return IngestResult(view.id, skipped=True)
         if self.rig is None:
@@ -628,6 +667,10 @@ class Mapper:
         db = self.store.db
         now = time.time()
         with self.store.transaction():
+            # under the write lock: if another process committed since this view was fused, its
+            # counters and decisions are stale (landmark and view numbers would collide)
+            if int(self.store.get_meta("next_view", "0")) != idx:
+                raise _MapChanged
             if db.execute("SELECT 1 FROM sessions WHERE name=?", (self.session,)).fetchone() is None:
                 db.execute("INSERT INTO sessions(name, rig, created_at) VALUES (?, ?, ?)",
                            (self.session, rig_to_json(self.rig), now))

@@ -24,6 +24,7 @@ and one that lacks a table is refused as damaged.  Every view is written in one 
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
 from contextlib import contextmanager
@@ -133,6 +134,25 @@ def rig_to_json(rig: StereoRig) -> str:
                        "T": np.asarray(rig.T).ravel().tolist()})
 
 
+def _wal_path(path: Path) -> Path:
+    return path.with_name(path.name + "-wal")
+
+
+def _access_problem(path: Path, exc: Exception) -> str:
+    """What keeps SQLite from using the map at ``path``, in words, from its error ``exc``."""
+    text = str(exc)
+    if "locked" in text or "busy" in text:
+        return "another process has held it locked for 30 s; try again when it is done"
+    side = [p for p in (_wal_path(path), path.with_name(path.name + "-shm")) if p.exists()]
+    if path.exists() and not os.access(path, os.W_OK):
+        return "the file is read-only"
+    if not os.access(path.parent, os.W_OK):
+        return (f"folder {path.parent} is not writable (SQLite keeps the map's -wal and -shm files beside it)")
+    if any(not os.access(p, os.W_OK) for p in side):
+        return f"its file {next(p for p in side if not os.access(p, os.W_OK)).name} is read-only"
+    return text
+
+
 def same_rig(a: StereoRig, b: StereoRig) -> bool:
     """Whether two rigs have the same cameras (K, D, size) and extrinsics, to float precision as
     the map stores them (JSON)."""
@@ -176,6 +196,13 @@ class MapStore:
         if not create and (not self.path.is_file() or self.path.stat().st_size == 0):
             raise MapStoreError(f"{self.path}: map file not found" if not self.path.is_file()
                                 else f"{self.path}: empty file, not a citrusmap map")
+        if not create and not (os.access(self.path.parent, os.W_OK) and os.access(self.path, os.W_OK)) \
+                and not _wal_path(self.path).exists():
+            # a read-only file or folder: no process can write the map, so the file as it stands is
+            # all of it; opened normally, SQLite would fail to make (or leave read-only) the -wal
+            # and -shm files it reads a WAL map with
+            self._open_read_only()
+            return
         try:
             self.db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
             # look before changing anything: switching to WAL rewrites the file's header, and a
@@ -187,6 +214,26 @@ class MapStore:
             self.db.execute("PRAGMA synchronous=NORMAL")
             self.db.execute("PRAGMA foreign_keys=ON")
             self._check_schema()
+        except sqlite3.OperationalError as exc:  # permissions or locks, not the file's content
+            self.close()
+            raise MapStoreError(f"{self.path}: cannot open the map: {_access_problem(self.path, exc)}") from None
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_read_only(self) -> None:
+        try:
+            self.db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro&immutable=1", uri=True,
+                                      isolation_level=None)
+            self._refuse_foreign()
+            version = self.db.execute("PRAGMA user_version").fetchone()[0]
+            if version != SCHEMA_VERSION:
+                raise MapStoreError(f"{self.path}: map schema version {version}, this citrusmap reads "
+                                    f"{SCHEMA_VERSION}; its folder is read-only, so it cannot be migrated")
+            self._check_tables(version)
         except sqlite3.DatabaseError as exc:
             self.close()
             raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
@@ -242,6 +289,9 @@ class MapStore:
                         self.db.execute(stmt)
                 version += 1
                 self.db.execute(f"PRAGMA user_version={version}")
+        self._check_tables(version)
+
+    def _check_tables(self, version: int) -> None:
         missing = sorted(set(_SCHEMA_TABLES) - self._tables())
         if missing:
             raise MapStoreError(f"{self.path}: damaged map file: table(s) {', '.join(missing)} missing "
@@ -249,14 +299,28 @@ class MapStore:
 
     @contextmanager
     def transaction(self):
-        """``BEGIN IMMEDIATE`` … ``COMMIT``; rolls back on any exception."""
-        self.db.execute("BEGIN IMMEDIATE")
+        """``BEGIN IMMEDIATE`` … ``COMMIT``; rolls back on any exception.  A map that cannot be
+        written (read-only file or folder, locked by another process for 30 s) is a MapStoreError
+        naming the file, and nothing is changed."""
+        try:
+            self.db.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
         try:
             yield self.db
+        except sqlite3.OperationalError as exc:
+            self.db.execute("ROLLBACK")
+            if "readonly" not in str(exc) and "locked" not in str(exc):
+                raise
+            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
         except BaseException:
             self.db.execute("ROLLBACK")
             raise
-        self.db.execute("COMMIT")
+        try:
+            self.db.execute("COMMIT")
+        except sqlite3.OperationalError as exc:
+            self.db.execute("ROLLBACK")
+            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
 
     # -- meta -----------------------------------------------------------------------------
     def get_meta(self, key: str, default: str | None = None) -> str | None:

@@ -73,7 +73,10 @@ def main(argv: list[str] | None = None) -> int:
         return 141
     except OSError as exc:  # a folder that cannot be made, a file that cannot be written
         where = exc.filename if exc.filename is not None else "file system"
-        print(f"citrusmap {args.command}: error: {where}: {exc.strerror or exc}", file=sys.stderr)
+        why = exc.strerror or str(exc)
+        if isinstance(exc, FileExistsError):  # mkdir of an output folder that is a file
+            why = "exists and is not a folder"
+        print(f"citrusmap {args.command}: error: {where}: {why}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"citrusmap {args.command}: interrupted", file=sys.stderr)

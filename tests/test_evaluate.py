@@ -100,3 +100,29 @@ def test_cli_rejects_a_gate_that_is_not_a_positive_distance(tmp_path, capsys, ga
         main(["evaluate", str(tmp_path), "--db", str(tmp_path / "map.sqlite"), "--gate", gate])
     assert exc.value.code == 2 and "argument --gate" in capsys.readouterr().err
     assert not (tmp_path / "map.sqlite").exists()
+
+
+def test_a_map_of_another_session_is_flagged(tmp_path):
+    """View ids repeat across sessions: the map's views must match the session's by pose too."""
+    from types import SimpleNamespace
+
+    from fusion.mapper import Mapper
+    from fusion.store import MapStore
+    from fusion.synthetic import synthetic_scenario
+    from pipeline.commands.evaluate import _not_this_sessions_map
+
+    rig, _, views = synthetic_scenario(seed=7, n_fruits=5, n_views=2)
+    db = tmp_path / "m.sqlite"
+    with MapStore(db) as store:
+        mapper = Mapper(store, rig, session="scan")
+        for v, _, obs, _ in views:
+            mapper.ingest(v, obs)
+    same = SimpleNamespace(root=tmp_path / "scan", views=[v for v, *_ in views])
+    assert _not_this_sessions_map(db, same) is None
+    other_views = []
+    for v, *_ in views:  # the same view ids, other poses: another scan
+        T = np.array(v.world_T_left, float)
+        T[0, 3] += 0.5
+        other_views.append(SimpleNamespace(id=v.id, world_T_left=T))
+    other = SimpleNamespace(root=tmp_path / "other", views=other_views)
+    assert "holds no view of session" in _not_this_sessions_map(db, other)

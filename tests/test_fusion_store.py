@@ -302,3 +302,68 @@ def test_cloud_records_the_views_it_is_built_from(tmp_path):
         assert store.cloud_views("canopy") == {("s", "v000"), ("s", "v001")}
         store.put_cloud("canopy", np.zeros((4, 3)))  # without views: the record stays as it was
         assert store.cloud_views("canopy") == {("s", "v000"), ("s", "v001")}
+
+
+def test_two_writers_on_one_map_neither_fails_nor_duplicates(tmp_path):
+    """Two mappers on one file (as two `citrusmap map` processes): the one whose state is stale
+    reloads it and fuses its view on the other's map, and a view the other ingested is skipped."""
+    rig, centres, views = synthetic_scenario(seed=7, n_fruits=10, n_views=5)
+    db = tmp_path / "m.sqlite"
+    with MapStore(db) as first_store, MapStore(db) as second_store:
+        first, second = Mapper(first_store, rig), Mapper(second_store, rig)
+        for v, _, obs, _ in views[:2]:
+            first.ingest(v, obs)
+        assert not second.ingest(views[2][0], views[2][2]).skipped  # stale: 2 views it has not seen
+        assert second.ingest(views[0][0], views[0][2]).skipped
+        assert not first.ingest(views[3][0], views[3][2]).skipped
+        assert not second.ingest(views[4][0], views[4][2]).skipped
+        ids = [v.view_id for v in first_store.views()]
+    assert sorted(ids) == sorted(v.id for v, *_ in views) and len(ids) == len(set(ids)) == 5
+    with MapStore(db) as store:
+        assert len(store.fruits()) == 10
+
+
+def test_a_commit_by_another_writer_while_fusing_is_caught_and_the_view_fused_again(tmp_path):
+    rig, centres, views = synthetic_scenario(seed=7, n_fruits=10, n_views=3)
+    db = tmp_path / "m.sqlite"
+    with MapStore(db) as a_store, MapStore(db) as b_store:
+        a, b = Mapper(a_store, rig), Mapper(b_store, rig)
+        a.ingest(views[0][0], views[0][2])
+        b_apply, b_sync = b._apply, b._sync_with_store
+        armed, interfered, attempts = [], [], []
+
+        def sync():  # b catches up with a's view 0, then starts fusing
+            attempts.append(1)
+            b_sync()
+            armed.append(1)
+
+        def apply_while_a_commits(*args, **kw):  # b has fused its view; a commits before b writes
+            if armed and not interfered:
+                interfered.append(a.ingest(views[1][0], views[1][2]))
+            return b_apply(*args, **kw)
+
+        b._sync_with_store, b._apply = sync, apply_while_a_commits
+        r = b.ingest(views[2][0], views[2][2])
+        assert not r.skipped and not interfered[0].skipped
+        assert len(attempts) == 2  # the first attempt was caught under the write lock
+    with MapStore(db) as store:
+        assert [v.view_id for v in sorted(store.views(), key=lambda v: v.index)] == [v.id for v, *_ in views]
+
+
+def test_a_map_nobody_may_write_is_read_but_not_written(tmp_path, monkeypatch, capsys):
+    import fusion.store as store_mod
+
+    db = tmp_path / "m.sqlite"
+    _small_map(db)
+    real_access = os.access
+    monkeypatch.setattr(store_mod.os, "access",
+                        lambda p, mode: False if mode == os.W_OK else real_access(p, mode))
+    capsys.readouterr()
+    assert main(["export", "--db", str(db), "--csv", "-"]) == 0  # read-only: opened as it stands
+    assert len(capsys.readouterr().out.splitlines()) == 11
+    assert not (tmp_path / "m.sqlite-wal").exists()
+    assert main(["pick", "F0001", "--db", str(db)]) == 2
+    assert "cannot write to the map" in capsys.readouterr().err
+    monkeypatch.undo()
+    with MapStore(db) as store:
+        assert store.fruit_status()["F0001"] != "picked"

@@ -180,6 +180,8 @@ def test_detect_command_end_to_end(small_session, tmp_path):
     from pipeline.cli import main
     from pipeline.session import load_session
     out = tmp_path / "det"
+    (out / "overlays").mkdir(parents=True)
+    (out / "overlays" / "v007.png").write_bytes(b"from another session's run")  # stale: removed
     assert main(["detect", str(small_session), "--out", str(out), "--overlays", "--model", "sim"]) == 0
     recs = read_observations(out / "observations.csv")
     session = load_session(small_session)

@@ -79,3 +79,16 @@ def test_cli_unwritable_outputs_are_clean_errors(tmp_path, capsys):
     _write_map(db, make_canopy(3, seed=1))
     assert main(["plan", "--db", str(db), "-o", str(tmp_path / "no" / "p.json")]) == 2
     assert "folder" in capsys.readouterr().err and not (tmp_path / "no").exists()
+
+
+def test_cli_plan_says_when_the_stored_cloud_is_empty(tmp_path, capsys):
+    sc = make_canopy(3, seed=1)
+    db = tmp_path / "map.sqlite"
+    _write_map(db, sc)
+    with MapStore(db) as store:
+        store.put_cloud("canopy", np.zeros((0, 3)))  # a scan whose dense stereo found nothing
+    start = ",".join(f"{v:.3f}" for v in sc.start)
+    assert main(["plan", "--db", str(db), "--start", start, "-o", str(tmp_path / "p.json")]) == 0
+    assert "the stored 'canopy' cloud is empty" in capsys.readouterr().out
+    assert main(["plan", "--db", str(db), "--start", start, "--cloud", "other", "-o", str(tmp_path / "q.json")]) == 0
+    assert "no 'other' cloud stored" in capsys.readouterr().out

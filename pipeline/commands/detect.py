@@ -53,6 +53,11 @@ def run(args) -> int:
                               detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.overlays:  # overlays of views a previous run wrote and this session lacks would be stale
+        ids = {f"{v.id}.png" for v in session.views}
+        for old in sorted((out / "overlays").glob("*.png")):
+            if old.name not in ids:
+                old.unlink()
     observations = []
     n_det = 0
     for view in progress(session.views, desc="detect"):

@@ -20,7 +20,28 @@ def add_arguments(parser) -> None:
                         help="evaluate confirmed fruit only (default: confirmed and tentative)")
 
 
+def _not_this_sessions_map(db, session) -> str | None:
+    """Why the map at ``db`` is not a map of ``session`` (none of its views is one of the
+    session's), or None: scores against another session's ground truth mean nothing."""
+    from fusion.store import MapStore
+
+    with MapStore(db, create=False) as store:
+        views = store.views()
+    import numpy as np
+
+    # view ids repeat across sessions (v000, v001, …); a view is this session's when its pose is too
+    poses = {v.id: np.asarray(v.world_T_left, float) for v in session.views}
+    if not views or any(v.view_id in poses and np.allclose(v.reported_pose, poses[v.view_id], atol=1e-6)
+                        for v in views):
+        return None
+    names = sorted({v.session for v in views})
+    return (f"{db} holds no view of session {session.root} (its views are of session(s) "
+            f"{', '.join(names)}); the scores compare a map with another scene's ground truth")
+
+
 def run(args) -> int:
+    import sys
+
     from pathlib import Path
 
     from ..evaluate import load_and_evaluate, report_markdown, write_plots
@@ -31,6 +52,10 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(ev, out, prefix="", truth=truth, fruits=[f for f in fruits if f.status in statuses])
     text = report_markdown(ev, title=f"Map evaluation: {Path(args.db).name} vs {session.root.name}", plots=plots)
+    foreign = _not_this_sessions_map(args.db, session)
+    if foreign:
+        print(f"warning: {foreign}", file=sys.stderr)
+        text = text.replace("\n", f"\n\n**Warning**: {foreign}\n", 1)
     (out / "report.md").write_text(text)
     s = ev.summary()
     print(f"matched {s['n_matched']} of {s['n_map']} map fruit to {s['n_truth']} true fruit; "

@@ -111,6 +111,12 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     reasons: dict[str, int] = {}
     methods: dict[str, int] = {}  # which estimator made each observation perception gave fusion
     update_s = []
+    import os
+
+    from fusion.store import MapStoreError
+
+    if os.path.exists(args.db) and not os.access(args.db, os.W_OK):  # before any perception runs
+        raise MapStoreError(f"{args.db}: the map file is read-only; `citrusmap map` writes to it")
     with MapStore(args.db) as store:
         _check_session_rig(store, name, session)
         cloud_covers = _cloud_coverage(store)
@@ -130,6 +136,9 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                           f"in the map; their canopy cloud is added by the next `citrusmap map` of this session",
                           file=sys.stderr)
                 raise
+            if r.skipped:  # another process ingested it meanwhile
+                totals["skipped"] += 1
+                continue
             for o in observations:
                 methods[o.method] = methods.get(o.method, 0) + 1
             ingested_ids.append(view.id)

@@ -69,9 +69,11 @@ def run(args) -> int:
         every = store.fruits(include_picked=True)
         fruits, unplaced = placed_fruits([f for f in every if f.status in ACTIVE_STATUSES], args.max_sigma)
         ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
+        cloud_stored = args.cloud in store.cloud_names()
     n_picked = sum(1 for f in every if f.status == "picked")
     if len(ws.canopy) == 0:
-        print(f"{args.db}: no '{args.cloud}' cloud stored; planning with fruit bodies as the only obstacles")
+        print(f"{args.db}: {'the stored' if cloud_stored else 'no'} '{args.cloud}' cloud "
+              f"{'is empty' if cloud_stored else 'stored'}; planning with fruit bodies as the only obstacles")
     if start is None:
         seen = [f.seen_from for f in fruits if len(f.seen_from)]
         start = np.vstack(seen).mean(0) if seen else np.zeros(3)
