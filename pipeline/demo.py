@@ -27,14 +27,18 @@ transaction keeps the map intact).
 The steps themselves are :class:`pipeline.demo_run.DemoRun`'s methods; this module holds the
 configuration, the result, the manifest and the report.
 
-Everything is logged to ``OUT/demo.rrd`` (:mod:`pipeline.rerun_log`).  ``OUT/run.json`` is the
-run manifest (seed, configuration, steps done): a second run into the same folder continues
-the same run or refuses a different one, so two runs are never mixed.
+Everything is logged to ``OUT/demo.rrd`` (:mod:`pipeline.rerun_log`; a continued run records
+into ``OUT/demo-2.rrd`` …).  ``OUT/run.json`` is the run manifest (seed, configuration, the map
+after the scan, steps done): a second run into the same folder continues the same run or
+refuses a different one, so two runs are never mixed.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
+import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -44,8 +48,11 @@ from .errors import CitrusmapError
 
 MANIFEST = "run.json"
 MANIFEST_VERSION = 1
-#: What the demo writes into its folder (``--fresh`` removes exactly these).
-OUTPUTS = ("session", "map.sqlite", "map.sqlite-wal", "map.sqlite-shm", "plan.json", "demo.rrd", "report.md",
+RECORDING = "demo.rrd"
+#: Recording segments of a continued run: demo-2.rrd, demo-3.rrd … (one per continuing invocation).
+SEGMENT = re.compile(r"demo-([0-9]+)\.rrd")
+#: What the demo writes into its folder (``--fresh`` removes exactly these, and the segments).
+OUTPUTS = ("session", "map.sqlite", "map.sqlite-wal", "map.sqlite-shm", "plan.json", RECORDING, "report.md",
            MANIFEST, "report-error-vs-distance.png", "report-estimated-vs-actual.png", "report-top-view.png")
 DEFAULT_SEED = 7
 VERIFY_PREFIX = "c"  # view ids of the close views that verify tentative fruit (scan: v…, picks: p…, sweeps: s…)
@@ -147,7 +154,8 @@ class DemoResult:
     left_on_tree: list[str] = field(default_factory=list)    # true fruit never picked
     missed: list[str] = field(default_factory=list)          # … of them, not reported unreachable
     summary: dict = field(default_factory=dict)              # evaluation after the scan
-    rrd_bytes: int = 0
+    rrd_bytes: int = 0                                       # all recording segments together
+    recordings: list[str] = field(default_factory=list)      # the recording's files, in order
     status: str = "done"
 
 
@@ -163,51 +171,155 @@ def _write_manifest(out: Path, m: dict) -> None:
     tmp.replace(out / MANIFEST)  # atomic: a killed run leaves the old or the new manifest
 
 
+def check_config(seed, config: DemoConfig) -> None:
+    """Refuse a seed or scan size the simulator cannot take, before anything is written.
+
+    ``citrusmap demo`` checks its flags first (and names them); this guards library callers, so
+    that a bad configuration never leaves a manifest behind that blocks the corrected run.
+    """
+    from .commands.simulate import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE  # the scan is a simulated session
+
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise DemoError(f"seed {seed!r}: must be a non-negative integer")
+    for name, most in (("n_fruits", MAX_FRUITS), ("n_views", MAX_VIEWS)):
+        value = getattr(config, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)
+                                  or not 1 <= value <= most):
+            raise DemoError(f"DemoConfig.{name} {value!r}: must be an integer from 1 to {most} (or None)")
+    lo, hi = SCALE_RANGE
+    if not (isinstance(config.scale, numbers.Real) and math.isfinite(config.scale) and lo <= config.scale <= hi):
+        raise DemoError(f"DemoConfig.scale {config.scale!r}: must be between {lo:g} and {hi:g}")
+
+
+def segment_files(out: Path) -> list[Path]:
+    """The run's recording files in order: ``demo.rrd``, then ``demo-2.rrd`` … ."""
+    first = [out / RECORDING] if (out / RECORDING).is_file() else []
+    more = [p for p in out.glob("demo-*.rrd") if SEGMENT.fullmatch(p.name)] if out.is_dir() else []
+    return first + sorted(more, key=lambda p: int(SEGMENT.fullmatch(p.name).group(1)))
+
+
+def next_recording(out: Path) -> Path:
+    """Where this invocation records: ``demo.rrd``, or the next free ``demo-N.rrd`` when an earlier
+    invocation of this run recorded already (a file sink starts its file afresh: overwriting
+    would lose the steps recorded before)."""
+    if not (out / RECORDING).exists():
+        return out / RECORDING
+    k = 2
+    while (out / f"demo-{k}.rrd").exists():
+        k += 1
+    return out / f"demo-{k}.rrd"
+
+
+def _demo_files(out: Path) -> list[str]:
+    """Names of the demo's outputs present in ``out`` (recording segments included)."""
+    if not out.is_dir():
+        return []
+    names = [n for n in OUTPUTS if (out / n).exists() or (out / n).is_symlink()]
+    return names + [p.name for p in segment_files(out)[1:] if p.name not in names]
+
+
+def _listing(out: Path, names: list[str] | None = None, most: int = 5) -> str:
+    """'a, b and 3 more': what a refused folder holds (all of it, or ``names``)."""
+    names = sorted(p.name for p in out.iterdir()) if names is None else names
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def _not_a_demo_folder(out: Path, why: str) -> DemoError:
+    """The refusal for a folder whose files the demo cannot tell from the user's (so it neither
+    writes into it nor deletes anything there)."""
+    return DemoError(f"{out}: does not look like a demo output folder ({why}); choose another --out, "
+                     f"or delete what is in it yourself")
+
+
+def _read_manifest(out: Path) -> dict | None:
+    """The run manifest in ``out``, or None when there is none.
+
+    Raises DemoError for a ``run.json`` that this demo did not write (unreadable, or another
+    format): the folder is then not known to be the demo's, so nothing in it is deleted either.
+    """
+    path = out / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        have = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _not_a_demo_folder(out, f"{path} is not a readable run manifest: {exc}") from None
+    if not isinstance(have, dict) or not str(have.get("format", "")).startswith("citrusmap-demo/"):
+        raise _not_a_demo_folder(out, f"{path} is not a citrusmap demo run manifest")
+    return have
+
+
+def _delete_outputs(out: Path, have: dict | None) -> None:
+    """``--fresh``: delete the demo's outputs, but only in a folder that holds a demo run (its
+    manifest) or nothing at all: a user's files named like ours must never go."""
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if have is None:
+        raise _not_a_demo_folder(out, f"no {MANIFEST}, so --fresh deletes nothing in it; it holds {_listing(out)}")
+    # the manifest last: a deletion stopped half way still leaves a folder --fresh recognises
+    for name in sorted(_demo_files(out), key=lambda n: n == MANIFEST):
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+
+
+def _check_same_run(out: Path, have: dict, wanted: dict) -> None:
+    """Refuse a manifest of another run (different format, seed or configuration)."""
+    differs = [k for k in ("format", "seed", "config") if have.get(k) != wanted[k]]
+    if not differs:
+        return
+    detail = "; ".join(f"{k}: folder has {have.get(k)!r}, asked for {wanted[k]!r}" for k in differs if k != "config")
+    if "config" in differs:
+        keys = sorted(k for k in wanted["config"] if (have.get("config") or {}).get(k) != wanted["config"][k])
+        detail = (detail + "; " if detail else "") + f"configuration differs in {', '.join(keys)}"
+    raise DemoError(f"{out}: holds another demo run ({detail}); pass --fresh to replace it, or choose another --out")
+
+
+def check_resumable(out: Path, manifest: dict) -> None:
+    """Refuse to continue a run whose manifest lacks the map after the scan (written by a
+    citrusmap before 2026-12-18 19:00): its report would score the map as it is now as the scan's."""
+    if manifest.get("stage", "start") in ("start", "done"):
+        return
+    if not all("position" in r for r in manifest.get("scan_map", [{}])):
+        raise DemoError(f"{out / MANIFEST}: this run was started by an older citrusmap that did not keep the "
+                        f"map after the scan, so it cannot be continued correctly; pass --fresh to run it again")
+
+
 def prepare_output(out: Path, seed: int, config: DemoConfig, mode: str = "auto") -> dict:
     """Decide what to do with ``out`` and return the manifest to work with.
 
     ``mode``: 'auto' continues a matching run and refuses a different one; 'fresh' deletes the
-    demo's outputs in ``out`` first; 'continue' requires a run to continue.
+    demo's outputs in ``out`` first (only when ``out`` holds a demo run, or nothing); 'continue'
+    requires a run to continue.  Nothing is written before the checks pass.
 
     Raises
     ------
     DemoError
-        When ``out`` holds another run (different seed or configuration), files of an unknown
-        run, or nothing to continue.
+        For a bad seed or configuration, when ``out`` holds another run (different seed or
+        configuration), files the demo cannot tell from the user's (no manifest of its own), or
+        nothing to continue.
     """
     out = Path(out)
+    check_config(seed, config)
     if out.exists() and not out.is_dir():
         raise DemoError(f"{out}: exists and is not a folder")
-    path = out / MANIFEST
+    have = _read_manifest(out)
     if mode == "fresh":
-        for name in OUTPUTS:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
+        _delete_outputs(out, have)
+        have = None
     wanted = _manifest(seed, config)
-    if path.is_file():
-        try:
-            have = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise DemoError(f"{path}: unreadable run manifest ({exc}); delete {out} or pass --fresh") from None
-        differs = [k for k in ("format", "seed", "config") if have.get(k) != wanted[k]]
-        if differs:
-            detail = "; ".join(f"{k}: folder has {have.get(k)!r}, asked for {wanted[k]!r}" for k in differs
-                               if k != "config")
-            if "config" in differs:
-                keys = sorted(k for k in wanted["config"] if (have.get("config") or {}).get(k) != wanted["config"][k])
-                detail = (detail + "; " if detail else "") + f"configuration differs in {', '.join(keys)}"
-            raise DemoError(f"{out}: holds another demo run ({detail}); pass --fresh to replace it, "
-                            f"or choose another --out")
+    if have is not None:
+        _check_same_run(out, have, wanted)
+        check_resumable(out, have)
         return have
     if mode == "continue":
-        raise DemoError(f"{path}: no run to continue; run without --continue to start one")
-    leftovers = [name for name in OUTPUTS if (out / name).exists()]
+        raise DemoError(f"{out / MANIFEST}: no run to continue; run without --continue to start one")
+    leftovers = _demo_files(out)
     if leftovers:
-        raise DemoError(f"{out}: holds demo outputs ({', '.join(leftovers)}) but no {MANIFEST}, so they may "
-                        f"belong to another run; pass --fresh to replace them, or choose another --out")
+        raise _not_a_demo_folder(out, f"{_listing(out, sorted(leftovers))}: named like the demo's outputs, "
+                                      f"but no {MANIFEST}")
     out.mkdir(parents=True, exist_ok=True)
     _write_manifest(out, wanted)
     return wanted
@@ -242,7 +354,8 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
         return DemoResult(out, 0.0, 0, status="already complete")
     run = DemoRun(out, seed, config, manifest, echo)
     run.simulate_scan()
-    log = RerunLog(out / "demo.rrd", recording_id=f"citrusmap-demo-{seed}", spawn=spawn, serve_web=serve_web,
+    # one recording id for all segments: the viewer shows the files of a continued run as one
+    log = RerunLog(next_recording(out), recording_id=f"citrusmap-demo-{seed}", spawn=spawn, serve_web=serve_web,
                    jpeg_quality=config.jpeg_quality)
     for msg in log.messages:
         echo(msg)
@@ -257,17 +370,31 @@ def run_demo(out_dir: str | Path = "out", seed: int = DEFAULT_SEED, config: Demo
     finally:
         log.close()
     result = run.result
-    result.rrd_bytes = (out / "demo.rrd").stat().st_size if (out / "demo.rrd").exists() else 0
+    segments = segment_files(out)
+    result.recordings = [p.name for p in segments]
+    result.rrd_bytes = sum(p.stat().st_size for p in segments)
     with run.phases("report"):
         result.seconds = time.perf_counter() - t0
         result.phase_seconds = run.phases.seconds
         write_demo_report(out, result, run.ev, run.truth0, run.scan_fruits, manifest, config, seed, final_fruits,
                           run.continuing)
+    # complete only with its report: a run stopped while writing it writes it when continued
+    manifest["status"] = manifest["stage"] = "done"
+    _write_manifest(out, manifest)
     result.seconds = time.perf_counter() - t0
     echo(f"done in {result.seconds:.0f} s: picked {len(result.picked)}, unreachable {len(result.unreachable)}, "
          f"lost {len(result.lost)}, left on the tree {len(result.left_on_tree)}; recording "
          f"{result.rrd_bytes / 1e6:.1f} MB; report {out / 'report.md'}")
     return result
+
+
+def _recording_text(result: DemoResult) -> str:
+    """The report's words for the recording: one file, or the segments of a continued run."""
+    names = result.recordings or [RECORDING]
+    if len(names) == 1:
+        return f"recording `{names[0]}`"
+    return (f"recording in {len(names)} segments, one per invocation (open them together: "
+            f"`rerun {' '.join(names)}`)")
 
 
 def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, manifest, config, seed,
@@ -283,7 +410,7 @@ def write_demo_report(out: Path, result: DemoResult, ev, truth0, scan_fruits, ma
     lines = [f"# citrusmap demo report (seed {seed})", "",
              f"Scenario `{config.scenario}`; wall time **{result.seconds:.0f} s**"
              + (" (this invocation; the run was continued)" if continuing else "")
-             + f"; {result.n_views} stereo views; recording `demo.rrd` **{result.rrd_bytes / 1e6:.2f} MB**.", "",
+             + f"; {result.n_views} stereo views; {_recording_text(result)} **{result.rrd_bytes / 1e6:.2f} MB**.", "",
              "## Picking loop", "",
              "| quantity | value |", "|---|---|",
              f"| true fruit on the tree | {result.n_true} |",

@@ -57,6 +57,23 @@ def reappeared_at_empty_places(fruits, scene, picks, view_index: dict, gate: flo
     return out
 
 
+def fruit_record(f) -> dict:
+    """A map fruit (``fusion.model.MapFruit``) as JSON-able data; floats survive JSON exactly."""
+    return {"id": f.id, "status": f.status, "position": f.position.tolist(), "covariance": f.covariance.tolist(),
+            "n_views": f.n_views, "first_seen": f.first_seen, "last_seen": f.last_seen,
+            "seen_from": f.seen_from.tolist(), "radius": f.radius}
+
+
+def fruit_from_record(d: dict):
+    """The map fruit of :func:`fruit_record`."""
+    from fusion.model import MapFruit
+
+    return MapFruit(id=d["id"], position=np.array(d["position"], float), covariance=np.array(d["covariance"], float),
+                    status=d["status"], n_views=int(d["n_views"]), first_seen=d["first_seen"],
+                    last_seen=d["last_seen"], seen_from=np.array(d["seen_from"], float).reshape(-1, 3),
+                    radius=float(d["radius"]))
+
+
 def pick_view_id(step_no: int) -> str:
     """Id of the view taken of the emptied place after pick step ``step_no``."""
     return f"p{step_no:03d}"
@@ -249,8 +266,8 @@ class DemoRun:
         self.session = load_session(self.session_dir)
         self.mapper = Mapper(store, self.session.rig, session="demo")
 
-    def see(self, view, pick_step: int):
-        """Perceive one view, ingest it (once), log it.
+    def see(self, view, pick_step: int, record: bool = True):
+        """Perceive one view, ingest it (once), log it (unless not ``record``).
 
         A view that fusion cannot take is logged and skipped: the store's transaction leaves the
         map as it was, and the mapper is rebuilt from the store.
@@ -275,6 +292,8 @@ class DemoRun:
                     self.echo(msg)
                     log.text(msg, level="ERROR")
                     self.mapper = Mapper(store, session.rig, session="demo")
+        if not record:
+            return vr
         with self.phases("rerun logging"):
             log.set_time(view=[v.id for v in session.views].index(view.id), pick=pick_step)
             log.log_view(view.id, view.world_T_left, session.rig, left, right,
@@ -304,14 +323,17 @@ class DemoRun:
         from .progress import progress
 
         store, log, result, truth0 = self.store, self.log, self.result, self.truth0
-        log.log_truth([t.id for t in truth0], [t.center for t in truth0], [t.semi_axes for t in truth0])
-        for view in progress(self.session.views[:self.n_scan], desc="map scan"):
-            self.see(view, 0)
-            with self.phases("rerun logging"):
-                log.log_map(store.fruits(include_lost=True))
-        self.scan_fruits = store.fruits(include_picked=True, include_lost=True)
-        if not self.continuing:
-            self.manifest["scan_map"] = [{"id": f.id, "status": f.status} for f in self.scan_fruits]
+        if self.continuing:
+            self.resume_scan()
+        else:
+            log.log_truth([t.id for t in truth0], [t.center for t in truth0], [t.semi_axes for t in truth0])
+            for view in progress(self.session.views[:self.n_scan], desc="map scan"):
+                self.see(view, 0)
+                with self.phases("rerun logging"):
+                    log.log_map(store.fruits(include_lost=True))
+            self.scan_fruits = store.fruits(include_picked=True, include_lost=True)
+            # the whole map as the scan left it: a continued run evaluates the scan from it
+            self.manifest["scan_map"] = [fruit_record(f) for f in self.scan_fruits]
         truth_views = read_truth_views(self.session_dir / "ground_truth_views.csv")
         self.scan_views = scan_views = self.session.views[:self.n_scan]
         # picked fruit count too: a continued run has picked some of the scan's fruit already
@@ -336,6 +358,22 @@ class DemoRun:
                   f"confirmed fruit)")
         self.manifest["stage"] = "mapped"
         _write_manifest(self.out, self.manifest)
+
+    def resume_scan(self) -> None:
+        """A continued run: the map after the scan from the manifest (the store has moved on since)
+        and the scan's detections perceived again, not logged (the views are in the map and in the
+        earlier recording); this invocation's recording starts from the run's present state."""
+        from .progress import progress
+
+        self.scan_fruits = [fruit_from_record(r) for r in self.manifest["scan_map"]]
+        for view in progress(self.session.views[:self.n_scan], desc="scan detections"):
+            self.see(view, 0, record=False)
+        scene, log = self.scene, self.log
+        with self.phases("rerun logging"):
+            log.set_time(view=len(self.session.views) - 1, pick=len(self.manifest["steps"]))
+            log.log_truth([f.id for f in scene.fruits], [f.center for f in scene.fruits],
+                          [f.semi_axes for f in scene.fruits])
+            log.log_map(self.store.fruits(include_lost=True))
 
     # ------------------------------------------------------------------ planning
     def first_plan(self):
@@ -363,6 +401,8 @@ class DemoRun:
         picked_or_tried = {st.get("map_id") for st in manifest["steps"]}
         self.trying: set[str] = set(manifest.get("final_tries", [])) - picked_or_tried
         self.order, self.skipped = self.plan_now()
+        if not manifest["steps"]:  # a continued run's first plan holds only what is left
+            manifest["first_plan_size"] = len(self.order) + len(self.skipped)
         return self.order, self.skipped
 
     def plan_now(self, at_fruit: str | None = None, picked: bool = False):
@@ -423,8 +463,10 @@ class DemoRun:
         from .progress import progress
 
         manifest, config, result = self.manifest, self.config, self.result
-        n_initial = max(1, len(self.order) + len(self.skipped))
-        self.max_steps = int(np.ceil(config.max_steps_factor * n_initial)) + 2 + config.max_sweeps
+        # the step limit of the whole run: from the first plan, with the last tries once chosen
+        n_initial = max(1, manifest["first_plan_size"])
+        self.max_steps = (int(np.ceil(config.max_steps_factor * n_initial)) + 2 + config.max_sweeps
+                          + len(manifest.get("final_tries", [])))
         self.step_no = len(manifest["steps"])
         self.sweeps = sum(st.get("action") == "sweep" for st in manifest["steps"])
         self.picked_places: list[np.ndarray] = [c for _, c in picked_places(manifest["steps"])]
@@ -619,8 +661,8 @@ class DemoRun:
 
     # ------------------------------------------------------------------ the end
     def finish(self) -> list:
-        """Fill in the result, write the scene's final truth, log the final map, close the
-        manifest; returns the final map fruit."""
+        """Fill in the result, write the scene's final truth, log the final map; returns the final
+        map fruit.  (:func:`run_demo` marks the manifest done once the report is written.)"""
         store, result, manifest, scene = self.store, self.result, self.manifest, self.scene
         result.unreachable = self.skipped
         result.left_on_tree = [f.id for f in scene.fruits]
@@ -638,7 +680,4 @@ class DemoRun:
         result.reappeared = reappeared_at_empty_places(final_fruits, scene, picked_places(manifest["steps"]),
                                                        view_index)
         self.log.log_map(final_fruits)
-        manifest["status"] = "done"
-        manifest["stage"] = "done"
-        _write_manifest(self.out, manifest)
         return final_fruits

@@ -63,6 +63,85 @@ def test_manifest_refuses_another_run(tmp_path):
         prepare_output(tmp_path / "empty", 1, DemoConfig(**SMALL), mode="continue")
 
 
+@pytest.fixture
+def no_demo_run(monkeypatch):
+    """The demo must refuse before it starts: starting it fails the test at once (instead of
+    deleting, or running for minutes)."""
+    from pipeline.demo_run import DemoRun
+
+    def started(self):
+        raise AssertionError("the demo started")
+    monkeypatch.setattr(DemoRun, "simulate_scan", started)
+
+
+def test_fresh_deletes_only_a_demo_run(tmp_path, capsys, no_demo_run):
+    """--fresh deletes a demo run's outputs, and nothing in a folder without a demo manifest;
+    the refusals name the folder and do not recommend --fresh."""
+    from pipeline.cli import main
+
+    user = tmp_path / "u"
+    (user / "session").mkdir(parents=True)
+    (user / "report.md").write_text("mine")
+    (user / "session" / "notes.txt").write_text("mine too")
+    foreign = tmp_path / "j"
+    foreign.mkdir()
+    (foreign / "run.json").write_text('{"job": 1}')  # another tool's manifest
+    for folder in (user, foreign):
+        for fresh in ([], ["--fresh"]):
+            assert main(["demo", "--out", str(folder), *fresh]) == 2
+            err = capsys.readouterr().err
+            assert f"{folder}: does not look like a demo output folder" in err, err
+            assert "pass --fresh" not in err and "Traceback" not in err
+    assert (user / "report.md").read_text() == "mine" and (user / "session" / "notes.txt").is_file()
+    assert (foreign / "run.json").read_text() == '{"job": 1}'
+
+    demo = tmp_path / "d"
+    prepare_output(demo, 1, DemoConfig(**SMALL))
+    for name in ("report.md", "demo.rrd", "demo-2.rrd"):
+        (demo / name).write_text("of the demo")
+    (demo / "notes.txt").write_text("mine")
+    assert prepare_output(demo, 2, DemoConfig(**SMALL), mode="fresh")["seed"] == 2
+    assert sorted(p.name for p in demo.iterdir()) == ["notes.txt", "run.json"]
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--seed", "-5"], "--seed -5: must be a non-negative integer"),
+    (["--scale", "nan"], "--scale nan: must be between 0.05 and 4"),
+    (["--scale", "0"], "--scale 0.0: must be between 0.05 and 4"),
+    (["--scale", "-1"], "--scale -1.0: must be between 0.05 and 4"),
+    (["--fruits", "-3"], "--fruits -3: must be a positive integer"),
+    (["--views", "0"], "--views 0: must be a positive integer"),
+    (["--fruits", "100000000"], "--fruits 100000000: must be at most 500"),
+    (["--views", "100000000"], "--views 100000000: must be at most 200"),
+])
+def test_bad_numbers_name_their_flag_and_write_nothing(tmp_path, capsys, no_demo_run, args, says):
+    from pipeline.cli import main
+
+    out = tmp_path / "d"
+    assert main(["demo", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_rejected_configuration_leaves_no_manifest(tmp_path, capsys):
+    """A refused run writes nothing, so the corrected run is not taken for another run."""
+    from pipeline.cli import main
+
+    out = tmp_path / "d3"
+    assert main(["demo", "--out", str(out), "--fruits", "-3"]) == 2
+    assert "--fruits -3" in capsys.readouterr().err
+    assert not out.exists()
+    # the library refuses before writing too, naming its own field
+    for seed, config, says in ((1, DemoConfig(n_fruits=-3), "n_fruits -3"), (-5, DemoConfig(), "seed -5"),
+                               (1, DemoConfig(scale=float("nan")), "scale nan"),
+                               (1, DemoConfig(n_views=10 ** 8), "n_views 100000000")):
+        with pytest.raises(DemoError, match=says):
+            prepare_output(out, seed, config)
+        assert not out.exists()
+    assert prepare_output(out, 7, DemoConfig(n_fruits=3, n_views=2))["stage"] == "start"
+
+
 @pytest.fixture(scope="module")
 def detector(tmp_path_factory):
     """The shipped default model when present, else one trained on a simulated view's id buffer."""
@@ -206,6 +285,61 @@ def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, dete
         picked = {f.id for f in store.fruits(include_picked=True) if f.status == "picked"}
     assert picked == {st["map_id"] for st in picks if st["truth_id"]} == set(result.picked)
     assert len(result.picked) == len(truth_ids) >= 2  # the whole run, not this invocation
+
+
+@pytest.mark.slow
+def test_demo_stopped_at_the_plans_last_pick_finishes_it_and_keeps_the_scan(tmp_path, detector, monkeypatch):
+    """A run stopped inside the pick of its plan's last fruit (as by Ctrl-C), then continued:
+    the pick is finished although nothing is left to plan (the step limit comes from the first
+    plan), the first recording is kept (the continuation records into demo-2.rrd), and the scan
+    is scored on the map as the scan left it, not as it is now."""
+    import pipeline.demo_run as demo_run
+    from pipeline.demo_run import DemoRun
+    from pipeline.rerun_log import read_recording_summary
+
+    out = tmp_path / "out"
+    # seed 3 plans all 5 fruit at once; a step limit of the plan's size (+2) is what a limit
+    # counted from the empty plan left after the stop falls short of
+    config = DemoConfig(**SMALL, max_sweeps=0, verify_tentative=False, try_unconfirmed=False, detector=detector,
+                        max_steps_factor=1.0)
+    real_pick, real_moves = DemoRun.pick, demo_run.neighbour_displacements
+
+    def stop(*args, **kw):
+        raise KeyboardInterrupt("stopped mid-pick (injected)")
+
+    def pick(self, step_no, fid):
+        if self.order == [fid]:  # the plan's last fruit: stop after the map marked it picked
+            monkeypatch.setattr(demo_run, "neighbour_displacements", stop)
+        return real_pick(self, step_no, fid)
+
+    monkeypatch.setattr(DemoRun, "pick", pick)
+    first, second = [], []
+    with pytest.raises(KeyboardInterrupt):
+        run_demo(out, 3, config, echo=first.append)
+    pending = json.loads((out / "run.json").read_text())["pending_pick"]
+    assert pending["step"] == 5
+    recorded = (out / "demo.rrd").read_bytes()
+
+    monkeypatch.setattr(DemoRun, "pick", real_pick)
+    monkeypatch.setattr(demo_run, "neighbour_displacements", real_moves)
+    result = run_demo(out, 3, config, echo=second.append)
+    assert result.status == "done"
+    manifest = json.loads((out / "run.json").read_text())
+    assert "pending_pick" not in manifest
+    redone = next(st for st in manifest["steps"] if st["step"] == pending["step"])
+    assert redone["map_id"] == pending["map_id"] and redone["truth_id"]
+    assert redone["truth_id"] not in result.left_on_tree
+    assert len(result.picked) == 5 and result.left_on_tree == []  # as the run of this seed that is not stopped
+    # the first invocation's recording is untouched; the second has the finished pick's view
+    assert (out / "demo.rrd").read_bytes() == recorded
+    assert result.recordings == ["demo.rrd", "demo-2.rrd"]
+    rec = read_recording_summary(out / "demo-2.rrd")
+    assert rec["rows"][f"/world/rig/p{pending['step']:03d}/left/image"]["EncodedImage:blob"] == 1
+    assert "/world/rig/v000/left/image" not in rec["rows"]  # the scan is in the first file
+    assert "demo-2.rrd" in (out / "report.md").read_text()
+    # the scan's evaluation: the same map, the same figures
+    scan_line = [line for line in first if line.startswith("scan mapped")]
+    assert scan_line and scan_line == [line for line in second if line.startswith("scan mapped")]
 
 
 def test_last_tries_leave_out_only_a_picked_fruits_own_place():

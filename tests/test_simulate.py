@@ -234,6 +234,26 @@ def test_bad_numbers_name_their_flag(tmp_path, capsys):
     assert not (tmp_path / "s").exists()
 
 
+@pytest.mark.parametrize("args, says", [
+    (["--scenario", "canopy", "--fruits", "100000000", "--views", "1"], "--fruits 100000000: must be at most 500"),
+    (["--scenario", "exp3", "--views", "100000000"], "--views 100000000: must be at most 200"),
+    (["--scenario", "canopy", "--views", "201"], "--views 201: must be at most 200"),
+    (["--scenario", "canopy", "--scale", "nan"], "--scale nan: must be between 0.05 and 4"),
+])
+def test_absurd_counts_are_refused_before_the_scene_is_built(tmp_path, capsys, monkeypatch, args, says):
+    """Counts far beyond any scan ran for hours with no output; they are refused at once."""
+    import pipeline.sim
+    from pipeline.cli import main
+
+    def built(*a, **kw):
+        raise AssertionError("the scene was built")
+    monkeypatch.setattr(pipeline.sim, "build_scenario", built)
+    assert main(["simulate", *args, "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err, err
+    assert not (tmp_path / "s").exists()
+
+
 def test_picking_edits_and_append_view(tmp_path):
     spec = build_scenario("canopy", 5, n_views=2, scale=0.25)
     root = simulate_session("canopy", 5, tmp_path / "s", n_views=2, scale=0.25)

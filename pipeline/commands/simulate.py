@@ -12,19 +12,45 @@ DESCRIPTION = (
     "The same scenario and seed always give the same files.")
 
 SCENARIO_NAMES = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono")
+# Upper bounds (also `citrusmap demo`'s), or a typo runs for hours before printing anything.
+# Placing the canopy's fruit grows about quadratically (500 fruit: 9 s, 1000: 68 s, here); the
+# canopy stretches 10 cm per view and every view is rendered (200 views: about 6 s each).
+MAX_FRUITS = 500
+MAX_VIEWS = 200
+SCALE_RANGE = (0.05, 4.0)  # below: a few pixels per fruit; above: 2560x1920 images
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--scenario", default="canopy", choices=SCENARIO_NAMES, help="what to simulate")
     parser.add_argument("--seed", type=int, default=0, help="random seed; same seed, same session")
     parser.add_argument("--out", default=None, help="output session folder (default: out/sim-SCENARIO-SEED)")
-    parser.add_argument("--fruits", type=int, default=None, help="number of fruits (canopy scenarios)")
-    parser.add_argument("--views", type=int, default=None, help="number of views (default per scenario)")
+    parser.add_argument("--fruits", type=int, default=None,
+                        help=f"number of fruits, 1-{MAX_FRUITS} (canopy scenarios)")
+    parser.add_argument("--views", type=int, default=None,
+                        help=f"number of views, 1-{MAX_VIEWS} (exp1: at most 25; default per scenario)")
     parser.add_argument("--format", choices=("png", "jpg"), default="png", help="image file format")
     parser.add_argument("--scale", type=float, default=None,
-                        help="image scale, e.g. 0.5 for 320x240 (the calibration is scaled to match)")
+                        help=f"image scale, {SCALE_RANGE[0]:g}-{SCALE_RANGE[1]:g}, e.g. 0.5 for 320x240 "
+                             f"(the calibration is scaled to match)")
     parser.add_argument("--overwrite", action="store_true",
                         help="write into a non-empty folder, replacing a previous simulated session there")
+
+
+def check_numbers(seed: int, fruits: int | None, views: int | None, scale: float | None, error) -> None:
+    """Raise ``error`` naming the flag of the first number out of its range (None: not given).
+
+    Shared with ``citrusmap demo``, whose scan is a simulated session.
+    """
+    if seed < 0:
+        raise error(f"--seed {seed}: must be a non-negative integer")
+    for flag, value, most in (("--fruits", fruits, MAX_FRUITS), ("--views", views, MAX_VIEWS)):
+        if value is not None and value < 1:
+            raise error(f"{flag} {value}: must be a positive integer")
+        if value is not None and value > most:
+            raise error(f"{flag} {value}: must be at most {most}")
+    lo, hi = SCALE_RANGE
+    if scale is not None and not (lo <= scale <= hi):  # also refuses nan
+        raise error(f"--scale {scale}: must be between {lo:g} and {hi:g}")
 
 
 def run(args) -> int:
@@ -33,15 +59,9 @@ def run(args) -> int:
 
     from ..sim import SimulationError, build_scenario, describe, write_scenario
 
-    if args.seed < 0:
-        raise SimulationError(f"--seed {args.seed}: must be a non-negative integer")
-    for flag, value in (("--fruits", args.fruits), ("--views", args.views)):
-        if value is not None and value < 1:
-            raise SimulationError(f"{flag} {value}: must be a positive integer")
+    check_numbers(args.seed, args.fruits, args.views, args.scale, SimulationError)
     if args.fruits is not None and not args.scenario.startswith("canopy"):
         raise SimulationError(f"--fruits {args.fruits}: only the canopy scenarios take a number of fruits")
-    if args.scale is not None and not (0.05 <= args.scale <= 4):
-        raise SimulationError(f"--scale {args.scale}: must be between 0.05 and 4")
     out = Path(args.out) if args.out else Path("out") / f"sim-{args.scenario}-{args.seed}"
     t0 = time.perf_counter()
     spec = build_scenario(args.scenario, args.seed, n_fruits=args.fruits, n_views=args.views,
