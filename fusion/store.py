@@ -203,7 +203,7 @@ class MapStore:
             # and -shm files it reads a WAL map with
             self._open_read_only()
             return
-        try:
+        with self._opening():
             self.db = sqlite3.connect(str(self.path), isolation_level=None, timeout=30.0)
             # look before changing anything: switching to WAL rewrites the file's header, and a
             # file that is not a map must be left as it was
@@ -214,26 +214,27 @@ class MapStore:
             self.db.execute("PRAGMA synchronous=NORMAL")
             self.db.execute("PRAGMA foreign_keys=ON")
             self._check_schema()
-        except sqlite3.OperationalError as exc:  # permissions or locks, not the file's content
-            self.close()
-            raise MapStoreError(f"{self.path}: cannot open the map: {_access_problem(self.path, exc)}") from None
-        except sqlite3.DatabaseError as exc:
-            self.close()
-            raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
-        except BaseException:
-            self.close()
-            raise
 
     def _open_read_only(self) -> None:
-        try:
+        with self._opening():
             self.db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro&immutable=1", uri=True,
                                       isolation_level=None)
             self._refuse_foreign()
             version = self.db.execute("PRAGMA user_version").fetchone()[0]
             if version != SCHEMA_VERSION:
                 raise MapStoreError(f"{self.path}: map schema version {version}, this citrusmap reads "
-                                    f"{SCHEMA_VERSION}; its folder is read-only, so it cannot be migrated")
+                                    f"{SCHEMA_VERSION}; the map is read-only, so it cannot be migrated")
             self._check_tables(version)
+
+    @contextmanager
+    def _opening(self):
+        """Opening the file: on any failure the connection is closed, and SQLite's errors become
+        MapStoreErrors that name the file."""
+        try:
+            yield
+        except sqlite3.OperationalError as exc:  # permissions or locks, not the file's content
+            self.close()
+            raise MapStoreError(f"{self.path}: cannot open the map: {_access_problem(self.path, exc)}") from None
         except sqlite3.DatabaseError as exc:
             self.close()
             raise MapStoreError(f"{self.path}: not a citrusmap map file ({exc})") from None
