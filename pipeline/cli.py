@@ -81,6 +81,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"citrusmap {args.command}: interrupted", file=sys.stderr)
         return 130
+    except ImportError as exc:
+        # Ctrl-C while a compiled module initialises (open3d, imported when first needed)
+        # surfaces as "ImportError: initialization failed" raised while handling the interrupt
+        if isinstance(exc.__context__, KeyboardInterrupt):
+            print(f"citrusmap {args.command}: interrupted", file=sys.stderr)
+            return 130
+        raise
 
 
 if __name__ == "__main__":

@@ -367,3 +367,25 @@ def test_a_map_nobody_may_write_is_read_but_not_written(tmp_path, monkeypatch, c
     monkeypatch.undo()
     with MapStore(db) as store:
         assert store.fruit_status()["F0001"] != "picked"
+
+
+def test_an_interrupt_during_a_lazy_import_is_an_interrupt(monkeypatch, capsys, tmp_path):
+    """Ctrl-C while open3d initialises surfaces as an ImportError raised while handling it."""
+    import pipeline.commands.export as export_cmd
+
+    def interrupted_import(args):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed")
+
+    monkeypatch.setattr(export_cmd, "run", interrupted_import)
+    assert main(["export", "--db", str(tmp_path / "m.sqlite"), "--csv", "-"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+
+    def broken_import(args):
+        raise ImportError("no module named open3d")
+
+    monkeypatch.setattr(export_cmd, "run", broken_import)
+    with pytest.raises(ImportError):
+        main(["export", "--db", str(tmp_path / "m.sqlite"), "--csv", "-"])
