@@ -203,3 +203,11 @@ def test_train_detector_cli_rejects_bad_scale(tmp_path, capsys, scale):
     with pytest.raises(SystemExit) as exc:
         _train_cli(tmp_path, [], "--scale", scale)
     assert exc.value.code == 2 and "argument --scale" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag, value", [("--shrink", "0"), ("--shrink", "nan"), ("--margin", "-0.1"),
+                                         ("--margin", "inf"), ("--max-per-class", "0"), ("--max-per-class", "1.5")])
+def test_train_detector_cli_rejects_bad_sampling_options(tmp_path, capsys, flag, value):
+    with pytest.raises(SystemExit) as exc:
+        _train_cli(tmp_path, [], flag, value)
+    assert exc.value.code == 2 and f"argument {flag}" in capsys.readouterr().err

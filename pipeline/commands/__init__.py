@@ -2,21 +2,44 @@
 from __future__ import annotations
 
 
-def positive_number(unit: str = ""):
-    """An argparse ``type`` for a finite number > 0 (``unit`` names it in the error): a zero,
-    negative or NaN scale or distance would make the command do nothing, silently, or fail deep
-    inside OpenCV."""
+def _finite_number(unit: str, allow_zero: bool):
     import argparse
     import math
 
     suffix = f" ({unit})" if unit else ""
+    bound = "≥ 0" if allow_zero else "> 0"
 
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"'{text}' is not a number{suffix}") from None
-        if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"{text} is not a finite number > 0{suffix}")
+        if not (math.isfinite(value) and (value >= 0 if allow_zero else value > 0)):
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number {bound}{suffix}")
         return value
     return parse
+
+
+def positive_number(unit: str = ""):
+    """An argparse ``type`` for a finite number > 0 (``unit`` names it in the error): a zero,
+    negative or NaN scale or distance would make the command do nothing, silently, or fail deep
+    inside OpenCV."""
+    return _finite_number(unit, allow_zero=False)
+
+
+def non_negative_number(unit: str = ""):
+    """An argparse ``type`` for a finite number ≥ 0 (a margin may be zero)."""
+    return _finite_number(unit, allow_zero=True)
+
+
+def positive_integer(text: str) -> int:
+    """An argparse ``type`` for a whole number > 0."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text} is not a whole number > 0")
+    return value

@@ -5,7 +5,7 @@ import glob
 from pathlib import Path
 
 from ..errors import CitrusmapError
-from . import positive_number
+from . import non_negative_number, positive_integer, positive_number
 
 HELP = "train the fruit-colour (Fisher LDA) detector model from images with boxes or masks"
 DESCRIPTION = (
@@ -27,9 +27,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--prior", default="0.2", help="fruit prior for the threshold, or 'empirical'")
     parser.add_argument("--scale", type=positive_number(), default=1.0,
                         help="resize images by this factor first (as the detector will)")
-    parser.add_argument("--shrink", type=float, default=0.8, help="inscribed-ellipse semi-axis factor for boxes")
-    parser.add_argument("--margin", type=float, default=0.15, help="ignored ring around boxes, fraction of box size")
-    parser.add_argument("--max-per-class", type=int, default=200_000, help="pixel samples per class per image")
+    parser.add_argument("--shrink", type=positive_number(), default=0.8,
+                        help="inscribed-ellipse semi-axis factor for boxes")
+    parser.add_argument("--margin", type=non_negative_number(), default=0.15,
+                        help="ignored ring around boxes, fraction of box size")
+    parser.add_argument("--max-per-class", type=positive_integer, default=200_000,
+                        help="pixel samples per class per image")
     parser.add_argument("--verifier", action="store_true",
                         help="also train a detection verifier (needs --boxes-suffix; pipeline/verify.py)")
     parser.add_argument("--radius-px", default=None, metavar="MIN,MAX",
