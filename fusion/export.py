@@ -104,14 +104,28 @@ def write_ply(path: str | Path, fruits: list[MapFruit]) -> Path:
     return _atomic_write(Path(path), write)
 
 
+def fruit_to_dict(f: MapFruit) -> dict:
+    """One map fruit as JSON-ready data (floats survive JSON exactly): the JSON export's fruit,
+    read back by :func:`fruit_from_dict`."""
+    return {"id": f.id, "position": [float(x) for x in f.position],
+            "covariance": np.asarray(f.covariance, float).tolist(), "sigma": [float(s) for s in f.sigma],
+            "status": f.status, "n_views": int(f.n_views), "first_seen": f.first_seen,
+            "last_seen": f.last_seen, "radius": float(f.radius),
+            "seen_from": np.asarray(f.seen_from, float).tolist()}
+
+
+def fruit_from_dict(d: dict) -> MapFruit:
+    """The map fruit of :func:`fruit_to_dict` (``sigma`` follows from the covariance)."""
+    return MapFruit(id=d["id"], position=np.array(d["position"], float), covariance=np.array(d["covariance"], float),
+                    status=d["status"], n_views=int(d["n_views"]), first_seen=d["first_seen"],
+                    last_seen=d["last_seen"], seen_from=np.array(d["seen_from"], float).reshape(-1, 3),
+                    radius=float(d["radius"]))
+
+
 def map_to_dict(fruits: list[MapFruit], views=None) -> dict:
     """JSON-ready dict: fruits with full covariance, and (optionally) the views' poses."""
     out = {"format": "citrusmap-map/1", "frame": "world", "units": "metres",
-           "fruits": [{"id": f.id, "position": [float(x) for x in f.position],
-                       "covariance": np.asarray(f.covariance, float).tolist(), "sigma": [float(s) for s in f.sigma],
-                       "status": f.status, "n_views": int(f.n_views), "first_seen": f.first_seen,
-                       "last_seen": f.last_seen, "radius": float(f.radius),
-                       "seen_from": np.asarray(f.seen_from, float).tolist()} for f in fruits]}
+           "fruits": [fruit_to_dict(f) for f in fruits]}
     if views is not None:
         out["views"] = [{"index": v.index, "session": v.session, "id": v.view_id,
                          "reported_pose": np.asarray(v.reported_pose).tolist(),

@@ -215,6 +215,10 @@ class _MapChanged(Exception):
     """Another process committed to the map while this view was being fused."""
 
 
+class RigMismatchError(MapStoreError):
+    """The rig given for a session is not the one the map holds for it."""
+
+
 class FusionError(CitrusmapError):
     """A view could not be fused; the map is unchanged (the view's transaction was rolled back)
     and the caller may skip the view."""
@@ -240,8 +244,8 @@ class Mapper:
         if rig is not None and stored is not None and not same_rig(rig, stored):
             # the stored views' observations are re-read through the stored rig; another one would
             # move every fruit already mapped
-            raise MapStoreError(f"{store.path}: the rig given for session '{session}' differs from the one "
-                                f"the map holds for it; a changed calibration is a new session")
+            raise RigMismatchError(f"{store.path}: the rig given for session '{session}' differs from the one "
+                                   f"the map holds for it; a changed calibration is a new session")
         self.rig = rig if rig is not None else stored
         self._models: dict[str, RigModel] = {}
         self._rebuild()
@@ -346,16 +350,13 @@ class Mapper:
         -------
         IngestResult ; ``skipped`` is True (and nothing changed) when the view was already in the map.
         """
-        for _ in range(MAX_INGEST_ATTEMPTS - 1):
+        for _ in range(MAX_INGEST_ATTEMPTS):
             try:
                 return self._ingest_once(view, observations, on_before_commit)
             except _MapChanged:
                 continue  # another process committed first: fused again on the map it left
-        try:
-            return self._ingest_once(view, observations, on_before_commit)
-        except _MapChanged:
-            raise FusionError(f"{self.store.path}: view '{view.id}' not fused: other processes kept writing to "
-                              f"the map ({MAX_INGEST_ATTEMPTS} tries); the map is unchanged by it") from None
+        raise FusionError(f"{self.store.path}: view '{view.id}' not fused: other processes kept writing to "
+                          f"the map ({MAX_INGEST_ATTEMPTS} tries); the map is unchanged by it")
 
     def _sync_with_store(self) -> None:
         """Reload the graph and the fruits when another process has added views since."""

@@ -75,11 +75,11 @@ CREATE TABLE clouds(name TEXT PRIMARY KEY, n INTEGER NOT NULL, points BLOB NOT N
 CREATE TABLE meta(key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
-# Migrations from version v to v+1, applied in order when an older map is opened.
 #: The tables every map has (read from the schema, so the two cannot disagree).
 _SCHEMA_TABLES = tuple(stmt.split("CREATE TABLE", 1)[1].split("(", 1)[0].strip()
                        for stmt in _SCHEMA.split(";") if "CREATE TABLE" in stmt)
 
+# Migrations from version v to v+1, applied in order when an older map is opened.
 _MIGRATIONS: dict[int, str] = {
     # 2: the correlation of an edge-disparity stereo observation's two columns (NULL: independent)
     1: "ALTER TABLE observations ADD COLUMN stereo_rho REAL",
@@ -143,13 +143,13 @@ def _access_problem(path: Path, exc: Exception) -> str:
     text = str(exc)
     if "locked" in text or "busy" in text:
         return "another process has held it locked for 30 s; try again when it is done"
-    side = [p for p in (_wal_path(path), path.with_name(path.name + "-shm")) if p.exists()]
     if path.exists() and not os.access(path, os.W_OK):
         return "the file is read-only"
     if not os.access(path.parent, os.W_OK):
-        return (f"folder {path.parent} is not writable (SQLite keeps the map's -wal and -shm files beside it)")
-    if any(not os.access(p, os.W_OK) for p in side):
-        return f"its file {next(p for p in side if not os.access(p, os.W_OK)).name} is read-only"
+        return f"folder {path.parent} is not writable (SQLite keeps the map's -wal and -shm files beside it)"
+    for side in (_wal_path(path), path.with_name(path.name + "-shm")):
+        if side.exists() and not os.access(side, os.W_OK):
+            return f"its file {side.name} is read-only"
     return text
 
 
@@ -270,8 +270,7 @@ class MapStore:
 
     def _check_schema(self) -> None:
         version = self.db.execute("PRAGMA user_version").fetchone()[0]
-        tables = {r[0] for r in self.db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        if version == 0 and not tables:
+        if version == 0 and not self._tables():
             with self.transaction():
                 for stmt in _SCHEMA.strip().split(";"):
                     if stmt.strip():
@@ -306,14 +305,14 @@ class MapStore:
         try:
             self.db.execute("BEGIN IMMEDIATE")
         except sqlite3.OperationalError as exc:
-            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
+            raise self._cannot_write(exc) from None
         try:
             yield self.db
         except sqlite3.OperationalError as exc:
             self.db.execute("ROLLBACK")
             if "readonly" not in str(exc) and "locked" not in str(exc):
                 raise
-            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
+            raise self._cannot_write(exc) from None
         except BaseException:
             self.db.execute("ROLLBACK")
             raise
@@ -321,7 +320,10 @@ class MapStore:
             self.db.execute("COMMIT")
         except sqlite3.OperationalError as exc:
             self.db.execute("ROLLBACK")
-            raise MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}") from None
+            raise self._cannot_write(exc) from None
+
+    def _cannot_write(self, exc: sqlite3.OperationalError) -> "MapStoreError":
+        return MapStoreError(f"{self.path}: cannot write to the map: {_access_problem(self.path, exc)}")
 
     # -- meta -----------------------------------------------------------------------------
     def get_meta(self, key: str, default: str | None = None) -> str | None:

@@ -208,7 +208,7 @@ def stereo_issues(rig: StereoRig, rms_stereo: float, square: float) -> list[str]
     if not MIN_BASELINE_M <= b <= MAX_BASELINE_M:
         issues.append(f"stereo: baseline {b:.4g} m outside {MIN_BASELINE_M * 1e3:g} mm – {MAX_BASELINE_M:g} m: "
                       f"is --square ({square:g}) in metres?")
-    if not (-rig.R.T @ rig.T)[0] > 0:
+    if not rig.left_T_right[0, 3] > 0:  # the right camera's centre, in the left camera's frame
         issues.append("stereo: the 'right' camera sits to the left of the 'left' one (T_x > 0): --left and "
                       "--right look swapped")
     return issues

@@ -36,8 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import numbers
 import re
 import shutil
 import time
@@ -177,18 +175,10 @@ def check_config(seed, config: DemoConfig) -> None:
     ``citrusmap demo`` checks its flags first (and names them); this guards library callers, so
     that a bad configuration never leaves a manifest behind that blocks the corrected run.
     """
-    from .commands.simulate import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE  # the scan is a simulated session
+    from .commands.simulate import check_numbers  # the scan is a simulated session
 
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise DemoError(f"seed {seed!r}: must be a non-negative integer")
-    for name, most in (("n_fruits", MAX_FRUITS), ("n_views", MAX_VIEWS)):
-        value = getattr(config, name)
-        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)
-                                  or not 1 <= value <= most):
-            raise DemoError(f"DemoConfig.{name} {value!r}: must be an integer from 1 to {most} (or None)")
-    lo, hi = SCALE_RANGE
-    if not (isinstance(config.scale, numbers.Real) and math.isfinite(config.scale) and lo <= config.scale <= hi):
-        raise DemoError(f"DemoConfig.scale {config.scale!r}: must be between {lo:g} and {hi:g}")
+    check_numbers(seed, config.n_fruits, config.n_views, config.scale, DemoError,
+                  names=("seed", "DemoConfig.n_fruits", "DemoConfig.n_views", "DemoConfig.scale"))
 
 
 def segment_files(out: Path) -> list[Path]:

@@ -57,23 +57,6 @@ def reappeared_at_empty_places(fruits, scene, picks, view_index: dict, gate: flo
     return out
 
 
-def fruit_record(f) -> dict:
-    """A map fruit (``fusion.model.MapFruit``) as JSON-able data; floats survive JSON exactly."""
-    return {"id": f.id, "status": f.status, "position": f.position.tolist(), "covariance": f.covariance.tolist(),
-            "n_views": f.n_views, "first_seen": f.first_seen, "last_seen": f.last_seen,
-            "seen_from": f.seen_from.tolist(), "radius": f.radius}
-
-
-def fruit_from_record(d: dict):
-    """The map fruit of :func:`fruit_record`."""
-    from fusion.model import MapFruit
-
-    return MapFruit(id=d["id"], position=np.array(d["position"], float), covariance=np.array(d["covariance"], float),
-                    status=d["status"], n_views=int(d["n_views"]), first_seen=d["first_seen"],
-                    last_seen=d["last_seen"], seen_from=np.array(d["seen_from"], float).reshape(-1, 3),
-                    radius=float(d["radius"]))
-
-
 def pick_view_id(step_no: int) -> str:
     """Id of the view taken of the emptied place after pick step ``step_no``."""
     return f"p{step_no:03d}"
@@ -333,7 +316,9 @@ class DemoRun:
                     log.log_map(store.fruits(include_lost=True))
             self.scan_fruits = store.fruits(include_picked=True, include_lost=True)
             # the whole map as the scan left it: a continued run evaluates the scan from it
-            self.manifest["scan_map"] = [fruit_record(f) for f in self.scan_fruits]
+            from fusion.export import fruit_to_dict
+
+            self.manifest["scan_map"] = [fruit_to_dict(f) for f in self.scan_fruits]
         truth_views = read_truth_views(self.session_dir / "ground_truth_views.csv")
         self.scan_views = scan_views = self.session.views[:self.n_scan]
         # picked fruit count too: a continued run has picked some of the scan's fruit already
@@ -363,9 +348,11 @@ class DemoRun:
         """A continued run: the map after the scan from the manifest (the store has moved on since)
         and the scan's detections perceived again, not logged (the views are in the map and in the
         earlier recording); this invocation's recording starts from the run's present state."""
+        from fusion.export import fruit_from_dict
+
         from .progress import progress
 
-        self.scan_fruits = [fruit_from_record(r) for r in self.manifest["scan_map"]]
+        self.scan_fruits = [fruit_from_dict(r) for r in self.manifest["scan_map"]]
         for view in progress(self.session.views[:self.n_scan], desc="scan detections"):
             self.see(view, 0, record=False)
         scene, log = self.scene, self.log

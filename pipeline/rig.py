@@ -244,14 +244,14 @@ def _check_baseline(T: np.ndarray, path: Path) -> None:
             f"calibration.yaml wants T in metres")
 
 
-def _check_right_of_left(R: np.ndarray, T: np.ndarray, path: Path) -> None:
-    """Raise CalibrationError when the right camera's centre (−Rᵀ·T in the left frame) is not to
-    the right of the left camera (x > 0): the two cameras' images, or K1/K2, are swapped, and
-    every disparity would come out negative."""
-    centre = -np.asarray(R, float).T @ np.asarray(T, float).ravel()
-    if not centre[0] > 0:
+def _check_right_of_left(rig: "StereoRig", path: Path) -> None:
+    """Raise CalibrationError when the right camera's centre (in the left camera's frame:
+    ``rig.left_T_right``'s translation) is not to the right of the left camera (x > 0): the two
+    cameras' images, or K1/K2, are swapped, and every disparity would come out negative."""
+    x = float(rig.left_T_right[0, 3])
+    if not x > 0:
         raise CalibrationError(
-            f"{path}: key 'T' = {np.round(T, 6).tolist()} puts the right camera's centre at x = {centre[0]:.4g} m "
+            f"{path}: key 'T' = {np.round(rig.T, 6).tolist()} puts the right camera's centre at x = {x:.4g} m "
             f"in the left camera's frame, not to its right (x > 0): are left and right swapped?")
 
 
@@ -331,8 +331,9 @@ def load_calibration(path: str | Path) -> StereoRig:
         _check_rotation(R, path)
         T = _read_matrix(fs, "T", path, (3, 1)).ravel()
         _check_baseline(T, path)
-        _check_right_of_left(R, T, path)
-        return StereoRig(left=left, right=right, R=R, T=T)
+        rig = StereoRig(left=left, right=right, R=R, T=T)
+        _check_right_of_left(rig, path)
+        return rig
     finally:
         fs.release()
 

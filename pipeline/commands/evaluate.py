@@ -23,12 +23,12 @@ def add_arguments(parser) -> None:
 def _not_this_sessions_map(db, session) -> str | None:
     """Why the map at ``db`` is not a map of ``session`` (none of its views is one of the
     session's), or None: scores against another session's ground truth mean nothing."""
+    import numpy as np
+
     from fusion.store import MapStore
 
     with MapStore(db, create=False) as store:
         views = store.views()
-    import numpy as np
-
     # view ids repeat across sessions (v000, v001, …); a view is this session's when its pose is too
     poses = {v.id: np.asarray(v.world_T_left, float) for v in session.views}
     if not views or any(v.view_id in poses and np.allclose(v.reported_pose, poses[v.view_id], atol=1e-6)
@@ -41,7 +41,6 @@ def _not_this_sessions_map(db, session) -> str | None:
 
 def run(args) -> int:
     import sys
-
     from pathlib import Path
 
     from ..evaluate import load_and_evaluate, report_markdown, write_plots

@@ -99,10 +99,11 @@ def run(args) -> int:
 def _map_views(args, session, name: str, views, model, config, ingested_ids: list[str]) -> int:
     """Ingest ``views`` into the map file and print what happened; ``ingested_ids`` collects the
     views committed, for the caller to know when one fails."""
+    import os
     import sys
 
-    from fusion.mapper import Mapper
-    from fusion.store import MapStore
+    from fusion.mapper import Mapper, RigMismatchError
+    from fusion.store import MapStore, MapStoreError
     from pipeline.perceive import perceive_view
     from pipeline.progress import progress
 
@@ -111,16 +112,16 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     reasons: dict[str, int] = {}
     methods: dict[str, int] = {}  # which estimator made each observation perception gave fusion
     update_s = []
-    import os
-
-    from fusion.store import MapStoreError
-
     if os.path.exists(args.db) and not os.access(args.db, os.W_OK):  # before any perception runs
         raise MapStoreError(f"{args.db}: the map file is read-only; `citrusmap map` writes to it")
     with MapStore(args.db) as store:
-        _check_session_rig(store, name, session)
+        try:
+            mapper = Mapper(store, session.rig, session=name)
+        except RigMismatchError:  # the stored observations are re-read through the stored rig
+            raise MapStoreError(f"{session.calibration_path}: differs from the calibration the map {store.path} "
+                                f"holds for session '{name}'; map it as another session (--session-name) "
+                                f"or into a new map file") from None
         cloud_covers = _cloud_coverage(store)
-        mapper = Mapper(store, session.rig, session=name)
         stored_poses = {v.view_id: v.reported_pose for v in store.views(name)}
         for view in progress(views, desc="map"):
             if store.has_view(name, view.id):
@@ -193,19 +194,6 @@ def _warn_if_pose_changed(view, stored_pose, db) -> None:
     if dt > 1e-6 or dr > 1e-6:
         print(f"{db}: view '{view.id}' is already in the map with another pose ({dt:.3g} m away); the map "
               f"keeps the pose it was ingested with", file=sys.stderr)
-
-
-def _check_session_rig(store, name: str, session) -> None:
-    """Refuse a session whose calibration is not the one the map holds for that session name: the
-    map re-reads its stored observations through the stored session's rig, and a different one
-    would move every fruit already mapped (a changed calibration is a new session)."""
-    from fusion.store import MapStoreError, same_rig
-
-    stored = store.session_rig(name)
-    if stored is not None and not same_rig(stored, session.rig):
-        raise MapStoreError(f"{session.root / 'calibration.yaml'}: differs from the calibration the map "
-                            f"{store.path} holds for session '{name}'; map it as another session "
-                            f"(--session-name) or into a new map file")
 
 
 def _cloud_coverage(store) -> set[tuple[str, str]]:

@@ -21,8 +21,9 @@ def run(args) -> int:
         unknown = [f for f in args.fruit_ids if f not in known]
         if unknown:
             raise MapStoreError(f"{args.db}: no fruit {', '.join(repr(u) for u in unknown)} in the map; nothing marked")
-        newly = [fid for fid in dict.fromkeys(args.fruit_ids) if store.mark_picked(fid)]
-    already = [fid for fid in dict.fromkeys(args.fruit_ids) if fid not in newly]
+        ids = list(dict.fromkeys(args.fruit_ids))  # each once, in the order given
+        newly = [fid for fid in ids if store.mark_picked(fid)]
+    already = [fid for fid in ids if fid not in newly]
     if newly:
         print(f"{args.db}: marked picked " + ", ".join(newly))
     if already:

@@ -36,21 +36,28 @@ def add_arguments(parser) -> None:
                         help="write into a non-empty folder, replacing a previous simulated session there")
 
 
-def check_numbers(seed: int, fruits: int | None, views: int | None, scale: float | None, error) -> None:
-    """Raise ``error`` naming the flag of the first number out of its range (None: not given).
+def check_numbers(seed, fruits, views, scale, error, names=("--seed", "--fruits", "--views", "--scale")) -> None:
+    """Raise ``error`` naming (by ``names``) the first number out of its range (None: not given).
 
-    Shared with ``citrusmap demo``, whose scan is a simulated session.
+    Shared with ``citrusmap demo`` (its flags) and :func:`pipeline.demo.check_config` (the
+    ``DemoConfig`` fields of library callers), whose scan is a simulated session.
     """
-    if seed < 0:
-        raise error(f"--seed {seed}: must be a non-negative integer")
-    for flag, value, most in (("--fruits", fruits, MAX_FRUITS), ("--views", views, MAX_VIEWS)):
-        if value is not None and value < 1:
-            raise error(f"{flag} {value}: must be a positive integer")
+    import math
+    import numbers
+
+    def integer(value):
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+    if not integer(seed) or seed < 0:
+        raise error(f"{names[0]} {seed!r}: must be a non-negative integer")
+    for name, value, most in ((names[1], fruits, MAX_FRUITS), (names[2], views, MAX_VIEWS)):
+        if value is not None and (not integer(value) or value < 1):
+            raise error(f"{name} {value!r}: must be a positive integer")
         if value is not None and value > most:
-            raise error(f"{flag} {value}: must be at most {most}")
+            raise error(f"{name} {value!r}: must be at most {most}")
     lo, hi = SCALE_RANGE
-    if scale is not None and not (lo <= scale <= hi):  # also refuses nan
-        raise error(f"--scale {scale}: must be between {lo:g} and {hi:g}")
+    if scale is not None and not (isinstance(scale, numbers.Real) and math.isfinite(scale) and lo <= scale <= hi):
+        raise error(f"{names[3]} {scale!r}: must be between {lo:g} and {hi:g}")
 
 
 def run(args) -> int:
