@@ -610,6 +610,8 @@ def training_pixels(images_bgr, boxes=None, masks=None, scale: float = 1.0, shri
     """
     if (boxes is None) == (masks is None):
         raise CitrusmapError("training needs either boxes or masks for every image")
+    if not (isinstance(scale, (int, float, np.number)) and np.isfinite(scale) and scale > 0):
+        raise CitrusmapError(f"training scale {scale!r}: must be a positive number")
     rng = np.random.default_rng(seed)
     fruit, background = [], []
     for i, img in enumerate(images_bgr):

@@ -80,6 +80,9 @@ def test_train_from_mask_and_boxes():
     assert np.mean(seg == (mask > 0)) > 0.98
     with pytest.raises(CitrusmapError):
         training_pixels([img])
+    for bad in (0, -1.0, float("nan")):  # OpenCV's resize would fail with its own assertion
+        with pytest.raises(CitrusmapError, match="scale"):
+            training_pixels([img], boxes=[boxes], scale=bad)
 
 
 def test_model_round_trip(tmp_path):
