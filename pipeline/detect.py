@@ -826,6 +826,20 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
     return detections
 
 
+def _dilated_at(image: np.ndarray, kernel: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``cv2.dilate(image, kernel)[y, x] > 0`` at the points ``xy`` (N, 2) int only (a square
+    kernel of odd size, anchored at its centre), dilating just their box: a contour's few
+    hundred points cost much less than the whole image.  Exact: the box reaches the kernel's
+    radius beyond every point, so no point's neighbourhood crosses its edge (the image's own
+    edge is treated as cv2.dilate treats it)."""
+    r = kernel.shape[0] // 2
+    h, w = image.shape[:2]
+    x0, y0 = max(0, int(xy[:, 0].min()) - r), max(0, int(xy[:, 1].min()) - r)
+    x1, y1 = min(w, int(xy[:, 0].max()) + r + 1), min(h, int(xy[:, 1].max()) + r + 1)
+    grown = cv2.dilate(np.ascontiguousarray(image[y0:y1, x0:x1]), kernel)
+    return grown[xy[:, 1] - y0, xy[:, 0] - x0] > 0
+
+
 def _off_border(pts: np.ndarray, shape) -> np.ndarray:
     """(M,) bool: contour points (M, 2) not on the image border (the border is no silhouette)."""
     h, w = shape[:2]
@@ -883,13 +897,13 @@ def _residual_detections(mask, detections, px_scale, radius_range, camera, undis
     contours, _ = cv2.findContours(left_over, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     outline = cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8)))  # the blob's own outline
     # the opening pulls the left-over contour up to ``ro`` px in from the outline
-    near_outline = cv2.dilate(outline, _disc(ro + 1)) > 0
+    near_disc = _disc(ro + 1)
     out: list[Detection] = []
     for cnt in contours:
         if len(cnt) < 12 or cv2.contourArea(cnt) < config.residual_min_area_frac * np.pi * r_min ** 2:
             continue
         pts = cnt.reshape(-1, 2).astype(float)
-        usable = near_outline[cnt[:, 0, 1], cnt[:, 0, 0]] & _off_border(pts, mask.shape)
+        usable = _dilated_at(outline, near_disc, cnt.reshape(-1, 2)) & _off_border(pts, mask.shape)
         for det in _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
                                        camera_name, whole_first=False,
                                        min_coverage=config.residual_min_coverage,

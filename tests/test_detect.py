@@ -302,3 +302,15 @@ def test_region_green_red_bound_drops_a_yellow_leaf(synthetic_model):
     assert "region_max_green_red" not in synthetic_model.to_dict()
     with pytest.raises(Exception, match="region_max_green_red"):
         LDAModel.from_dict(dict(d, region_max_green_red=-1), "m.json")
+
+
+def test_dilation_at_points_matches_whole_image_dilation():
+    # the residual pass samples the dilated outline at contour points only (pipeline.detect)
+    from pipeline.detect import _dilated_at, _disc
+    rng = np.random.default_rng(5)
+    img = (rng.random((60, 80)) > 0.97).astype(np.uint8) * 255
+    for r in (1, 3, 7):
+        full = cv2.dilate(img, _disc(r)) > 0
+        for _ in range(20):  # point sets anywhere, the image's edges included
+            xy = np.column_stack([rng.integers(0, 80, 30), rng.integers(0, 60, 30)])
+            assert np.array_equal(_dilated_at(img, _disc(r), xy), full[xy[:, 1], xy[:, 0]])
