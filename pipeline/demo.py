@@ -175,7 +175,7 @@ def check_config(seed, config: DemoConfig) -> None:
     ``citrusmap demo`` checks its flags first (and names them); this guards library callers, so
     that a bad configuration never leaves a manifest behind that blocks the corrected run.
     """
-    from .commands.simulate import check_numbers  # the scan is a simulated session
+    from .sim import check_numbers  # the scan is a simulated session
 
     check_numbers(seed, config.n_fruits, config.n_views, config.scale, DemoError,
                   names=("seed", "DemoConfig.n_fruits", "DemoConfig.n_views", "DemoConfig.scale"))

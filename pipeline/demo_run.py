@@ -210,6 +210,7 @@ class DemoRun:
     def simulate_scan(self) -> None:
         """Render the scan (unless there is one), then replay the steps already done (a continued
         run): the scene as it is now."""
+        from .sim.scenarios import shortfall_warning
         from .sim.writer import scenario_of_session, simulate_session
 
         config = self.config
@@ -222,6 +223,9 @@ class DemoRun:
             with self.phases("simulate scan"):
                 simulate_session(config.scenario, self.seed, self.session_dir, **overrides)
         self.spec = scenario_of_session(self.session_dir)
+        shortfall = shortfall_warning(self.spec)
+        if shortfall:  # a crowded canopy holds fewer fruit than --fruits asked for
+            self.echo(f"warning: {shortfall}")
         self.scene = self.spec.scene
         self.n_scan = len(self.spec.view_ids)
         self.truth0 = list(self.spec.ground_truth)

@@ -5,6 +5,7 @@ Definitions: see :data:`DEFINITIONS` (the report prints them).
 from __future__ import annotations
 
 import csv
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -455,9 +456,20 @@ def write_plots(ev: Evaluation, out_dir: str | Path, prefix: str = "report-", tr
     return files
 
 
-def load_and_evaluate(session_root: str | Path, db: str | Path, gate: float = DEFAULT_GATE_M,
-                      statuses=("confirmed", "tentative")):
-    """Open a session and a map store and evaluate; returns (evaluation, session, fruits, truth)."""
+@contextmanager
+def open_inputs(session_root: str | Path, db: str | Path):
+    """Load a session and its ground truth and open the map store ``db`` read-only.
+
+    A context manager yielding ``(session, truth, store)``: the :class:`fusion.store.MapStore`
+    is opened once, with ``create=False`` (an absent map is an error, not a new map), and closed
+    on exit, so a caller can read both the fruit and the views from the one connection.
+
+    Raises
+    ------
+    EvaluationError
+        The session has no ground_truth.csv, or ``db`` is not a file (checked in this order,
+        after the session itself).
+    """
     from fusion.store import MapStore
     from .session import load_session
 
@@ -468,14 +480,22 @@ def load_and_evaluate(session_root: str | Path, db: str | Path, gate: float = DE
     db = Path(db)
     if not db.is_file():
         raise EvaluationError(f"{db}: map database not found")
-    store = MapStore(db, create=False)
-    try:
-        fruits = list(store.fruits())
-    finally:
-        close = getattr(store, "close", None)
-        if close:
-            close()
+    with MapStore(db, create=False) as store:
+        yield session, truth, store
+
+
+def evaluate_session_map(session, truth, fruits, gate: float = DEFAULT_GATE_M,
+                         statuses=("confirmed", "tentative")) -> Evaluation:
+    """:func:`evaluate_map` of ``fruits`` against a loaded session's ``truth``, with its
+    ``ground_truth_views.csv`` when the session has one."""
     tv_path = session.root / "ground_truth_views.csv"
     truth_views = read_truth_views(tv_path) if tv_path.exists() else None
-    ev = evaluate_map(fruits, truth, session.views, session.rig, truth_views, statuses, gate)
-    return ev, session, fruits, truth
+    return evaluate_map(fruits, truth, session.views, session.rig, truth_views, statuses, gate)
+
+
+def load_and_evaluate(session_root: str | Path, db: str | Path, gate: float = DEFAULT_GATE_M,
+                      statuses=("confirmed", "tentative")):
+    """Open a session and a map store and evaluate; returns (evaluation, session, fruits, truth)."""
+    with open_inputs(session_root, db) as (session, truth, store):
+        fruits = list(store.fruits())
+    return evaluate_session_map(session, truth, fruits, gate, statuses), session, fruits, truth

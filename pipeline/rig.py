@@ -17,8 +17,8 @@ from .errors import CitrusmapError
 from .frames import invert_transform, make_transform
 
 VALID_DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
-# |K[1,0]|, |K[2,0]|, |K[2,1]|, |K[2,2] - 1| above this are not a pinhole camera matrix; below it
-# they are round-off of a file written with few digits
+# |K[1,0]|, |K[2,0]|, |K[2,1]|, |K[2,2] - 1| (and |K[0,1]| / fx) above this are not a zero-skew
+# pinhole camera matrix; below it they are round-off of a file written with few digits
 CAMERA_MATRIX_TOL = 1e-6
 # max |R·Rᵀ - I| of a rotation read from a file (OpenCV writes 17 digits; hand-typed files fewer)
 ROTATION_TOL = 1e-5
@@ -194,12 +194,19 @@ def _read_distortion(fs, key, path, optional=False):
     return D
 
 
-def _check_camera_matrix(K: np.ndarray, key: str, path: Path) -> None:
-    """Raise CalibrationError unless ``K`` is a pinhole camera matrix.
+def _check_camera_matrix(K: np.ndarray, key: str, path: Path, width: int, height: int) -> None:
+    """Raise CalibrationError unless ``K`` is a zero-skew pinhole camera matrix of a
+    ``width`` × ``height`` image.
 
-    That is ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0 and a finite principal
-    point: a negative or zero focal length mirrors or collapses the image and every range
-    computed from it, without any error further down.
+    That is ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` with fx, fy > 0 and the principal point
+    (cx, cy) inside the image, [0, width] × [0, height] pixels: a negative or zero focal length
+    mirrors or collapses the image and every range computed from it, and a principal point off
+    the image is a K of another image size (or a placeholder), without any error further down.
+    Skew must be zero (as ``cv2.calibrateCamera`` writes it): :meth:`Camera.rays`,
+    :meth:`Camera.back_project` and the map's visibility prediction
+    (``fusion.associate.predicted_visible``) use only fx, fy, cx, cy, while
+    OpenCV's projection and undistortion use all of K, so a skewed K would be applied
+    inconsistently.
     """
     def bad(what):
         return CalibrationError(f"{path}: key '{key}' is not a camera matrix: {what}")
@@ -212,8 +219,16 @@ def _check_camera_matrix(K: np.ndarray, key: str, path: Path) -> None:
             raise bad(f"{key}[{i},{j}] = {K[i, j]:g}, must be 0")
     if abs(K[2, 2] - 1.0) > CAMERA_MATRIX_TOL:
         raise bad(f"{key}[2,2] = {K[2, 2]:g}, must be 1")
+    if abs(K[0, 1]) > CAMERA_MATRIX_TOL * K[0, 0]:
+        raise bad(f"skew {key}[0,1] = {K[0, 1]:g}, must be 0: the pipeline assumes zero skew "
+                  f"(as OpenCV's calibrateCamera produces)")
+    cx, cy = K[0, 2], K[1, 2]
     if not np.all(np.isfinite(K[:2, 2])):
-        raise bad(f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) is not finite")
+        raise bad(f"principal point ({cx:g}, {cy:g}) is not finite")
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise bad(f"principal point (cx, cy) = ({key}[0,2], {key}[1,2]) = ({cx:g}, {cy:g}) lies outside "
+                  f"the {width}×{height} image (image_width × image_height): cx must be in [0, {width}] "
+                  f"and cy in [0, {height}] pixels")
 
 
 def _check_rotation(R: np.ndarray, path: Path) -> None:
@@ -320,12 +335,12 @@ def load_calibration(path: str | Path) -> StereoRig:
         _check_has_calibration_keys(fs, path)
         w, h = _read_size(fs, "image_width", path), _read_size(fs, "image_height", path)
         K1 = _read_matrix(fs, "K1", path, (3, 3))
-        _check_camera_matrix(K1, "K1", path)
+        _check_camera_matrix(K1, "K1", path, w, h)
         left = Camera(K1, _read_distortion(fs, "D1", path), w, h)
         K2 = _read_matrix(fs, "K2", path, (3, 3), optional=True)
         if K2 is None:
             return StereoRig(left=left, right=None)
-        _check_camera_matrix(K2, "K2", path)
+        _check_camera_matrix(K2, "K2", path, w, h)
         right = Camera(K2, _read_distortion(fs, "D2", path), w, h)
         R = _read_matrix(fs, "R", path, (3, 3))
         _check_rotation(R, path)

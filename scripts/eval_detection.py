@@ -155,12 +155,41 @@ if __name__ == "__main__":
 # simulated sessions (ground truth from the simulator's ground_truth_views.csv)
 # --------------------------------------------------------------------------------------------
 
+def ellipse_disc_iou(det, u: float, v: float, r: float) -> float:
+    """IoU of a detection's ellipse (raw centre, semi-axes, angle; pixels) with the disc of radius
+    ``r`` about (u, v), both drawn on a 4× finer grid around them."""
+    a, b = (float(x) for x in det.semi_axes)
+    cx, cy = (float(x) for x in det.raw_centroid)
+    if not (np.isfinite(cx + cy + a + b) and a > 0 and b > 0 and r > 0):
+        return 0.0
+    if np.hypot(cx - u, cy - v) >= a + r:
+        return 0.0
+    x0, y0 = min(cx - a, u - r) - 1, min(cy - a, v - r) - 1
+    w, h = max(cx + a, u + r) + 1 - x0, max(cy + a, v + r) + 1 - y0
+    s = 4.0
+    shape = (int(np.ceil(h * s)) + 1, int(np.ceil(w * s)) + 1)
+    e_img, c_img = np.zeros(shape, np.uint8), np.zeros(shape, np.uint8)
+    sh = 4  # cv2's fixed-point shift: sub-pixel centres and axes
+    q = s * 2 ** sh
+    cv2.ellipse(e_img, (round((cx - x0) * q), round((cy - y0) * q)), (round(a * q), round(b * q)),
+                float(np.degrees(det.angle)), 0, 360, 1, -1, cv2.LINE_8, sh)
+    cv2.circle(c_img, (round((u - x0) * q), round((v - y0) * q)), round(r * q), 1, -1, cv2.LINE_8, sh)
+    inter = np.count_nonzero(e_img & c_img)
+    union = np.count_nonzero(e_img | c_img)
+    return inter / union if union else 0.0
+
+
 def evaluate_session(session_dir, model, config: DetectorConfig | None = None, min_visible: float = 0.5,
-                     cameras=("left", "right"), verbose: bool = True):
+                     cameras=("left", "right"), verbose: bool = True, match: str = "centre",
+                     min_iou: float = 0.3):
     """Detection recall/precision on a simulated session and the share of touching fruit split.
 
-    A detection matches a fruit (Hungarian on centre distance) when its raw centre lies
-    within half the fruit's image radius (r = √(full_px/π)) of the fruit's projected centre.
+    With ``match='centre'`` (the default, strict: what a 3D estimate needs) a detection matches a
+    fruit (Hungarian on centre distance) when its raw centre lies within half the fruit's image
+    radius (r = √(full_px/π)) of the fruit's projected centre (for two equal discs that is an IoU
+    of about 0.52).  With ``match='iou'`` it is the criterion the Seville photos are scored by
+    (Hungarian on 1 − IoU, a match when IoU ≥ ``min_iou``), with the fruit's whole image disc
+    (hidden parts included) against the detection's ellipse.
     Recall counts fruit at least ``min_visible`` visible; precision counts detections matched
     to any fruit with ≥ 5 % visible as right, detections matched only to fruit between 5 % and
     ``min_visible`` visible are left out, the rest are false. Two fruits (both ≥ ``min_visible``)
@@ -170,6 +199,9 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
     Returns a dict of counts and rates.
     """
     import csv
+
+    if match not in ("centre", "iou"):
+        raise ValueError(f"match {match!r}: must be 'centre' or 'iou'")
 
     from pipeline.session import load_session
 
@@ -194,7 +226,12 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
             gt = np.array([t for t in truth.get((view.id, cam_name), []) if t[2] >= 0.05]).reshape(-1, 4)
             det_uv = np.array([d.raw_centroid for d in dets]).reshape(-1, 2)
             matched_gt = {}
-            if len(gt) and len(dets):
+            if len(gt) and len(dets) and match == "iou":
+                iou = np.array([[ellipse_disc_iou(d, *g[:2], g[3]) for g in gt] for d in dets])
+                cost = np.where(iou >= min_iou, 1.0 - iou, 1e6)
+                ri, ci = linear_sum_assignment(cost)
+                matched_gt = {int(j): int(i) for i, j in zip(ri, ci) if cost[i, j] < 1e6}
+            elif len(gt) and len(dets):
                 dist = np.hypot(det_uv[:, None, 0] - gt[None, :, 0], det_uv[:, None, 1] - gt[None, :, 1])
                 cost = np.where(dist < 0.5 * gt[None, :, 3], dist, 1e6)
                 ri, ci = linear_sum_assignment(cost)

@@ -143,3 +143,17 @@ def test_cached_sessions_are_keyed_by_the_simulator_source(tmp_path, monkeypatch
     second = perception_eval.session_dir("exp4", 1)
     assert second != first and len(made) == 2
     assert second.parent.parent == first.parent.parent == tmp_path / "cache"
+
+
+def test_ellipse_disc_iou_against_the_closed_form():
+    # two equal discs of radius R, centres d apart: IoU = A / (2πR² − A), A the lens area
+    from eval_detection import ellipse_disc_iou
+    R = 30.0
+    for d in (0.0, 15.0, 22.5, 45.0, 61.0):
+        det = SimpleNamespace(semi_axes=np.array([R, R]), raw_centroid=np.array([200.0 + d, 100.0]), angle=0.3)
+        lens = 2 * R * R * np.arccos(min(1.0, d / (2 * R))) - 0.5 * d * np.sqrt(max(0.0, 4 * R * R - d * d))
+        expected = lens / (2 * np.pi * R * R - lens)
+        assert abs(ellipse_disc_iou(det, 200.0, 100.0, R) - expected) < 0.02
+    # an ellipse 2:1 inside its circumscribed disc: IoU = b / a
+    det = SimpleNamespace(semi_axes=np.array([40.0, 20.0]), raw_centroid=np.array([50.0, 60.0]), angle=1.0)
+    assert abs(ellipse_disc_iou(det, 50.0, 60.0, 40.0) - 0.5) < 0.02

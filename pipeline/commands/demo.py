@@ -15,7 +15,7 @@ DESCRIPTION = (
 
 def add_arguments(parser) -> None:
     from ..demo import DEFAULT_SEED
-    from .simulate import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE
+    from ..sim import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE
 
     parser.add_argument("--out", default="out", help="output folder")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="simulator seed (0 or more)")
@@ -36,7 +36,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from ..demo import DemoConfig, DemoError, run_demo
-    from .simulate import check_numbers
+    from ..sim import check_numbers
 
     # before anything is written: a rejected run must leave no manifest to block the next one
     check_numbers(args.seed, args.fruits, args.views, args.scale, DemoError)

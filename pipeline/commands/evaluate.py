@@ -20,15 +20,20 @@ def add_arguments(parser) -> None:
                         help="evaluate confirmed fruit only (default: confirmed and tentative)")
 
 
-def _not_this_sessions_map(db, session) -> str | None:
+def _not_this_sessions_map(db, session, views=None) -> str | None:
     """Why the map at ``db`` is not a map of ``session`` (none of its views is one of the
-    session's), or None: scores against another session's ground truth mean nothing."""
+    session's), or None: scores against another session's ground truth mean nothing.
+
+    ``views`` are the map's views (``MapStore.views()``) when the caller has the map open;
+    None reads them from ``db``.
+    """
     import numpy as np
 
-    from fusion.store import MapStore
+    if views is None:
+        from fusion.store import MapStore
 
-    with MapStore(db, create=False) as store:
-        views = store.views()
+        with MapStore(db, create=False) as store:
+            views = store.views()
     # view ids repeat across sessions (v000, v001, …); a view is this session's when its pose is too
     poses = {v.id: np.asarray(v.world_T_left, float) for v in session.views}
     if not views or any(v.view_id in poses and np.allclose(v.reported_pose, poses[v.view_id], atol=1e-6)
@@ -43,15 +48,18 @@ def run(args) -> int:
     import sys
     from pathlib import Path
 
-    from ..evaluate import load_and_evaluate, report_markdown, write_plots
+    from ..evaluate import evaluate_session_map, open_inputs, report_markdown, write_plots
 
     statuses = ("confirmed",) if args.confirmed_only else ("confirmed", "tentative")
-    ev, session, fruits, truth = load_and_evaluate(args.session, args.db, args.gate, statuses)
+    with open_inputs(args.session, args.db) as (session, truth, store):  # one read-only open for both
+        fruits = list(store.fruits())
+        map_views = store.views()
+    ev = evaluate_session_map(session, truth, fruits, args.gate, statuses)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(ev, out, prefix="", truth=truth, fruits=[f for f in fruits if f.status in statuses])
     text = report_markdown(ev, title=f"Map evaluation: {Path(args.db).name} vs {session.root.name}", plots=plots)
-    foreign = _not_this_sessions_map(args.db, session)
+    foreign = _not_this_sessions_map(args.db, session, map_views)
     if foreign:
         print(f"warning: {foreign}", file=sys.stderr)
         text = text.replace("\n", f"\n\n**Warning**: {foreign}\n", 1)

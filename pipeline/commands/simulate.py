@@ -1,6 +1,9 @@
 """``citrusmap simulate``: render a scenario into a session folder with ground truth."""
 from __future__ import annotations
 
+# the limits only: the rest of the simulator (NumPy, OpenCV) is imported in run()
+from ..sim import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE, check_numbers
+
 HELP = "render a simulated scenario (thesis experiments or a canopy) into a session folder"
 DESCRIPTION = (
     "Render a simulated scene through the thesis's stereo rig (or a mono variant) and write a "
@@ -12,12 +15,6 @@ DESCRIPTION = (
     "The same scenario and seed always give the same files.")
 
 SCENARIO_NAMES = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono")
-# Upper bounds (also `citrusmap demo`'s), or a typo runs for hours before printing anything.
-# Placing the canopy's fruit grows about quadratically (500 fruit: 9 s, 1000: 68 s, here); the
-# canopy stretches 10 cm per view and every view is rendered (200 views: about 6 s each).
-MAX_FRUITS = 500
-MAX_VIEWS = 200
-SCALE_RANGE = (0.05, 4.0)  # below: a few pixels per fruit; above: 2560x1920 images
 
 
 def add_arguments(parser) -> None:
@@ -36,35 +33,12 @@ def add_arguments(parser) -> None:
                         help="write into a non-empty folder, replacing a previous simulated session there")
 
 
-def check_numbers(seed, fruits, views, scale, error, names=("--seed", "--fruits", "--views", "--scale")) -> None:
-    """Raise ``error`` naming (by ``names``) the first number out of its range (None: not given).
-
-    Shared with ``citrusmap demo`` (its flags) and :func:`pipeline.demo.check_config` (the
-    ``DemoConfig`` fields of library callers), whose scan is a simulated session.
-    """
-    import math
-    import numbers
-
-    def integer(value):
-        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-    if not integer(seed) or seed < 0:
-        raise error(f"{names[0]} {seed!r}: must be a non-negative integer")
-    for name, value, most in ((names[1], fruits, MAX_FRUITS), (names[2], views, MAX_VIEWS)):
-        if value is not None and (not integer(value) or value < 1):
-            raise error(f"{name} {value!r}: must be a positive integer")
-        if value is not None and value > most:
-            raise error(f"{name} {value!r}: must be at most {most}")
-    lo, hi = SCALE_RANGE
-    if scale is not None and not (isinstance(scale, numbers.Real) and math.isfinite(scale) and lo <= scale <= hi):
-        raise error(f"{names[3]} {scale!r}: must be between {lo:g} and {hi:g}")
-
-
 def run(args) -> int:
+    import sys
     import time
     from pathlib import Path
 
-    from ..sim import SimulationError, build_scenario, describe, write_scenario
+    from ..sim import SimulationError, build_scenario, describe, shortfall_warning, write_scenario
 
     check_numbers(args.seed, args.fruits, args.views, args.scale, SimulationError)
     if args.fruits is not None and not args.scenario.startswith("canopy"):
@@ -74,6 +48,9 @@ def run(args) -> int:
     spec = build_scenario(args.scenario, args.seed, n_fruits=args.fruits, n_views=args.views,
                           image_format=args.format, scale=args.scale)
     print(describe(spec))
+    shortfall = shortfall_warning(spec)
+    if shortfall:  # the session holds fewer fruit than asked for: say so where it cannot be missed
+        print(f"warning: {shortfall}", file=sys.stderr)
     root = write_scenario(spec, out, overwrite=args.overwrite)
     print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
     return 0

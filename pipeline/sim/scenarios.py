@@ -25,6 +25,7 @@ SCENARIOS = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono")
 DEFAULT_SEMI_AXES = (0.0445, 0.0375)  # a = b (equatorial), c (polar), metres
 DEFAULT_SIZE_SIGMA = 0.0015  # metres
 THESIS_POSE_SIGMA = PoseSigma(t=0.003, r=math.radians(0.1))
+CANOPY_FRUITS = 32  # fruit of a canopy scenario without option 'n_fruits'
 
 
 class SimulationError(CitrusmapError):
@@ -47,6 +48,10 @@ class ScenarioSpec:
     pose_sigma : 1-σ of the reported poses, or None (poses exact).
     ground_truth : fruits (or block corners ``c0..c3``, without semi-axes).
     image_format : ``png`` (default, lossless) or ``jpg``.
+    overrides : the options the scenario was built with.
+    n_fruits_requested : the fruit a canopy scenario was asked for (None for the others).  A
+        crowded crown can hold fewer without overlap: ``len(scene.fruits)`` were placed, and
+        :attr:`fruit_shortfall` and :func:`shortfall_warning` say how many are missing.
     """
 
     name: str
@@ -60,6 +65,14 @@ class ScenarioSpec:
     ground_truth: list[GroundTruthFruit]
     image_format: str = "png"
     overrides: dict = field(default_factory=dict)
+    n_fruits_requested: int | None = None
+
+    @property
+    def fruit_shortfall(self) -> int:
+        """Fruit asked for that found no room without overlap (0: all placed, or not a canopy)."""
+        if self.n_fruits_requested is None:
+            return 0
+        return max(0, self.n_fruits_requested - len(self.scene.fruits))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -290,7 +303,7 @@ def _canopy(rng, o):
     shade them; fruit at the ends of the scan are seen by one camera only.
     """
     n_views = o.get("n_views", 8)
-    n_fruits = o.get("n_fruits", 32)
+    n_fruits = o.get("n_fruits", CANOPY_FRUITS)
     h, step = 1.2, 0.10
     xs = (np.arange(n_views) - (n_views - 1) / 2) * step
     grow = max(1.0, (n_fruits / 40) ** (1 / 3))
@@ -307,7 +320,7 @@ def _canopy(rng, o):
         return all(np.linalg.norm(c - f.center) > r + f.semi_axes.max() + 0.004
                    for f in fruits if f.id not in ignore)
 
-    for size in sizes:
+    for size in sizes:  # a cluster that finds no room in 200 tries is left out: see fruit_shortfall
         for _attempt in range(200):
             c0 = np.array([rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi), h + rng.uniform(-z_half, z_half)])
             group = [make_fruit(f"f{len(fruits):02d}", c0, rng, o["semi_axes"], o["size_sigma"])]
@@ -432,18 +445,34 @@ def build_scenario(name: str, seed: int = 0, **overrides) -> ScenarioSpec:
         sigma = PoseSigma(float(sigma[0]), float(sigma[1]))
     pose_rng = np.random.default_rng([seed, 1])  # separate stream: same scene whatever the sigma
     reported = [perturb_pose(p, sigma, pose_rng) if sigma is not None else p.copy() for p in poses]
+    requested = int(o.get("n_fruits", CANOPY_FRUITS)) if name.startswith("canopy") else None
     return ScenarioSpec(name, seed, scene, rig, [f"v{i:03d}" for i in range(len(poses))], poses, reported,
-                        sigma, gt, fmt, o_passed)
+                        sigma, gt, fmt, o_passed, requested)
+
+
+def shortfall_warning(spec: ScenarioSpec) -> str | None:
+    """``'canopy: placed 491 of 500 fruit (no room for 9 more without overlap)'`` when a canopy
+    holds fewer fruit than asked for, else None."""
+    missing = spec.fruit_shortfall
+    if not missing:
+        return None
+    return (f"{spec.name}: placed {len(spec.scene.fruits)} of {spec.n_fruits_requested} fruit "
+            f"(no room for {missing} more without overlap)")
 
 
 def describe(spec: ScenarioSpec) -> str:
-    """One line: what the scenario holds."""
+    """One line: what the scenario holds (and, for a crowded canopy, how many fruit found no room)."""
     s = spec.scene
     cams = "stereo" if spec.rig.right is not None else "mono"
+    fruits = f"{len(s.fruits)} fruits"
+    if spec.fruit_shortfall:
+        fruits = (f"{len(s.fruits)} of {spec.n_fruits_requested} fruits "
+                  f"(no room for {spec.fruit_shortfall} more without overlap)")
     return (f"{spec.name} seed {spec.seed}: {len(spec.view_ids)} views ({cams}, {spec.rig.left.width}×"
-            f"{spec.rig.left.height}), {len(s.fruits)} fruits, {len(s.leaves)} leaves, {len(s.branches)} branches"
+            f"{spec.rig.left.height}), {fruits}, {len(s.leaves)} leaves, {len(s.branches)} branches"
             + (", block" if s.block is not None else ""))
 
 
-__all__ = ["SCENARIOS", "ScenarioSpec", "SimulationError", "build_scenario", "describe", "make_fruit",
-           "make_leaf", "perturb_pose", "scaled_rig", "mono_rig", "THESIS_POSE_SIGMA"]
+__all__ = ["SCENARIOS", "ScenarioSpec", "SimulationError", "build_scenario", "describe", "shortfall_warning",
+           "make_fruit", "make_leaf", "perturb_pose", "scaled_rig", "mono_rig", "THESIS_POSE_SIGMA",
+           "CANOPY_FRUITS"]
