@@ -181,7 +181,7 @@ def ellipse_disc_iou(det, u: float, v: float, r: float) -> float:
 
 def evaluate_session(session_dir, model, config: DetectorConfig | None = None, min_visible: float = 0.5,
                      cameras=("left", "right"), verbose: bool = True, match: str = "centre",
-                     min_iou: float = 0.3):
+                     min_iou: float = 0.3, touching: str = "image"):
     """Detection recall/precision on a simulated session and the share of touching fruit split.
 
     With ``match='centre'`` (the default, strict: what a 3D estimate needs) a detection matches a
@@ -190,6 +190,11 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
     of about 0.52).  With ``match='iou'`` it is the criterion the Seville photos are scored by
     (Hungarian on 1 − IoU, a match when IoU ≥ ``min_iou``), with the fruit's whole image disc
     (hidden parts included) against the detection's ellipse.
+
+    With ``touching='image'`` (the default) two fruit touch when their image discs nearly
+    overlap, which includes a fruit seen behind another one further back.  With ``'3d'`` they
+    touch in the scene: centres closer than 1.1 × the sum of their equatorial semi-axes
+    (``ground_truth.csv``), the simulator's clusters.
     Recall counts fruit at least ``min_visible`` visible; precision counts detections matched
     to any fruit with ≥ 5 % visible as right, detections matched only to fruit between 5 % and
     ``min_visible`` visible are left out, the rest are false. Two fruits (both ≥ ``min_visible``)
@@ -202,16 +207,21 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
 
     if match not in ("centre", "iou"):
         raise ValueError(f"match {match!r}: must be 'centre' or 'iou'")
+    if touching not in ("image", "3d"):
+        raise ValueError(f"touching {touching!r}: must be 'image' or '3d'")
 
     from pipeline.session import load_session
 
     session_dir = Path(session_dir)
     session = load_session(session_dir)
     rows = list(csv.DictReader(open(session_dir / "ground_truth_views.csv", newline="")))
+    scene = {f.id: f for f in session.ground_truth()} if touching == "3d" else {}
     truth: dict = {}
+    names: dict = {}
     for r in rows:
         truth.setdefault((r["view"], r["camera"]), []).append(
             (float(r["u"]), float(r["v"]), float(r["visible_fraction"]), np.sqrt(int(r["full_px"]) / np.pi)))
+        names.setdefault((r["view"], r["camera"]), []).append(r["fruit"])
     c = dict(fruit=0, found=0, dets=0, right=0, wrong=0, pairs=0, split=0, seconds=0.0, images=0)
     for view in session.views:
         for cam_name in cameras:
@@ -223,7 +233,9 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
             dets = detect_fruits(img, cam, model, config, camera_name=cam_name)
             c["seconds"] += time.perf_counter() - t0
             c["images"] += 1
-            gt = np.array([t for t in truth.get((view.id, cam_name), []) if t[2] >= 0.05]).reshape(-1, 4)
+            kept = [k for k, t in enumerate(truth.get((view.id, cam_name), [])) if t[2] >= 0.05]
+            gt = np.array([truth[(view.id, cam_name)][k] for k in kept]).reshape(-1, 4)
+            ids = [names[(view.id, cam_name)][k] for k in kept]
             det_uv = np.array([d.raw_centroid for d in dets]).reshape(-1, 2)
             matched_gt = {}
             if len(gt) and len(dets) and match == "iou":
@@ -246,7 +258,13 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
             for a in range(len(idx)):
                 for b in range(a + 1, len(idx)):
                     i, j = idx[a], idx[b]
-                    if np.hypot(*(gt[i, :2] - gt[j, :2])) < 1.1 * (gt[i, 3] + gt[j, 3]):
+                    if touching == "3d":
+                        fi, fj = scene[ids[i]], scene[ids[j]]
+                        close = (np.linalg.norm(np.subtract(fi.center, fj.center))
+                                 < 1.1 * (fi.semi_axes[0] + fj.semi_axes[0]))
+                    else:
+                        close = np.hypot(*(gt[i, :2] - gt[j, :2])) < 1.1 * (gt[i, 3] + gt[j, 3])
+                    if close:
                         c["pairs"] += 1
                         c["split"] += int(i in matched_gt and j in matched_gt)
     c["recall"] = c["found"] / c["fruit"] if c["fruit"] else float("nan")

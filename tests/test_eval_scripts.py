@@ -9,6 +9,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
@@ -157,3 +158,23 @@ def test_ellipse_disc_iou_against_the_closed_form():
     # an ellipse 2:1 inside its circumscribed disc: IoU = b / a
     det = SimpleNamespace(semi_axes=np.array([40.0, 20.0]), raw_centroid=np.array([50.0, 60.0]), angle=1.0)
     assert abs(ellipse_disc_iou(det, 50.0, 60.0, 40.0) - 0.5) < 0.02
+
+
+def test_detection_scoring_criteria_on_a_simulated_view(tmp_path):
+    # the canopy's detections scored by the centre rule and by IoU, touching pairs in the image
+    # and in the scene: the looser criteria can only match more
+    from eval_detection import evaluate_session
+    from pipeline.segment import load_model
+    from pipeline.sim import simulate_session
+    root = simulate_session("canopy", 3, tmp_path / "s", n_views=1)
+    model = load_model("sim")
+    runs = {(m, t): evaluate_session(root, model, match=m, touching=t, verbose=False)
+            for m in ("centre", "iou") for t in ("image", "3d")}
+    centre, iou = runs["centre", "image"], runs["iou", "image"]
+    assert centre["fruit"] == iou["fruit"] > 10 and centre["dets"] == iou["dets"]
+    assert iou["found"] >= centre["found"] > 0.7 * centre["fruit"]
+    assert iou["wrong"] <= centre["wrong"]
+    # pairs touching in the scene also nearly touch in the image; not the other way round
+    assert 0 < runs["centre", "3d"]["pairs"] <= centre["pairs"]
+    with pytest.raises(ValueError, match="touching"):
+        evaluate_session(root, model, touching="scene", verbose=False)
