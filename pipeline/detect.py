@@ -83,6 +83,9 @@ class DetectorConfig:
     residual_open_frac, residual_min_area_frac : that pass opens the left-over pixels with a disc
         of this fraction of the minimum radius and keeps regions of at least this fraction of the
         smallest fruit's area.
+    highlight_pass : 'arcs': seed fruit at the specular highlights no detection explains and drop
+        the clump ellipses over them (:mod:`pipeline.highlights`; not when searching ``near`` a
+        known fruit, and off for candidates of a verifier trained without it).
     """
 
     fit: str = "arcs"
@@ -116,6 +119,7 @@ class DetectorConfig:
     residual_min_coverage: float = 0.25
     residual_min_own: float = 0.45
     residual_min_quality: float = 0.35
+    highlight_pass: bool = True
     verify: bool = True
 
 
@@ -476,7 +480,8 @@ def detect_fruits(image_bgr, camera=None, model: LDAModel | None = None,
     model = load_model() if model is None else model
     verifier = model.verifier if config.verify else None
     if verifier is not None:  # its probabilities hold for candidates made as it was trained
-        config = replace(config, **verifier.candidate_settings)
+        # (a verifier trained before the highlight pass existed saw no highlight-seeded candidates)
+        config = replace(config, **({"highlight_pass": False} | verifier.candidate_settings))
     found = _detect(image_bgr, camera, model, config, camera_name, near)
     if found is None:
         img = None if image_bgr is None else np.asarray(image_bgr)
@@ -534,6 +539,9 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
         mask = _blobs_near(mask, *near_px)
     if config.fit == "arcs":
         detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name, near_px)
+        if config.highlight_pass and near_px is None:
+            detections = _highlight_pass(work, mask, detections, (sx, sy), (r_min, r_max), camera, config,
+                                         camera_name)
         if config.min_quality > 0:
             detections = [d for d in detections if d.quality >= config.min_quality]
         gr_max = model.region_max_green_red if config.region_chroma else None
@@ -838,6 +846,70 @@ def _dilated_at(image: np.ndarray, kernel: np.ndarray, xy: np.ndarray) -> np.nda
     x1, y1 = min(w, int(xy[:, 0].max()) + r + 1), min(h, int(xy[:, 1].max()) + r + 1)
     grown = cv2.dilate(np.ascontiguousarray(image[y0:y1, x0:x1]), kernel)
     return grown[xy[:, 1] - y0, xy[:, 0] - x0] > 0
+
+
+def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, config: DetectorConfig,
+                    camera_name) -> list[Detection]:
+    """``detections`` with the fruit that only their specular highlights show added, and the
+    clump ellipses over them dropped (:mod:`pipeline.highlights`)."""
+    from .arcs import Arc, disc_fill
+    from .highlights import HighlightConfig, explained, highlight_offset, highlight_spots, seed_circle
+
+    hc = HighlightConfig()
+    if not detections:
+        return detections
+    spots = highlight_spots(image, mask, hc)
+    if len(spots) == 0:
+        return detections
+    ellipses = [_processing_ellipse(d, px_scale) for d in detections]
+    centres = np.array([c for c, _ in ellipses])
+    radii = np.array([float(np.sqrt(a[0] * a[1])) for _, a in ellipses])
+    offset = highlight_offset(spots, list(zip(centres, radii, (d.quality for d in detections))), hc)
+    if offset is None:
+        return detections
+    owned = explained(spots, offset, centres, radii, hc.explain_frac)  # (spots, detections)
+    lit, loose = owned.any(axis=0), spots[~owned.any(axis=1)]
+    if not len(loose):
+        return detections
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contours = [c for c in contours if len(c) >= 12]
+    undistort = camera is not None and np.any(np.asarray(camera.D) != 0)
+    new, new_c, new_r = [], list(centres), list(radii)
+    for s in loose:
+        cnt = next((c for c in contours if cv2.pointPolygonTest(c, (float(s[0]), float(s[1])), False) >= 0), None)
+        if cnt is None:
+            continue
+        pts = cnt.reshape(-1, 2).astype(float)
+        usable = _off_border(pts, mask.shape)
+        seed = seed_circle(s, offset, pts, usable, radius_range, hc)
+        if seed is None:
+            continue
+        c, r, inliers, coverage = seed
+        fill = float(disc_fill(mask, c[None], np.array([r]))[0])
+        if fill < config.arc_min_fill:
+            continue
+        for det in _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
+                                       camera_name, whole_first=False, arcs=[Arc(c, r, inliers, coverage, fill)]):
+            cd, ad = _processing_ellipse(det, px_scale)
+            rd = float(np.sqrt(ad[0] * ad[1]))
+            if det.quality < config.residual_min_quality or not explained(s[None], offset, cd, rd,
+                                                                          hc.explain_frac)[0, 0]:
+                continue  # grown away from the fruit the highlight seeded
+            if np.any(np.hypot(*(np.array(new_c) - cd).T) < 0.5 * np.maximum(rd, np.array(new_r))):
+                continue  # a fruit already detected
+            new.append(det)
+            new_c.append(cd)
+            new_r.append(rd)
+    if not new:
+        return detections
+    seeded = np.array(new_c[len(detections):])
+    keep = []
+    for d, (c, a), is_lit in zip(detections, ellipses, lit):
+        u, v = _frame_of_columns(seeded[:, 0], seeded[:, 1], c, d.angle)
+        if not is_lit and np.count_nonzero((u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2) >= 2:
+            continue  # one ellipse over fruit now found one by one
+        keep.append(d)
+    return keep + new
 
 
 def _off_border(pts: np.ndarray, shape) -> np.ndarray:

@@ -1,0 +1,108 @@
+"""Fruit inside clumps from their specular highlights (pipeline.highlights, the detector's pass)."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pipeline.detect import DetectorConfig, _highlight_pass, detect_fruits
+from pipeline.highlights import HighlightConfig, explained, highlight_offset, highlight_spots, seed_circle
+from pipeline.segment import pixels_from_mask, train_lda
+
+H, W = 480, 640
+FRUIT_BGR = (20, 120, 220)
+OFFSET = np.array([-0.3, -0.35])  # where the sun puts each fruit's highlight, in fruit radii
+CFG = DetectorConfig(radius_px=(20, 90))
+
+
+def _disc(c, r):
+    yy, xx = np.mgrid[0:H, 0:W]
+    return (xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= r * r
+
+
+def _scene(fruit, rng):
+    """Background with orange discs (centre, radius), each with a white highlight at OFFSET."""
+    img = np.clip(np.array([40, 110, 50]) + rng.normal(0, 18, (H, W, 3)), 0, 255).astype(np.uint8)
+    for c, r in fruit:
+        m = _disc(c, r)
+        img[m] = np.clip(rng.normal(FRUIT_BGR, 10, (np.count_nonzero(m), 3)), 0, 255)
+    for c, r in fruit:
+        img[_disc(np.add(c, OFFSET * r), 3)] = (250, 250, 250)
+    return img
+
+
+@pytest.fixture(scope="module")
+def model():
+    rng = np.random.default_rng(0)
+    img = _scene([((320, 240), 50)], rng)
+    m = _disc((320, 240), 50) & ~_disc(np.add((320, 240), OFFSET * 50), 4)
+    return train_lda(*pixels_from_mask(img, m), "rgb")
+
+
+def test_spots_are_white_and_inside_the_fruit_mask():
+    rng = np.random.default_rng(1)
+    img = _scene([((200, 200), 40)], rng)
+    img[_disc((500, 100), 3)] = (250, 250, 250)  # a white fleck on the background: no fruit's
+    img[_disc((200, 230), 3)] = (120, 200, 250)  # bright but coloured: not a highlight
+    mask = _disc((200, 200), 40).astype(np.uint8) * 255
+    spots = highlight_spots(img, mask, HighlightConfig())
+    assert spots.shape == (1, 2)
+    np.testing.assert_allclose(spots[0], np.add((200, 200), OFFSET * 40), atol=0.5)
+    assert highlight_spots(img[..., 0], mask, HighlightConfig()).shape == (0, 2)  # grey: none
+    assert highlight_spots(np.zeros_like(img), mask, HighlightConfig()).shape == (0, 2)
+
+
+def test_offset_needs_two_fruit_and_explains_each_fruits_own_spot():
+    centres, radii = np.array([[100.0, 100.0], [300.0, 120.0]]), np.array([30.0, 40.0])
+    spots = centres + OFFSET * radii[:, None]
+    hc = HighlightConfig()
+    fruit = [(c, r, 0.9) for c, r in zip(centres, radii)]
+    assert highlight_offset(spots, fruit[:1], hc) is None  # one fruit is no light model
+    assert highlight_offset(spots, [(c, r, 0.3) for c, r, _ in fruit], hc) is None  # poor fits
+    offset = highlight_offset(spots, fruit, hc)
+    np.testing.assert_allclose(offset, OFFSET)
+    np.testing.assert_array_equal(explained(spots, offset, centres, radii, 0.5), np.eye(2, dtype=bool))
+
+
+def test_seed_circle_finds_the_radius_the_outline_supports():
+    t = np.linspace(-0.5 * np.pi, np.pi, 200)  # three quarters of a circle of radius 33
+    c, r = np.array([200.0, 150.0]), 33.0
+    pts = np.column_stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t)])
+    seed = seed_circle(c + OFFSET * r, OFFSET, pts, np.ones(len(pts), bool), (20.0, 90.0), HighlightConfig())
+    assert seed is not None
+    centre, radius, inliers, coverage = seed
+    assert abs(radius - r) < 1.5 and np.hypot(*(centre - c)) < 1.0 and coverage > 0.6
+    assert seed_circle(c, OFFSET, pts[:10], np.ones(10, bool), (20.0, 90.0), HighlightConfig()) is None
+
+
+def test_a_clump_ellipse_gives_way_to_the_fruit_its_highlights_show(model):
+    rng = np.random.default_rng(2)
+    single = [((110, 110), 35), ((530, 110), 35), ((110, 380), 30)]
+    pair = [((290, 300), 34), ((352, 300), 34)]  # touching, one blob
+    img = _scene(single + pair, rng)
+    dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
+    singles = [min(dets, key=lambda d: np.hypot(*(d.centroid - c))) for c, _ in single]
+    assert all(np.hypot(*(d.centroid - c)) < 2 for d, (c, _) in zip(singles, single))
+    # as the detector fails on clumps whose neck it cannot see: one ellipse over both fruit
+    clump = replace(singles[0], centroid=np.array([321.0, 300.0]), raw_centroid=np.array([321.0, 300.0]),
+                    semi_axes=np.array([66.0, 35.0]), angle=0.0, quality=0.7)
+    out = _highlight_pass(img, mask, singles + [clump], (1.0, 1.0), (20.0, 90.0), None, CFG, "left")
+    assert not any(d is clump for d in out)
+    assert len(out) == 5
+    for c, r in single + pair:
+        d = min(out, key=lambda d: np.hypot(*(d.centroid - c)))
+        assert np.hypot(*(d.centroid - c)) < 0.25 * r
+    # without highlights there is nothing to go by: the detections stay as they are
+    plain = _scene([], rng)
+    assert _highlight_pass(plain, mask, singles + [clump], (1.0, 1.0), (20.0, 90.0), None, CFG, "left") == \
+        singles + [clump]
+
+
+def test_the_pass_is_part_of_the_default_detector_and_keeps_a_clean_scene(model):
+    rng = np.random.default_rng(3)
+    fruit = [((110, 110), 35), ((530, 110), 35), ((110, 380), 30), ((420, 350), 40)]
+    img = _scene(fruit, rng)
+    assert DetectorConfig().highlight_pass
+    dets = detect_fruits(img, None, model, CFG)
+    assert len(dets) == len(fruit)  # every highlight explained: nothing added, nothing dropped
+    for c, r in fruit:
+        assert min(np.hypot(*(d.centroid - c)) for d in dets) < 2
