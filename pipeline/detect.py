@@ -881,7 +881,14 @@ def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, con
             continue
         pts = cnt.reshape(-1, 2).astype(float)
         usable = _off_border(pts, mask.shape)
-        seed = seed_circle(s, offset, pts, usable, radius_range, hc)
+        # fruit that touch hang at about one distance: no bigger than the blob's detected ones
+        # allow (a clump's hull circle is the outline's best support otherwise)
+        in_blob = [r for c, r in zip(centres, radii)
+                   if cv2.pointPolygonTest(cnt, (float(c[0]), float(c[1])), False) >= 0]
+        r_hi = min(radius_range[1], hc.max_size_ratio * max(in_blob)) if in_blob else radius_range[1]
+        if r_hi < radius_range[0]:
+            continue
+        seed = seed_circle(s, offset, pts, usable, (radius_range[0], r_hi), hc)
         if seed is None:
             continue
         c, r, inliers, coverage = seed
@@ -897,6 +904,9 @@ def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, con
                 continue  # grown away from the fruit the highlight seeded
             if np.any(np.hypot(*(np.array(new_c) - cd).T) < 0.5 * np.maximum(rd, np.array(new_r))):
                 continue  # a fruit already detected
+            others = [c2 for c2, is_lit in zip(centres, lit) if is_lit] + new_c[len(detections):]
+            if others and np.any(np.hypot(*(np.array(others) - cd).T) < hc.max_overlap * rd):
+                continue  # it would hold a fruit whose own highlight is explained: too big
             new.append(det)
             new_c.append(cd)
             new_r.append(rd)

@@ -40,6 +40,8 @@ class HighlightConfig:
     explain_frac: float = 0.5
     min_coverage: float = 0.2
     radius_steps: int = 48
+    max_size_ratio: float = 1.3  # × the largest radius detected in the same blob
+    max_overlap: float = 0.8  # a seeded fruit may not hold another lit fruit's centre within this × r
 
 
 def highlight_spots(image: np.ndarray, mask: np.ndarray, config: HighlightConfig) -> np.ndarray:

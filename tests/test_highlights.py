@@ -106,3 +106,22 @@ def test_the_pass_is_part_of_the_default_detector_and_keeps_a_clean_scene(model)
     assert len(dets) == len(fruit)  # every highlight explained: nothing added, nothing dropped
     for c, r in fruit:
         assert min(np.hypot(*(d.centroid - c)) for d in dets) < 2
+
+
+def test_a_seeded_fruit_is_no_bigger_than_the_fruit_detected_in_its_blob(model):
+    # touching fruit hang at about one distance: a highlight next to a small detected fruit may
+    # not seed a circle much bigger than it (a clump's hull is the outline's best circle often)
+    rng = np.random.default_rng(4)
+    single = [((110, 110), 35), ((530, 110), 35)]
+    pair = [((300, 300), 22), ((352, 300), 34)]  # one blob: a small fruit touching a big one
+    img = _scene(single + pair, rng)
+    dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
+    keep = [min(dets, key=lambda d: np.hypot(*(d.centroid - c))) for c, _ in single + pair[:1]]
+    assert np.hypot(*(keep[2].centroid - pair[0][0])) < 2
+    out = _highlight_pass(img, mask, keep, (1.0, 1.0), (15.0, 90.0), None, CFG, "left")
+    added = [d for d in out if not any(d is k for k in keep)]
+    assert all(np.sqrt(d.semi_axes[0] * d.semi_axes[1]) <= 1.3 * 22 + 1.5 for d in added)
+    # the same highlight with the blob's detected fruit as big as its neighbour seeds it
+    out = _highlight_pass(img, mask, keep[:2] + [replace(keep[2], semi_axes=np.array([30.0, 30.0]))],
+                          (1.0, 1.0), (15.0, 90.0), None, CFG, "left")
+    assert any(np.hypot(*(d.centroid - pair[1][0])) < 0.25 * 34 for d in out)
