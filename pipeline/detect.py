@@ -1,15 +1,21 @@
 """Fruit blobs to fruit detections: clean-up, splitting of touching fruit, ellipse fits.
 
 Steps (see ``docs/detection.md``): Fisher-LDA segmentation (:mod:`pipeline.segment`) →
-morphological opening and closing → connected components kept when their area suits the
-expected fruit size → touching fruits split at the peaks of the distance transform →
-boundary extraction, with occluder edges marked (boundary in concavities of the blob, on cuts
-between split fruits, and on the image border) → ellipse fit: the thesis's least-squares conic
-(``fit='thesis'``) or a robust fit (``fit='robust'``, default: Fitzgibbon's direct fit inside
-RANSAC over the free boundary, penalising ellipses that leave blob boundary outside) → quality
-from the visible-boundary fraction and the fit residual.
+morphological opening and closing, holes filled → then, by ``DetectorConfig.fit``:
 
-Geometry is fitted in *ideal* pixels (boundary points undistorted by the camera first).
+* ``'arcs'`` (default): each blob outline → circular arcs (:mod:`pipeline.arcs`) → one ellipse
+  grown from each arc (Fitzgibbon's direct fit) → the fruit pixels no detection explains searched
+  again (the left-over pass) → fruit seeded at the specular highlights no detection explains
+  (:mod:`pipeline.highlights`) → region colour tests → the model's verifier, when it has one
+  (:mod:`pipeline.verify`);
+* ``'robust'`` / ``'thesis'``: connected components kept when their area suits the expected
+  fruit size → touching fruits split at the peaks of the distance transform → boundary
+  extraction with occluder edges marked (concavities, cuts between split fruit, the image
+  border) → Fitzgibbon's direct fit inside RANSAC over the free boundary, or the thesis's
+  least-squares conic on all of it.
+
+Every detection carries a quality from its visible-boundary fraction and fit residual.  Geometry
+is fitted in *ideal* pixels (boundary points undistorted by the camera first).
 """
 from __future__ import annotations
 
