@@ -905,7 +905,7 @@ def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, con
                                        camera_name, whole_first=False, arcs=[Arc(c, r, inliers, coverage, fill)]):
             cd, ad = _processing_ellipse(det, px_scale)
             rd = float(np.sqrt(ad[0] * ad[1]))
-            if det.quality < config.residual_min_quality or not explained(s[None], offset, cd, rd,
+            if det.quality < hc.min_quality or not explained(s[None], offset, cd, rd,
                                                                           hc.explain_frac)[0, 0]:
                 continue  # grown away from the fruit the highlight seeded
             if np.any(np.hypot(*(np.array(new_c) - cd).T) < 0.5 * np.maximum(rd, np.array(new_r))):
