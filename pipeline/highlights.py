@@ -39,7 +39,7 @@ class HighlightConfig:
     max_offset: float = 0.8  # a spot farther out than this × r is not that fruit's highlight
     explain_frac: float = 0.5
     min_coverage: float = 0.2
-    min_quality: float = 0.2  # of the grown ellipse (the left-over pass asks 0.35: here the highlight is evidence too)
+    min_quality: float = 0.35  # of the grown ellipse, as the left-over pass asks (0.2: docs/detection.md)
     radius_steps: int = 48
     max_size_ratio: float = 1.3  # × the largest radius detected in the same blob
     max_overlap: float = 0.8  # a seeded fruit may not hold another lit fruit's centre within this × r
