@@ -905,9 +905,8 @@ def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, con
                                        camera_name, whole_first=False, arcs=[Arc(c, r, inliers, coverage, fill)]):
             cd, ad = _processing_ellipse(det, px_scale)
             rd = float(np.sqrt(ad[0] * ad[1]))
-            if det.quality < hc.min_quality or not explained(s[None], offset, cd, rd,
-                                                                          hc.explain_frac)[0, 0]:
-                continue  # grown away from the fruit the highlight seeded
+            if det.quality < hc.min_quality or not explained(s[None], offset, cd, rd, hc.explain_frac)[0, 0]:
+                continue  # too poor a fit, or grown away from the fruit the highlight seeded
             if np.any(np.hypot(*(np.array(new_c) - cd).T) < 0.5 * np.maximum(rd, np.array(new_r))):
                 continue  # a fruit already detected
             others = [c2 for c2, is_lit in zip(centres, lit) if is_lit] + new_c[len(detections):]
