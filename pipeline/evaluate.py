@@ -491,11 +491,3 @@ def evaluate_session_map(session, truth, fruits, gate: float = DEFAULT_GATE_M,
     tv_path = session.root / "ground_truth_views.csv"
     truth_views = read_truth_views(tv_path) if tv_path.exists() else None
     return evaluate_map(fruits, truth, session.views, session.rig, truth_views, statuses, gate)
-
-
-def load_and_evaluate(session_root: str | Path, db: str | Path, gate: float = DEFAULT_GATE_M,
-                      statuses=("confirmed", "tentative")):
-    """Open a session and a map store and evaluate; returns (evaluation, session, fruits, truth)."""
-    with open_inputs(session_root, db) as (session, truth, store):
-        fruits = list(store.fruits())
-    return evaluate_session_map(session, truth, fruits, gate, statuses), session, fruits, truth

@@ -117,15 +117,16 @@ def test_a_map_of_another_session_is_flagged(tmp_path):
         mapper = Mapper(store, rig, session="scan")
         for v, _, obs, _ in views:
             mapper.ingest(v, obs)
+        map_views = store.views()
     same = SimpleNamespace(root=tmp_path / "scan", views=[v for v, *_ in views])
-    assert _not_this_sessions_map(db, same) is None
+    assert _not_this_sessions_map(db, same, map_views) is None
     other_views = []
     for v, *_ in views:  # the same view ids, other poses: another scan
         T = np.array(v.world_T_left, float)
         T[0, 3] += 0.5
         other_views.append(SimpleNamespace(id=v.id, world_T_left=T))
     other = SimpleNamespace(root=tmp_path / "other", views=other_views)
-    assert "holds no view of session" in _not_this_sessions_map(db, other)
+    assert "holds no view of session" in _not_this_sessions_map(db, other, map_views)
 
 
 def test_evaluate_opens_the_map_once(tmp_path, capsys, monkeypatch):

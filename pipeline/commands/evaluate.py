@@ -20,20 +20,12 @@ def add_arguments(parser) -> None:
                         help="evaluate confirmed fruit only (default: confirmed and tentative)")
 
 
-def _not_this_sessions_map(db, session, views=None) -> str | None:
-    """Why the map at ``db`` is not a map of ``session`` (none of its views is one of the
-    session's), or None: scores against another session's ground truth mean nothing.
-
-    ``views`` are the map's views (``MapStore.views()``) when the caller has the map open;
-    None reads them from ``db``.
-    """
+def _not_this_sessions_map(db, session, views) -> str | None:
+    """Why the map at ``db``, whose views (``MapStore.views()``) are ``views``, is not a map of
+    ``session`` (none of its views is one of the session's), or None: scores against another
+    session's ground truth mean nothing."""
     import numpy as np
 
-    if views is None:
-        from fusion.store import MapStore
-
-        with MapStore(db, create=False) as store:
-            views = store.views()
     # view ids repeat across sessions (v000, v001, …); a view is this session's when its pose is too
     poses = {v.id: np.asarray(v.world_T_left, float) for v in session.views}
     if not views or any(v.view_id in poses and np.allclose(v.reported_pose, poses[v.view_id], atol=1e-6)
