@@ -2,8 +2,8 @@
 
 While the arm approaches a fruit, the map already says where it is to a centimetre or so; what
 the servo loop needs is that one fruit's position in every new pair, fast.  Detecting in the whole
-images (:mod:`pipeline.perceive`) costs 50–140 ms a pair on one core, and tracking one fruit as
-here 5–14 ms, on the same machines (docs/benchmarks.md).  Only a window around
+images (:mod:`pipeline.perceive`) costs 45–140 ms a pair on one core, and tracking one fruit as
+here 4–14 ms, on the same machines (docs/benchmarks.md).  Only a window around
 the fruit's predicted image in each camera is searched, with the fruit-radius range narrowed to
 what the predicted distance allows, and the one pair found is triangulated with the same stereo
 model (and covariance) as a whole view.
