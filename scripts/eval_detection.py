@@ -13,6 +13,11 @@ Usage::
 
     .venv/bin/python scripts/eval_detection.py [--model configs/detector-default.json]
         [--images DJI_0048,DJI_0051] [--scale 0.5] [--iou 0.3] [--overlays DIR]
+
+With ``--canopy SEEDS`` it scores the simulator's canopy sessions instead (``evaluate_session``:
+fruit at least half visible, both cameras, touching pairs split), pooled over the seeds::
+
+    .venv/bin/python scripts/eval_detection.py --canopy 27-29 [--match iou] [--touching 3d]
 """
 from __future__ import annotations
 
@@ -134,7 +139,17 @@ def main(argv=None) -> int:
                     help="grow detection boxes by this factor before scoring (boxes are drawn loosely)")
     ap.add_argument("--overlays", type=Path, default=None, help="write overlay PNGs here")
     ap.add_argument("--root", type=Path, default=SEVILLE)
+    ap.add_argument("--canopy", default=None, metavar="SEEDS",
+                    help="score the simulator's canopy sessions instead (seeds '27-29' or '0,1,2'; simulated "
+                         "into the evaluation cache), pooled, with the sim model unless --model")
+    ap.add_argument("--match", default="centre", choices=["centre", "iou"],
+                    help="--canopy: a detection is a fruit's when its centre is within half a radius, or by IoU")
+    ap.add_argument("--touching", default="image", choices=["image", "3d"],
+                    help="--canopy: touching pairs by their image discs or by their 3D distance")
+    ap.add_argument("--no-highlights", action="store_true", help="--canopy: without the highlight pass")
     args = ap.parse_args(argv)
+    if args.canopy is not None:
+        return score_canopy(args)
     model = load_model(args.model)
     verifier = model.verifier is not None and not args.no_verify
     print(f"model: {args.model or 'configs/detector-default.json'} ({model.feature_space}"
@@ -146,9 +161,6 @@ def main(argv=None) -> int:
              args.overlays, args.root, box_scale=args.box_scale)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 # --------------------------------------------------------------------------------------------
@@ -277,3 +289,34 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
               f"precision {c['precision']:.3f}; touching pairs {c['pairs']}, split {c['split']} "
               f"({c['split_rate']:.3f}); {c['ms_per_image']:.1f} ms/image")
     return c
+
+
+def score_canopy(args) -> int:
+    """``--canopy``: pooled recall, precision and touching pairs split over simulated sessions."""
+    from perception_eval import session_dir
+
+    if "-" in args.canopy:
+        lo, hi = (int(x) for x in args.canopy.split("-"))
+        seeds = list(range(lo, hi + 1))
+    else:
+        seeds = [int(x) for x in args.canopy.split(",")]
+    model = load_model(args.model or "sim")
+    config = DetectorConfig(highlight_pass=not args.no_highlights)
+    total = dict(fruit=0, found=0, right=0, wrong=0, pairs=0, split=0, seconds=0.0, images=0)
+    for seed in seeds:
+        c = evaluate_session(session_dir("canopy", seed), model, config, match=args.match,
+                             touching=args.touching)
+        for k in total:
+            total[k] += c[k]
+    print(f"canopy seeds {args.canopy} ({args.match} rule, touching in the {args.touching}"
+          f"{', no highlight pass' if args.no_highlights else ''}): fruit ≥ half visible {total['fruit']}, "
+          f"found {total['found']} (recall {total['found'] / max(1, total['fruit']):.3f}); "
+          f"precision {total['right'] / max(1, total['right'] + total['wrong']):.3f} "
+          f"({total['wrong']} false); touching pairs {total['pairs']}, split {total['split']} "
+          f"({total['split'] / max(1, total['pairs']):.3f}); "
+          f"{1e3 * total['seconds'] / max(1, total['images']):.1f} ms/image")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
