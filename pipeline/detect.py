@@ -544,10 +544,7 @@ def _detect(image_bgr, camera, model: LDAModel, config: DetectorConfig, camera_n
     if near_px is not None:
         mask = _blobs_near(mask, *near_px)
     if config.fit == "arcs":
-        detections = _detect_arcs(mask, (sx, sy), (r_min, r_max), camera, config, camera_name, near_px)
-        if config.highlight_pass and near_px is None:
-            detections = _highlight_pass(work, mask, detections, (sx, sy), (r_min, r_max), camera, config,
-                                         camera_name)
+        detections = _detect_arcs(work, mask, (sx, sy), (r_min, r_max), camera, config, camera_name, near_px)
         if config.min_quality > 0:
             detections = [d for d in detections if d.quality >= config.min_quality]
         gr_max = model.region_max_green_red if config.region_chroma else None
@@ -814,11 +811,13 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     return detections
 
 
-def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name, near_px=None):
+def _detect_arcs(image, mask, px_scale, radius_range, camera, config: DetectorConfig, camera_name, near_px=None):
     """The 'arcs' detector: every blob outline → circular arcs → one Detection per arc; then the
-    fruit pixels no detection explains are searched once more (:func:`_residual_detections`).
-    With ``near_px`` (u, v, r) (processing pixels) only the fruit centred within r of (u, v) are
-    wanted: other arcs are not grown, and the second search runs only when none was found."""
+    fruit pixels no detection explains are searched once more (:func:`_residual_detections`),
+    and fruit are seeded at the highlights of ``image`` no detection explains
+    (:func:`_highlight_pass`).  With ``near_px`` (u, v, r) (processing pixels) only the fruit
+    centred within r of (u, v) are wanted: other arcs are not grown, the second search runs only
+    when none was found, and the highlight pass not at all."""
     r_min, r_max = radius_range
     area_lo = config.min_area_frac * np.pi * r_min ** 2
     area_hi = config.max_fruits_per_blob * np.pi * r_max ** 2
@@ -837,6 +836,9 @@ def _detect_arcs(mask, px_scale, radius_range, camera, config: DetectorConfig, c
     if config.residual_pass and detections and not wanted_found:
         detections += _residual_detections(mask, detections, px_scale, radius_range, camera, undistort, config,
                                            camera_name)
+    if config.highlight_pass and near_px is None:
+        detections = _highlight_pass(image, mask, contours, detections, px_scale, radius_range, camera, undistort,
+                                     config, camera_name)
     return detections
 
 
@@ -854,10 +856,11 @@ def _dilated_at(image: np.ndarray, kernel: np.ndarray, xy: np.ndarray) -> np.nda
     return grown[xy[:, 1] - y0, xy[:, 0] - x0] > 0
 
 
-def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, config: DetectorConfig,
-                    camera_name) -> list[Detection]:
+def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, camera, undistort,
+                    config: DetectorConfig, camera_name) -> list[Detection]:
     """``detections`` with the fruit that only their specular highlights show added, and the
-    clump ellipses over them dropped (:mod:`pipeline.highlights`)."""
+    clump ellipses over them dropped (:mod:`pipeline.highlights`); ``contours`` are the mask's
+    external contours."""
     from .arcs import Arc, disc_fill
     from .highlights import HighlightConfig, explained, highlight_offset, highlight_spots, seed_circle
 
@@ -877,9 +880,7 @@ def _highlight_pass(image, mask, detections, px_scale, radius_range, camera, con
     lit, loose = owned.any(axis=0), spots[~owned.any(axis=1)]
     if not len(loose):
         return detections
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contours = [c for c in contours if len(c) >= 12]
-    undistort = camera is not None and np.any(np.asarray(camera.D) != 0)
     new, new_c, new_r = [], list(centres), list(radii)
     for s in loose:
         cnt = next((c for c in contours if cv2.pointPolygonTest(c, (float(s[0]), float(s[1])), False) >= 0), None)

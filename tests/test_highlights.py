@@ -1,6 +1,7 @@
 """Fruit inside clumps from their specular highlights (pipeline.highlights, the detector's pass)."""
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,6 +13,12 @@ H, W = 480, 640
 FRUIT_BGR = (20, 120, 220)
 OFFSET = np.array([-0.3, -0.35])  # where the sun puts each fruit's highlight, in fruit radii
 CFG = DetectorConfig(radius_px=(20, 90))
+
+
+def _pass(img, mask, detections, radius_range):
+    """The detector's highlight pass on an undistorted image at processing scale 1."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    return _highlight_pass(img, mask, contours, detections, (1.0, 1.0), radius_range, None, False, CFG, "left")
 
 
 def _disc(c, r):
@@ -85,7 +92,7 @@ def test_a_clump_ellipse_gives_way_to_the_fruit_its_highlights_show(model):
     # as the detector fails on clumps whose neck it cannot see: one ellipse over both fruit
     clump = replace(singles[0], centroid=np.array([321.0, 300.0]), raw_centroid=np.array([321.0, 300.0]),
                     semi_axes=np.array([66.0, 35.0]), angle=0.0, quality=0.7)
-    out = _highlight_pass(img, mask, singles + [clump], (1.0, 1.0), (20.0, 90.0), None, CFG, "left")
+    out = _pass(img, mask, singles + [clump], (20.0, 90.0))
     assert not any(d is clump for d in out)
     assert len(out) == 5
     for c, r in single + pair:
@@ -93,8 +100,7 @@ def test_a_clump_ellipse_gives_way_to_the_fruit_its_highlights_show(model):
         assert np.hypot(*(d.centroid - c)) < 0.25 * r
     # without highlights there is nothing to go by: the detections stay as they are
     plain = _scene([], rng)
-    assert _highlight_pass(plain, mask, singles + [clump], (1.0, 1.0), (20.0, 90.0), None, CFG, "left") == \
-        singles + [clump]
+    assert _pass(plain, mask, singles + [clump], (20.0, 90.0)) == singles + [clump]
 
 
 def test_the_pass_is_part_of_the_default_detector_and_keeps_a_clean_scene(model):
@@ -118,10 +124,9 @@ def test_a_seeded_fruit_is_no_bigger_than_the_fruit_detected_in_its_blob(model):
     dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
     keep = [min(dets, key=lambda d: np.hypot(*(d.centroid - c))) for c, _ in single + pair[:1]]
     assert np.hypot(*(keep[2].centroid - pair[0][0])) < 2
-    out = _highlight_pass(img, mask, keep, (1.0, 1.0), (15.0, 90.0), None, CFG, "left")
+    out = _pass(img, mask, keep, (15.0, 90.0))
     added = [d for d in out if not any(d is k for k in keep)]
     assert all(np.sqrt(d.semi_axes[0] * d.semi_axes[1]) <= 1.3 * 22 + 1.5 for d in added)
     # the same highlight with the blob's detected fruit as big as its neighbour seeds it
-    out = _highlight_pass(img, mask, keep[:2] + [replace(keep[2], semi_axes=np.array([30.0, 30.0]))],
-                          (1.0, 1.0), (15.0, 90.0), None, CFG, "left")
+    out = _pass(img, mask, keep[:2] + [replace(keep[2], semi_axes=np.array([30.0, 30.0]))], (15.0, 90.0))
     assert any(np.hypot(*(d.centroid - pair[1][0])) < 0.25 * 34 for d in out)
