@@ -37,6 +37,9 @@ from pipeline.detect import DetectorConfig, detect_fruits, detection_boxes  # no
 from pipeline.segment import load_model, read_boxes  # noqa: E402
 from pipeline.verify import matched_boxes  # noqa: E402
 
+sys.path.insert(0, str(REPO / "scripts"))
+from perception_eval import sessions_arg  # noqa: E402
+
 SEVILLE = REPO.parent / "shared" / "data" / "orchard-seville"
 IMAGES = ["DJI_0047", "DJI_0048", "DJI_0050", "DJI_0051", "DJI_0052", "DJI_0067"]
 # fruit radius in full-resolution pixels of these photos (45–100 px across, loose boxes)
@@ -139,7 +142,7 @@ def main(argv=None) -> int:
                     help="grow detection boxes by this factor before scoring (boxes are drawn loosely)")
     ap.add_argument("--overlays", type=Path, default=None, help="write overlay PNGs here")
     ap.add_argument("--root", type=Path, default=SEVILLE)
-    ap.add_argument("--canopy", default=None, metavar="SEEDS",
+    ap.add_argument("--canopy", default=None, metavar="SEEDS", type=lambda seeds: sessions_arg(f"canopy:{seeds}"),
                     help="score the simulator's canopy sessions instead (seeds '27-29' or '0,1,2'; simulated "
                          "into the evaluation cache), pooled, with the sim model unless --model")
     ap.add_argument("--match", default="centre", choices=["centre", "iou"],
@@ -229,11 +232,10 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
     rows = list(csv.DictReader(open(session_dir / "ground_truth_views.csv", newline="")))
     scene = {f.id: f for f in session.ground_truth()} if touching == "3d" else {}
     truth: dict = {}
-    names: dict = {}
     for r in rows:
         truth.setdefault((r["view"], r["camera"]), []).append(
-            (float(r["u"]), float(r["v"]), float(r["visible_fraction"]), np.sqrt(int(r["full_px"]) / np.pi)))
-        names.setdefault((r["view"], r["camera"]), []).append(r["fruit"])
+            (float(r["u"]), float(r["v"]), float(r["visible_fraction"]), np.sqrt(int(r["full_px"]) / np.pi),
+             r["fruit"]))
     c = dict(fruit=0, found=0, dets=0, right=0, wrong=0, pairs=0, split=0, seconds=0.0, images=0)
     for view in session.views:
         for cam_name in cameras:
@@ -245,9 +247,9 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
             dets = detect_fruits(img, cam, model, config, camera_name=cam_name)
             c["seconds"] += time.perf_counter() - t0
             c["images"] += 1
-            kept = [k for k, t in enumerate(truth.get((view.id, cam_name), [])) if t[2] >= 0.05]
-            gt = np.array([truth[(view.id, cam_name)][k] for k in kept]).reshape(-1, 4)
-            ids = [names[(view.id, cam_name)][k] for k in kept]
+            seen = [t for t in truth.get((view.id, cam_name), []) if t[2] >= 0.05]
+            gt = np.array([t[:4] for t in seen]).reshape(-1, 4)
+            ids = [t[4] for t in seen]
             det_uv = np.array([d.raw_centroid for d in dets]).reshape(-1, 2)
             matched_gt = {}
             if len(gt) and len(dets) and match == "iou":
@@ -293,22 +295,14 @@ def evaluate_session(session_dir, model, config: DetectorConfig | None = None, m
 
 def score_canopy(args) -> int:
     """``--canopy``: pooled recall, precision and touching pairs split over simulated sessions."""
-    from perception_eval import session_dir
-
-    if "-" in args.canopy:
-        lo, hi = (int(x) for x in args.canopy.split("-"))
-        seeds = list(range(lo, hi + 1))
-    else:
-        seeds = [int(x) for x in args.canopy.split(",")]
     model = load_model(args.model or "sim")
     config = DetectorConfig(highlight_pass=not args.no_highlights)
     total = dict(fruit=0, found=0, right=0, wrong=0, pairs=0, split=0, seconds=0.0, images=0)
-    for seed in seeds:
-        c = evaluate_session(session_dir("canopy", seed), model, config, match=args.match,
-                             touching=args.touching)
+    for root in args.canopy:
+        c = evaluate_session(root, model, config, match=args.match, touching=args.touching)
         for k in total:
             total[k] += c[k]
-    print(f"canopy seeds {args.canopy} ({args.match} rule, touching in the {args.touching}"
+    print(f"{', '.join(root.name for root in args.canopy)} ({args.match} rule, touching in the {args.touching}"
           f"{', no highlight pass' if args.no_highlights else ''}): fruit ≥ half visible {total['fruit']}, "
           f"found {total['found']} (recall {total['found'] / max(1, total['fruit']):.3f}); "
           f"precision {total['right'] / max(1, total['right'] + total['wrong']):.3f} "

@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from perception_eval import score_session, session_dir, within_3sigma  # noqa: E402
+from perception_eval import score_session, sessions_arg, within_3sigma  # noqa: E402
 
 METHODS = ("stereo", "dense", "statistical")
 
@@ -52,24 +52,10 @@ def session_scores(root: Path) -> list:
     return scored
 
 
-def _session_arg(text: str) -> list[Path]:
-    name, _, seeds = text.partition(":")
-    if not seeds:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME:SEEDS, e.g. canopy:1-4 or exp4:1,3")
-    out = []
-    for part in seeds.split(","):
-        lo, _, hi = part.partition("-")
-        try:
-            out += [session_dir(name, s) for s in range(int(lo), int(hi or lo) + 1)]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: seeds must be integers or ranges, e.g. 1-4")
-    return out
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sessions", nargs="*", type=Path, help="simulated session folders")
-    ap.add_argument("--scenario", action="append", type=_session_arg, default=[], metavar="NAME:SEEDS",
+    ap.add_argument("--scenario", action="append", type=sessions_arg, default=[], metavar="NAME:SEEDS",
                     help="simulate (or reuse from the evaluation cache) these sessions")
     args = ap.parse_args(argv)
     roots = list(args.sessions) + [r for group in args.scenario for r in group]

@@ -41,6 +41,24 @@ def session_dir(name: str, seed: int, **overrides) -> Path:
     return out
 
 
+def sessions_arg(text: str) -> list[Path]:
+    """``NAME:SEEDS`` (e.g. ``canopy:1-4`` or ``exp4:1,3``) → the session folders, simulated into
+    the cache when absent; an argparse type (bad text raises ``argparse.ArgumentTypeError``)."""
+    import argparse
+
+    name, _, seeds = text.partition(":")
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME:SEEDS, e.g. canopy:1-4 or exp4:1,3")
+    out = []
+    for part in seeds.split(","):
+        lo, _, hi = part.partition("-")
+        try:
+            out += [session_dir(name, s) for s in range(int(lo), int(hi or lo) + 1)]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: seeds must be integers or ranges, e.g. 1-4")
+    return out
+
+
 def detector_model():
     """The shipped simulator model and its file name (simulated sessions are what this scores)."""
     from pipeline.segment import load_model
