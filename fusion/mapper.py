@@ -52,6 +52,8 @@ REASONS = {
                          "range σ above new_single_max_rel_sigma of the range",
     "single_near_picked": "single-camera on a stereo rig, gates with no fruit, within "
                           "picked_clear_radius_m of a picked fruit",
+    "centre_pair_low_quality": "stereo from the two centres' disparity (no shared edges), gates with no "
+                               "fruit, quality below new_centre_pair_min_quality",
     # action 'absorbed'
     "at_picked_fruit": "within the association's absorb_radius_m of a picked fruit (its empty place)",
 }
@@ -110,6 +112,16 @@ class MapperConfig:
         most often the fruit itself, well measured (development canopy seeds: of 6 absorbed by
         a tentative fruit, 4 lay within 2 cm of a true fruit the map missed, among them two of
         quality 0.81 and 0.86 of a fully visible fruit).  It starts a fruit of its own.
+    new_centre_pair_min_quality : a stereo observation whose disparity is its two centres' (the
+        silhouettes share no usable edges, so ``stereo_rho`` is None) starts a new fruit only with at
+        least this quality; below it, it may still match a fruit the map has (None: no such limit).
+        Such a pair is two partial fits, or two different fruit: on the development canopy seeds
+        21–26 and 31–36, 26 of 155 centre-pair estimates lay within 2 cm of a fruit and 92 more
+        than 5 cm off (edge-disparity pairs: 685 and 12 of 700), and most of the maps' phantoms
+        were started by one.  At 0.6 the development maps found 287 of 333 half-visible fruit
+        against 293 and held 17 false fruit against 35.  Off by default: over the 16 demo seeds
+        the arm found 81 places empty against 99, but seed 7 left a fruit and on seed 1 a picked
+        fruit came back (docs/fusion.md, "Centre pairs start no fruit").
     new_single_max_rel_sigma : in a view with stereo observations, a single-camera observation
         (statistical or dense, no right match) whose range σ exceeds this fraction of its range
         starts no new fruit; it may still match one the map has (None: no such limit).  Such a
@@ -148,6 +160,7 @@ class MapperConfig:
     confirm_sigma_m: float | None = None
     bearing_absorb_skip_edge_stereo: bool = False
     bearing_absorb_stereo_tentative: bool = False
+    new_centre_pair_min_quality: float | None = None
 
 
 @dataclass
@@ -438,6 +451,10 @@ class Mapper:
                 why[k] = "on_map_fruit_image"
             elif single and obs[k].quality < cfg.new_statistical_min_quality:
                 why[k] = "single_low_quality"
+            elif obs[k].method == "stereo" and obs[k].stereo_rho is None \
+                    and cfg.new_centre_pair_min_quality is not None \
+                    and obs[k].quality < cfg.new_centre_pair_min_quality:
+                why[k] = "centre_pair_low_quality"
             elif single and stereo_view and cfg.new_single_max_rel_sigma is not None \
                     and obs[k].range_m is not None \
                     and obs[k].range_sigma_m > cfg.new_single_max_rel_sigma * obs[k].range_m:

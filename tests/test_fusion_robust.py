@@ -125,6 +125,30 @@ def test_wide_single_camera_range_starts_no_fruit_on_a_stereo_rig(tmp_path):
         assert (r.new, r.ignored) == (2, 0)
 
 
+def test_poor_centre_pair_starts_no_fruit_but_measures_one(tmp_path):
+    """A stereo observation whose disparity is its two centres' (no ``stereo_rho``: the silhouettes
+    shared no usable edges) starts a fruit only with ``new_centre_pair_min_quality`` (opt-in); an edge pair
+    (``stereo_rho`` set) of the same quality does.  The poor centre pair still measures a fruit
+    the map has."""
+    rig = thesis_rig()
+    views = _views(2)
+    stereo, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(4))
+    centre_pair = replace(stereo[1], quality=0.5)
+    edge_pair = replace(stereo[2], quality=0.5, stereo_rho=0.6)
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig, MapperConfig(new_centre_pair_min_quality=0.6))
+        r = mapper.ingest(views[0][0], [stereo[0], centre_pair, edge_pair])
+        assert (r.new, r.ignored) == (2, 1)
+        assert r.reasons == {"centre_pair_low_quality": 1}
+        again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+        mapper.ingest(views[1][0], again)
+        r = mapper.ingest(replace(views[0][0], id="again"), [replace(centre_pair, view_id="again")])
+        assert (r.matched, r.ignored) == (1, 0)
+    with MapStore(tmp_path / "off.sqlite") as store:  # the default: no such limit
+        r = Mapper(store, rig).ingest(views[0][0], [stereo[0], centre_pair, edge_pair])
+        assert (r.new, r.ignored) == (3, 0)
+
+
 def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
     """A fruit started by one poor stereo fit 6 cm too far, and then a good stereo observation of
     the fruit on its image that gates with it not: a tentative fruit absorbs it only with
