@@ -19,13 +19,14 @@ is fitted in *ideal* pixels (boundary points undistorted by the camera first).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import math
 
 import cv2
 import numpy as np
 
+from .highlights import HighlightConfig
 from .observation import Detection
 from .segment import (LDAModel, channel_scores, channels_green_red, finite_median, load_model, median_green_red,
                       pixel_scores, segment)
@@ -92,6 +93,8 @@ class DetectorConfig:
     highlight_pass : 'arcs': seed fruit at the specular highlights no detection explains and drop
         the clump ellipses over them (:mod:`pipeline.highlights`; not when searching ``near`` a
         known fruit, and off for candidates of a verifier trained without it).
+    highlights : the pass's settings (:class:`pipeline.highlights.HighlightConfig`; a dict is
+        taken as its fields).
     """
 
     fit: str = "arcs"
@@ -126,7 +129,12 @@ class DetectorConfig:
     residual_min_own: float = 0.45
     residual_min_quality: float = 0.35
     highlight_pass: bool = True
+    highlights: HighlightConfig = field(default_factory=HighlightConfig)
     verify: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.highlights, dict):  # from JSON (scripts' --settings)
+            self.highlights = HighlightConfig(**self.highlights)
 
 
 # --------------------------------------------------------------------------------------------
@@ -862,9 +870,9 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     clump ellipses over them dropped (:mod:`pipeline.highlights`); ``contours`` are the mask's
     external contours."""
     from .arcs import Arc, disc_fill
-    from .highlights import HighlightConfig, explained, highlight_offset, highlight_spots, seed_circle
+    from .highlights import explained, highlight_offset, highlight_spots, seed_circle
 
-    hc = HighlightConfig()
+    hc = config.highlights
     if not detections:
         return detections
     spots = highlight_spots(image, mask, hc)
@@ -896,14 +904,15 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
         if r_hi < radius_range[0]:
             continue
         seed = seed_circle(s, offset, pts, usable, (radius_range[0], r_hi), hc)
-        if seed is None:
-            continue
-        c, r, inliers, coverage = seed
-        fill = float(disc_fill(mask, c[None], np.array([r]))[0])
-        if fill < config.arc_min_fill:
-            continue
-        for det in _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
-                                       camera_name, whole_first=False, arcs=[Arc(c, r, inliers, coverage, fill)]):
+        n_before = len(new)
+        grown = []
+        if seed is not None:
+            c, r, inliers, coverage = seed
+            fill = float(disc_fill(mask, c[None], np.array([r]))[0])
+            if fill >= config.arc_min_fill:
+                grown = _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undistort, config,
+                                            camera_name, whole_first=False, arcs=[Arc(c, r, inliers, coverage, fill)])
+        for det in grown:
             cd, ad = _processing_ellipse(det, px_scale)
             rd = float(np.sqrt(ad[0] * ad[1]))
             if det.quality < hc.min_quality or not explained(s[None], offset, cd, rd, hc.explain_frac)[0, 0]:
@@ -916,6 +925,18 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
             new.append(det)
             new_c.append(cd)
             new_r.append(rd)
+        if len(new) == n_before and hc.spot_only_min_fill is not None and in_blob:
+            # no outline to fit: the fruit its highlight alone shows, of its blob's fruit size
+            spot_only = _spot_only_fruit(s, offset, float(np.median(in_blob)), mask, px_scale, camera, undistort,
+                                         camera_name, hc)
+            if spot_only is not None:
+                det, cd, rd = spot_only
+                others = [c2 for c2, is_lit in zip(centres, lit) if is_lit] + new_c[len(detections):]
+                near = np.hypot(*(np.array(new_c) - cd).T) < hc.spot_only_min_separation * np.maximum(rd, np.array(new_r))
+                if not np.any(near) and not (others and np.any(np.hypot(*(np.array(others) - cd).T) < hc.max_overlap * rd)):
+                    new.append(det)
+                    new_c.append(cd)
+                    new_r.append(rd)
     if not new:
         return detections
     seeded = np.array(new_c[len(detections):])
@@ -926,6 +947,28 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
             continue  # one ellipse over fruit now found one by one
         keep.append(d)
     return keep + new
+
+
+def _spot_only_fruit(spot, offset, r, mask, px_scale, camera, undistort, camera_name, hc: HighlightConfig):
+    """(Detection, processing centre, radius) of the fruit of radius ``r`` (processing pixels) that
+    a highlight ``spot`` (2,) puts at ``spot − offset · r``, when at least ``spot_only_min_fill`` of
+    its disc is fruit in ``mask``, else None.  The detection has no boundary and
+    ``visible_fraction`` 0: nothing of its outline was seen."""
+    from .arcs import disc_fill
+
+    c = np.asarray(spot, float) - np.asarray(offset, float) * r
+    if float(disc_fill(mask, c[None], np.array([r]))[0]) < hc.spot_only_min_fill:
+        return None
+    sx, sy = px_scale
+    k = 0.5 * (sx + sy)
+    raw_c = np.array([(c[0] + 0.5) * sx - 0.5, (c[1] + 0.5) * sy - 0.5])
+    centre = camera.undistort_pixels(raw_c[None])[0] if undistort else raw_c.copy()
+    a = r * k
+    axes = np.array([a, a])
+    det = Detection(centroid=centre, semi_axes=axes, angle=0.0, perimeter=ramanujan_perimeter(a, a),
+                    area=float(np.pi * a * a), quality=hc.spot_only_quality, visible_fraction=0.0,
+                    fit_residual=0.0, raw_centroid=raw_c, boundary=np.zeros((0, 2)), camera=camera_name)
+    return det, c, r
 
 
 def _off_border(pts: np.ndarray, shape) -> np.ndarray:

@@ -19,6 +19,13 @@ the same place on every fruit of an image, relative to its centre and in units o
    explained (else a clump's hull, the outline's best-supported circle, comes back).
 4. **Clump ellipses**: a detection that explains no spot but holds two or more seeded fruit
    was one ellipse over them, and is dropped.
+5. **Fruit only their highlight shows**: a loose spot whose seed finds too little outline (a
+   fruit in the middle of a clump has none of its own) still places a fruit, of the median
+   radius detected in its blob, at ``spot − offset · r``, when that disc lies mostly in the mask
+   and no detection's centre is within one radius.  It has no boundary, ``visible_fraction`` 0
+   and a low quality (``spot_only_quality``): its centre is inferred and its size is its
+   neighbours', so stereo matching leaves it out (``pipeline.perceive.estimate_view``) and
+   fusion does not start a fruit from it alone on a stereo rig.
 
 Everything is in processing pixels; detections are reported as the detector reports them.
 """
@@ -47,6 +54,10 @@ class HighlightConfig:
     radius_steps: int = 48
     max_size_ratio: float = 1.3  # × the largest radius detected in the same blob
     max_overlap: float = 0.8  # a seeded fruit may not hold another lit fruit's centre within this × r
+    # a loose spot whose fruit shows no outline to fit (step 5 of the module docstring): None: off
+    spot_only_min_fill: float | None = 0.4  # share of its disc inside the fruit mask
+    spot_only_quality: float = 0.3  # its quality: below what starts a fruit on its own downstream
+    spot_only_min_separation: float = 1.0  # no detection's centre within this × its radius
 
 
 def highlight_spots(image: np.ndarray, mask: np.ndarray, config: HighlightConfig) -> np.ndarray:

@@ -137,7 +137,14 @@ def estimate_view(view_id: str, left: list[Detection], right: list[Detection] | 
     if want_stereo and right and left and rig.right is not None:
         # the thesis's greedy matcher uses its own cost (row distance in pixels, no size prior)
         noise = None if config.matching == "greedy" else config.noise
-        matches = match_detections(left, right, rig, config.matching, config.gates, noise, config.fruit)
+        # a fruit inferred from its highlight alone has no outline of its own (visible share 0;
+        # pipeline.highlights): its size is its neighbours', so the matcher's size cue says
+        # nothing of it, and paired with another fruit it gives any range (one such pair was
+        # 24 m off). Such fruit get single-camera estimates only.
+        li = [i for i, d in enumerate(left) if d.visible_fraction > 0]
+        ri = [j for j, d in enumerate(right) if d.visible_fraction > 0]
+        matches = [(li[a], ri[b]) for a, b in match_detections(
+            [left[i] for i in li], [right[j] for j in ri], rig, config.matching, config.gates, noise, config.fruit)]
         for i, j in matches:
             try:
                 est = stereo_estimate(left[i], right[j], rig, config.triangulation, config.stereo_centre, config.noise,

@@ -15,10 +15,10 @@ OFFSET = np.array([-0.3, -0.35])  # where the sun puts each fruit's highlight, i
 CFG = DetectorConfig(radius_px=(20, 90))
 
 
-def _pass(img, mask, detections, radius_range):
+def _pass(img, mask, detections, radius_range, config=CFG):
     """The detector's highlight pass on an undistorted image at processing scale 1."""
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    return _highlight_pass(img, mask, contours, detections, (1.0, 1.0), radius_range, None, False, CFG, "left")
+    return _highlight_pass(img, mask, contours, detections, (1.0, 1.0), radius_range, None, False, config, "left")
 
 
 def _disc(c, r):
@@ -130,3 +130,34 @@ def test_a_seeded_fruit_is_no_bigger_than_the_fruit_detected_in_its_blob(model):
     # the same highlight with the blob's detected fruit as big as its neighbour seeds it
     out = _pass(img, mask, keep[:2] + [replace(keep[2], semi_axes=np.array([30.0, 30.0]))], (15.0, 90.0))
     assert any(np.hypot(*(d.centroid - pair[1][0])) < 0.25 * 34 for d in out)
+
+
+def _grid(c0, r, n=3):
+    """n × n touching discs of radius r from c0 (the middle one's outline lies inside the blob)."""
+    step = 1.9 * r
+    return [((c0[0] + i * step, c0[1] + j * step), r) for j in range(n) for i in range(n)]
+
+
+def test_a_fruit_only_its_highlight_shows_takes_its_neighbours_size(model):
+    """The middle fruit of a 3 × 3 clump has no outline of its own: its highlight alone places a
+    fruit of the size of the blob's detected fruit, with a low quality and no visible boundary;
+    off (``spot_only_min_fill=None``) it is not found."""
+    rng = np.random.default_rng(5)
+    clump = _grid((250, 160), 30)
+    img = _scene(clump, rng)
+    dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
+    template = max(dets, key=lambda d: d.quality)
+    outer = [replace(template, centroid=np.array(c, float), raw_centroid=np.array(c, float),
+                     semi_axes=np.array([30.0, 30.0]), angle=0.0, quality=0.8)
+             for k, (c, _) in enumerate(clump) if k != 4]
+    middle = np.array(clump[4][0])
+    out = _pass(img, mask, outer, (20.0, 90.0))
+    found = [d for d in out if np.hypot(*(d.centroid - middle)) < 0.25 * 30]
+    assert len(found) == 1 and len(out) == 9
+    d = found[0]
+    assert d.visible_fraction == 0.0 and len(d.boundary) == 0
+    assert d.quality == HighlightConfig().spot_only_quality < 0.4  # too poor to start a fruit alone
+    assert abs(d.semi_axes[0] - 30.0) < 1.0
+    off = DetectorConfig(radius_px=CFG.radius_px, highlights={"spot_only_min_fill": None})  # as from JSON
+    assert off.highlights == HighlightConfig(spot_only_min_fill=None)
+    assert not any(np.hypot(*(d.centroid - middle)) < 0.25 * 30 for d in _pass(img, mask, outer, (20.0, 90.0), off))

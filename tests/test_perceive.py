@@ -1,6 +1,8 @@
 """Per-view perception: detections → observations, CSV round trip, bad images, a simulated session."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -53,6 +55,18 @@ def test_estimate_view_methods(rig):
     assert [o.method for o in best] == ["stereo", "statistical"]  # only fruit 0 is in the right list
     stat, m = estimate_view("v0", left, None, rig, world_T_left, PerceptionConfig(method="stereo"))
     assert stat == [] and m == []
+
+
+def test_a_fruit_without_an_outline_of_its_own_is_not_paired(rig):
+    """A detection with no visible boundary (a fruit the highlight pass placed from its highlight
+    alone, with its neighbours' size) takes no part in stereo matching: it gets a statistical
+    estimate only, and its right partner stays unpaired, while the other fruit pair as before."""
+    world_T_left = look_at([0.0, -1.0, 1.0], [0.0, 0.0, 1.0])
+    left, right = detections(rig, FRUITS)
+    left[1] = replace(left[1], visible_fraction=0.0, boundary=np.zeros((0, 2)))
+    obs, matches = estimate_view("v0", left, right, rig, world_T_left, PerceptionConfig(method="best", fruit=SPHERE))
+    assert sorted(matches) == [(0, 0), (2, 2)]
+    assert [o.method for o in obs] == ["stereo", "statistical", "stereo"]
 
 
 def test_a_silhouette_too_big_for_its_measured_range_loses_its_observations(rig):
