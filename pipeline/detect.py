@@ -885,11 +885,25 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     if offset is None:
         return detections
     owned = explained(spots, offset, centres, radii, hc.explain_frac)  # (spots, detections)
+    # an ellipse holding several spots lies over as many fruit (one highlight each), even when its
+    # centre happens to fit one of them: its spots are loose, and it gives way to their fruit
+    clump = np.zeros(len(detections), bool)
+    if hc.clump_min_spots is not None:
+        for k, (d, (c, a)) in enumerate(zip(detections, ellipses)):
+            u, v = _frame_of_columns(spots[:, 0], spots[:, 1], c, d.angle)
+            inside = (u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2
+            held = spots[inside & ~np.delete(owned, k, axis=1).any(axis=1)]  # not another detection's
+            # two fruit's highlights lie ~2 fruit radii apart; the pieces of one that a leaf cuts lie close
+            clump[k] = len(held) >= hc.clump_min_spots and np.max(
+                np.hypot(*(held[:, None] - held[None]).transpose(2, 0, 1))) >= hc.clump_min_spread * np.sqrt(a[0] * a[1])
+        owned[:, clump] = False
     lit, loose = owned.any(axis=0), spots[~owned.any(axis=1)]
     if not len(loose):
         return detections
     contours = [c for c in contours if len(c) >= 12]
     new, new_c, new_r = [], list(centres), list(radii)
+    for k in np.flatnonzero(clump):
+        new_c[k] = np.array([np.nan, np.nan])  # no seed inside it counts as a duplicate of it
     for s in loose:
         cnt = next((c for c in contours if cv2.pointPolygonTest(c, (float(s[0]), float(s[1])), False) >= 0), None)
         if cnt is None:
@@ -898,8 +912,13 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
         usable = _off_border(pts, mask.shape)
         # fruit that touch hang at about one distance: no bigger than the blob's detected ones
         # allow (a clump's hull circle is the outline's best support otherwise)
-        in_blob = [r for c, r in zip(centres, radii)
-                   if cv2.pointPolygonTest(cnt, (float(c[0]), float(c[1])), False) >= 0]
+        in_blob = [r for c, r, cl in zip(centres, radii, clump)
+                   if not cl and cv2.pointPolygonTest(cnt, (float(c[0]), float(c[1])), False) >= 0]
+        if not in_blob and clump.any():  # only the clump ellipse: touching fruit's spots are ~2 r apart
+            ds = np.hypot(*(spots - s).T)
+            ds = ds[ds > 1e-6]
+            if len(ds):
+                in_blob = [float(np.clip(0.5 * ds.min(), radius_range[0], radius_range[1]))]
         r_hi = min(radius_range[1], hc.max_size_ratio * max(in_blob)) if in_blob else radius_range[1]
         if r_hi < radius_range[0]:
             continue
@@ -941,9 +960,9 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
         return detections
     seeded = np.array(new_c[len(detections):])
     keep = []
-    for d, (c, a), is_lit in zip(detections, ellipses, lit):
+    for d, (c, a), is_lit, cl in zip(detections, ellipses, lit, clump):
         u, v = _frame_of_columns(seeded[:, 0], seeded[:, 1], c, d.angle)
-        if not is_lit and np.count_nonzero((u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2) >= 2:
+        if not is_lit and np.count_nonzero((u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2) >= (1 if cl else 2):
             continue  # one ellipse over fruit now found one by one
         keep.append(d)
     return keep + new

@@ -18,7 +18,13 @@ the same place on every fruit of an image, relative to its centre and in units o
    in that blob, and the grown fruit may not hold the centre of a fruit whose own highlight is
    explained (else a clump's hull, the outline's best-supported circle, comes back).
 4. **Clump ellipses**: a detection that explains no spot but holds two or more seeded fruit
-   was one ellipse over them, and is dropped.
+   was one ellipse over them, and is dropped.  So is one that holds two or more spots that no
+   other detection explains, at least 0.8 of its radius apart (``clump_min_spots``,
+   ``clump_min_spread``; each fruit shows one, and a leaf may cut one in two close pieces), once
+   a fruit is seeded inside it: its spots count
+   as loose even when its centre happens to fit one of them, and the fruit detected in its blob
+   other than it set the seeds' size (half the distance to the nearest other spot when there are
+   none).
 5. **Fruit only their highlight shows**: a loose spot whose seed finds too little outline (a
    fruit in the middle of a clump has none of its own) still places a fruit, of the median
    radius detected in its blob, at ``spot − offset · r``, when that disc lies mostly in the mask
@@ -58,6 +64,10 @@ class HighlightConfig:
     spot_only_min_fill: float | None = 0.4  # share of its disc inside the fruit mask
     spot_only_quality: float = 0.3  # its quality: below what starts a fruit on its own downstream
     spot_only_min_separation: float = 1.0  # no detection's centre within this × its radius
+    # a detection that holds this many spots within 0.8 of its ellipse lies over as many fruit, one
+    # highlight each: its spots are loose, and it gives way to the fruit they seed (None: off)
+    clump_min_spots: int | None = 2
+    clump_min_spread: float = 0.8  # … at least this × its radius apart (not one highlight cut by a leaf)
 
 
 def highlight_spots(image: np.ndarray, mask: np.ndarray, config: HighlightConfig) -> np.ndarray:

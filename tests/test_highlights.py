@@ -161,3 +161,41 @@ def test_a_fruit_only_its_highlight_shows_takes_its_neighbours_size(model):
     off = DetectorConfig(radius_px=CFG.radius_px, highlights={"spot_only_min_fill": None})  # as from JSON
     assert off.highlights == HighlightConfig(spot_only_min_fill=None)
     assert not any(np.hypot(*(d.centroid - middle)) < 0.25 * 30 for d in _pass(img, mask, outer, (20.0, 90.0), off))
+
+
+def test_an_ellipse_holding_two_highlights_gives_way_even_when_its_centre_fits_one(model):
+    """One ellipse over two touching fruit, its centre where one fruit's highlight puts a fruit of
+    its size: that highlight counts as explained, and the ellipse stays, unless an ellipse that
+    holds two highlights is taken for the clump it is (``clump_min_spots``, the default)."""
+    rng = np.random.default_rng(6)
+    single = [((110, 110), 35), ((530, 110), 35), ((110, 380), 30)]
+    pair = [((290, 300), 34), ((352, 300), 34)]
+    img = _scene(single + pair, rng)
+    dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
+    singles = [min(dets, key=lambda d: np.hypot(*(d.centroid - c))) for c, _ in single]
+    clump = replace(singles[0], centroid=np.array([310.0, 300.0]), raw_centroid=np.array([310.0, 300.0]),
+                    semi_axes=np.array([66.0, 35.0]), angle=0.0, quality=0.7)
+    r_clump = np.sqrt(66.0 * 35.0)
+    spot_a = np.add(pair[0][0], OFFSET * pair[0][1])
+    assert explained(spot_a[None], OFFSET, clump.centroid, r_clump, 0.5)[0, 0]  # the trap
+    out = _pass(img, mask, singles + [clump], (20.0, 90.0))
+    assert not any(d is clump for d in out) and len(out) == 5
+    for c, r in pair:
+        assert min(np.hypot(*(d.centroid - c)) for d in out) < 0.25 * r
+    off = replace(CFG, highlights=HighlightConfig(clump_min_spots=None))
+    assert any(d is clump for d in _pass(img, mask, singles + [clump], (20.0, 90.0), off))
+
+
+def test_a_highlight_a_leaf_cuts_in_two_is_one_fruits(model):
+    """Two spots close together on one fruit (its highlight cut by a leaf's shadow) do not make it
+    a clump: they are less than ``clump_min_spread`` of its radius apart."""
+    rng = np.random.default_rng(7)
+    fruit = [((110, 110), 35), ((530, 110), 35), ((320, 300), 40)]
+    img = _scene(fruit, rng)
+    cut = np.add(fruit[2][0], OFFSET * fruit[2][1])
+    img[_disc(cut + (9, 4), 3)] = (250, 250, 250)  # the second piece, 10 px from the first
+    dets, mask = detect_fruits(img, None, model, replace(CFG, highlight_pass=False), return_mask=True)
+    assert len(dets) == 3
+    assert len(highlight_spots(img, mask, HighlightConfig())) == 4
+    out = _pass(img, mask, dets, (20.0, 90.0))
+    assert len(out) == 3 and all(any(d is o for o in out) for d in dets)
