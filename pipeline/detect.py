@@ -133,7 +133,7 @@ class DetectorConfig:
     verify: bool = True
 
     def __post_init__(self):
-        if isinstance(self.highlights, dict):  # from JSON (scripts' --settings)
+        if isinstance(self.highlights, dict):  # as read from JSON
             self.highlights = HighlightConfig(**self.highlights)
 
 

@@ -21,10 +21,9 @@ the same place on every fruit of an image, relative to its centre and in units o
    was one ellipse over them, and is dropped.  So is one that holds two or more spots that no
    other detection explains, at least 0.8 of its radius apart (``clump_min_spots``,
    ``clump_min_spread``; each fruit shows one, and a leaf may cut one in two close pieces), once
-   a fruit is seeded inside it: its spots count
-   as loose even when its centre happens to fit one of them, and the fruit detected in its blob
-   other than it set the seeds' size (half the distance to the nearest other spot when there are
-   none).
+   a fruit is seeded inside it.  Its spots count as loose even when its centre happens to fit
+   one of them, and the other fruit detected in its blob set the seeds' size (half the distance
+   to the nearest other spot when there are none).
 5. **Fruit only their highlight shows**: a loose spot whose seed finds too little outline (a
    fruit in the middle of a clump has none of its own) still places a fruit, of the median
    radius detected in its blob, at ``spot − offset · r``, when that disc lies mostly in the mask
