@@ -640,6 +640,11 @@ def _to_processing(uv, px_scale) -> np.ndarray:
     return (np.asarray(uv, float) + 0.5) / np.asarray(px_scale, float) - 0.5
 
 
+def _to_input(xy, px_scale) -> np.ndarray:
+    """(..., 2) processing pixels → input-image pixels, the inverse of :func:`_to_processing`."""
+    return (np.asarray(xy, float) + 0.5) * np.asarray(px_scale, float) - 0.5
+
+
 def _processing_ellipse(det: Detection, px_scale) -> tuple[np.ndarray, np.ndarray]:
     """(centre (2,), semi-axes (2,)) of a detection in processing pixels (its raw centroid and
     axes were reported in input-image pixels)."""
@@ -745,7 +750,7 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     px, py = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous columns, once for all arcs
     rel = np.stack([np.abs(np.hypot(px - a.centre[0], py - a.centre[1]) - a.radius) / a.radius for a in arcs])
     owner = np.argmin(rel, axis=0)
-    raw_all = np.column_stack([(pts[:, 0] + 0.5) * sx - 0.5, (pts[:, 1] + 0.5) * sy - 0.5])
+    raw_all = _to_input(pts, px_scale)
     ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
     for j, arc in enumerate(arcs):
         if near_px is not None and np.hypot(arc.centre[0] - near_px[0], arc.centre[1] - near_px[1]) > (
@@ -889,10 +894,11 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     # centre happens to fit one of them: its spots are loose, and it gives way to their fruit
     clump = np.zeros(len(detections), bool)
     if hc.clump_min_spots is not None:
+        owners = owned.sum(axis=1)  # detections explaining each spot
         for k, (d, (c, a)) in enumerate(zip(detections, ellipses)):
             u, v = _frame_of_columns(spots[:, 0], spots[:, 1], c, d.angle)
             inside = (u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2
-            held = spots[inside & ~np.delete(owned, k, axis=1).any(axis=1)]  # not another detection's
+            held = spots[inside & (owners - owned[:, k] == 0)]  # not another detection's
             # two fruit's highlights lie ~2 fruit radii apart; the pieces of one that a leaf cuts lie close
             clump[k] = len(held) >= hc.clump_min_spots and np.max(
                 np.hypot(*(held[:, None] - held[None]).transpose(2, 0, 1))) >= hc.clump_min_spread * np.sqrt(a[0] * a[1])
@@ -904,6 +910,17 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     new, new_c, new_r = [], list(centres), list(radii)
     for k in np.flatnonzero(clump):
         new_c[k] = np.array([np.nan, np.nan])  # no seed inside it counts as a duplicate of it
+    lit_c = [c for c, is_lit in zip(centres, lit) if is_lit]
+
+    def room_for(cd, rd, separation):
+        """Whether a seeded fruit (centre, radius) is no fruit already detected (no centre within
+        ``separation`` × the larger radius) and holds no lit or seeded fruit's centre (within
+        ``max_overlap`` × its radius: it would be too big)."""
+        if np.any(np.hypot(*(np.array(new_c) - cd).T) < separation * np.maximum(rd, np.array(new_r))):
+            return False
+        others = lit_c + new_c[len(detections):]
+        return not (others and np.any(np.hypot(*(np.array(others) - cd).T) < hc.max_overlap * rd))
+
     for s in loose:
         cnt = next((c for c in contours if cv2.pointPolygonTest(c, (float(s[0]), float(s[1])), False) >= 0), None)
         if cnt is None:
@@ -936,11 +953,8 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
             rd = float(np.sqrt(ad[0] * ad[1]))
             if det.quality < hc.min_quality or not explained(s[None], offset, cd, rd, hc.explain_frac)[0, 0]:
                 continue  # too poor a fit, or grown away from the fruit the highlight seeded
-            if np.any(np.hypot(*(np.array(new_c) - cd).T) < 0.5 * np.maximum(rd, np.array(new_r))):
-                continue  # a fruit already detected
-            others = [c2 for c2, is_lit in zip(centres, lit) if is_lit] + new_c[len(detections):]
-            if others and np.any(np.hypot(*(np.array(others) - cd).T) < hc.max_overlap * rd):
-                continue  # it would hold a fruit whose own highlight is explained: too big
+            if not room_for(cd, rd, 0.5):
+                continue
             new.append(det)
             new_c.append(cd)
             new_r.append(rd)
@@ -948,14 +962,11 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
             # no outline to fit: the fruit its highlight alone shows, of its blob's fruit size
             spot_only = _spot_only_fruit(s, offset, float(np.median(in_blob)), mask, px_scale, camera, undistort,
                                          camera_name, hc)
-            if spot_only is not None:
+            if spot_only is not None and room_for(*spot_only[1:], hc.spot_only_min_separation):
                 det, cd, rd = spot_only
-                others = [c2 for c2, is_lit in zip(centres, lit) if is_lit] + new_c[len(detections):]
-                near = np.hypot(*(np.array(new_c) - cd).T) < hc.spot_only_min_separation * np.maximum(rd, np.array(new_r))
-                if not np.any(near) and not (others and np.any(np.hypot(*(np.array(others) - cd).T) < hc.max_overlap * rd)):
-                    new.append(det)
-                    new_c.append(cd)
-                    new_r.append(rd)
+                new.append(det)
+                new_c.append(cd)
+                new_r.append(rd)
     if not new:
         return detections
     seeded = np.array(new_c[len(detections):])
@@ -978,9 +989,8 @@ def _spot_only_fruit(spot, offset, r, mask, px_scale, camera, undistort, camera_
     c = np.asarray(spot, float) - np.asarray(offset, float) * r
     if float(disc_fill(mask, c[None], np.array([r]))[0]) < hc.spot_only_min_fill:
         return None
-    sx, sy = px_scale
-    k = 0.5 * (sx + sy)
-    raw_c = np.array([(c[0] + 0.5) * sx - 0.5, (c[1] + 0.5) * sy - 0.5])
+    k = 0.5 * (px_scale[0] + px_scale[1])
+    raw_c = _to_input(c, px_scale)
     centre = camera.undistort_pixels(raw_c[None])[0] if undistort else raw_c.copy()
     a = r * k
     axes = np.array([a, a])
@@ -1083,7 +1093,7 @@ def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera,
         return None
     sx, sy = px_scale
     # pixel centres → input-image pixel coordinates (pixel centre convention: integer = centre)
-    raw = np.column_stack([(pts[:, 0] + offset[0] + 0.5) * sx - 0.5, (pts[:, 1] + offset[1] + 0.5) * sy - 0.5])
+    raw = _to_input(pts + np.asarray(offset, float), (sx, sy))
     ideal = camera.undistort_pixels(raw) if camera is not None else raw
     k = 0.5 * (sx + sy)
     r_min, r_max = radius_range[0] * k, radius_range[1] * k
