@@ -160,6 +160,16 @@ def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict, view_
             "views_beaten": float(np.mean([f < v for v, f in rows]))}
 
 
+def half_visible_in_both(visibility: list[dict]) -> set[str]:
+    """Fruit at least half visible in the left *and* the right image of one view (rows of
+    ``ground_truth_views.csv``; empty for a monocular session)."""
+    by_view: dict[tuple[str, str], dict[str, float]] = {}
+    for r in visibility:
+        by_view.setdefault((r["view"], r["fruit"]), {})[r["camera"]] = r["visible_fraction"]
+    return {fruit for (_, fruit), cams in by_view.items()
+            if cams.get("left", 0.0) >= 0.5 and cams.get("right", 0.0) >= 0.5}
+
+
 def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
     """Acceptance figures of one session and method (``exact_measurements``: perception replaced
     by :func:`exact_observations`)."""
@@ -172,6 +182,9 @@ def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
     true_poses = read_true_poses(root)
     vis = read_view_visibility(root)
     half_visible = {r["fruit"] for r in vis if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
+    # of those, the fruit some view shows at least half visible in *both* images: what a stereo
+    # pair can place; the others only the known-size range of a partly hidden silhouette can
+    half_visible_pair = half_visible_in_both(vis) & half_visible
     obs_by_view = perceive_all(session, root)
     if exact_measurements:
         obs_by_view = exact_observations(obs_by_view, session, true_poses, centres)
@@ -237,6 +250,9 @@ def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
         "half_visible": len(half_visible), "map_fruits": len(fruits), "lost": len(lost),
         "recall_half_visible": len(half_visible & matched_true) / max(1, len(half_visible)),
         "obs_recall_half_visible": len(half_visible & detected) / max(1, len(half_visible)),  # the ceiling
+        "half_visible_pair": len(half_visible_pair),
+        "found_half_visible_pair": len(half_visible_pair & matched_true),
+        "found_half_visible_left_only": len((half_visible - half_visible_pair) & matched_true),
         "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
         "tentative": sum(f.status == "tentative" for f in fruits),
         "precision_9cm": loose["precision"],
@@ -323,6 +339,18 @@ def summary_table(results: list[dict]) -> str:
             f"| {mean('precision'):.2f} | {mean('recall_confirmed'):.2f} / {mean('precision_confirmed'):.2f} "
             f"({mean('tentative'):.1f}) "
             f"| {mean('within_3sigma_plain_marginal'):.2f} ({mean('within_3sigma'):.2f}) | {pose} |")
+    lines += ["", "| scenario, method | ½-visible fruit found (pooled) | false map fruit | "
+              "½-visible in both images of a view: found | ½-visible in the left image only: found |",
+              "|---|---:|---:|---:|---:|"]
+    for (scenario, method), ms in groups.items():
+        def total(key):
+            return sum(m[key] for m in ms)
+        found = sum(round(m["recall_half_visible"] * m["half_visible"]) for m in ms)
+        false = sum(m["map_fruits"] - round(m["precision"] * m["map_fruits"]) for m in ms if m["map_fruits"])
+        pair, single = total("half_visible_pair"), total("half_visible") - total("half_visible_pair")
+        lines.append(f"| {scenario} {method} | {found} / {total('half_visible')} | {false} of {total('map_fruits')} "
+                     f"| {total('found_half_visible_pair')} / {pair} "
+                     f"| {total('found_half_visible_left_only')} / {single} |")
     return "\n".join(lines)
 
 

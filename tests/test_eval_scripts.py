@@ -13,7 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
-from eval_fusion import exact_observations  # noqa: E402
+from eval_fusion import exact_observations, half_visible_in_both  # noqa: E402
 from fusion.synthetic import synthetic_scenario  # noqa: E402
 from oracle_view_odds import odds, rms_error  # noqa: E402
 from pipeline.estimate import project_ideal, rectified_rig  # noqa: E402
@@ -46,6 +46,17 @@ def test_exact_observations_keep_only_the_pose_error_and_drop_phantoms():
             pose_error = transform_points(v.world_T_left @ invert_transform(true), centres[k]) - centres[k]
             np.testing.assert_allclose(o.p_world - centres[k], pose_error, atol=1e-12)
     assert any(np.linalg.norm(o.p_left - e.p_left) > 1e-4 for o, e in zip(obs_by_view[first], exact[first]))
+
+
+def test_half_visible_in_both_images_needs_both_in_the_same_view():
+    rows = [{"view": "v0", "camera": "left", "fruit": "a", "visible_fraction": 0.9},
+            {"view": "v0", "camera": "right", "fruit": "a", "visible_fraction": 0.5},   # a: both, in v0
+            {"view": "v0", "camera": "left", "fruit": "b", "visible_fraction": 0.8},
+            {"view": "v0", "camera": "right", "fruit": "b", "visible_fraction": 0.3},
+            {"view": "v1", "camera": "left", "fruit": "b", "visible_fraction": 0.2},
+            {"view": "v1", "camera": "right", "fruit": "b", "visible_fraction": 0.9},   # b: never both in one view
+            {"view": "v1", "camera": "left", "fruit": "c", "visible_fraction": 0.7}]    # c: a mono view
+    assert half_visible_in_both(rows) == {"a"}
 
 
 def test_oracle_view_odds():
