@@ -263,6 +263,12 @@ def _frame_of_columns(x: np.ndarray, y: np.ndarray, centre, angle) -> tuple[np.n
     return px * c + py * s, -px * s + py * c
 
 
+def _inside_ellipse(points: np.ndarray, centre, axes, angle, frac: float) -> np.ndarray:
+    """(N,) bool: points (N, 2) inside the ellipse (centre, semi-axes, angle) shrunk by ``frac``."""
+    u, v = _frame_of_columns(points[:, 0], points[:, 1], centre, angle)
+    return (u / axes[0]) ** 2 + (v / axes[1]) ** 2 < frac ** 2
+
+
 def _frame_distance(u: np.ndarray, v: np.ndarray, axes) -> np.ndarray:
     """:func:`ellipse_distance` of points given in the ellipse's frame (:func:`_ellipse_frame`)."""
     rho = np.sqrt((u / axes[0]) ** 2 + (v / axes[1]) ** 2)
@@ -869,6 +875,9 @@ def _dilated_at(image: np.ndarray, kernel: np.ndarray, xy: np.ndarray) -> np.nda
     return grown[xy[:, 1] - y0, xy[:, 0] - x0] > 0
 
 
+_HELD_FRAC = 0.8  # a spot or a seeded centre this far inside a detection's ellipse is held by it
+
+
 def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, camera, undistort,
                     config: DetectorConfig, camera_name) -> list[Detection]:
     """``detections`` with the fruit that only their specular highlights show added, and the
@@ -896,8 +905,7 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     if hc.clump_min_spots is not None:
         owners = owned.sum(axis=1)  # detections explaining each spot
         for k, (d, (c, a)) in enumerate(zip(detections, ellipses)):
-            u, v = _frame_of_columns(spots[:, 0], spots[:, 1], c, d.angle)
-            inside = (u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2
+            inside = _inside_ellipse(spots, c, a, d.angle, _HELD_FRAC)
             held = spots[inside & (owners - owned[:, k] == 0)]  # not another detection's
             # two fruit's highlights lie ~2 fruit radii apart; the pieces of one that a leaf cuts lie close
             clump[k] = len(held) >= hc.clump_min_spots and np.max(
@@ -972,8 +980,7 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     seeded = np.array(new_c[len(detections):])
     keep = []
     for d, (c, a), is_lit, cl in zip(detections, ellipses, lit, clump):
-        u, v = _frame_of_columns(seeded[:, 0], seeded[:, 1], c, d.angle)
-        if not is_lit and np.count_nonzero((u / a[0]) ** 2 + (v / a[1]) ** 2 < 0.8 ** 2) >= (1 if cl else 2):
+        if not is_lit and np.count_nonzero(_inside_ellipse(seeded, c, a, d.angle, _HELD_FRAC)) >= (1 if cl else 2):
             continue  # one ellipse over fruit now found one by one
         keep.append(d)
     return keep + new

@@ -29,20 +29,9 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-
-def parse_seeds(text: str) -> list[int]:
-    """'1-4,7' → [1, 2, 3, 4, 7]; an argparse type (bad text raises ArgumentTypeError)."""
-    seeds: list[int] = []
-    try:
-        for part in text.split(","):
-            lo, _, hi = part.strip().partition("-")
-            seeds += list(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--seeds {text!r}: give seeds as '1-16' or '1,3,5'") from None
-    if not seeds:
-        raise argparse.ArgumentTypeError(f"--seeds {text!r}: no seed")
-    return seeds
+from perception_eval import seeds_arg  # noqa: E402
 
 
 def run_one(seed: int, out: str) -> dict:
@@ -80,7 +69,7 @@ def table(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1-16"), help="e.g. 1-16 or 1,3,5")
+    ap.add_argument("--seeds", type=seeds_arg, default=seeds_arg("1-16"), help="e.g. 1-16 or 1,3,5")
     ap.add_argument("--jobs", type=int, default=2, help="demo runs at a time (one process each)")
     ap.add_argument("--out", default=None, help="folder for the runs (default: a new temporary one)")
     args = ap.parse_args(argv)

@@ -41,6 +41,25 @@ def session_dir(name: str, seed: int, **overrides) -> Path:
     return out
 
 
+def seeds_arg(text: str, whole: str | None = None) -> list[int]:
+    """``1-4,7`` → [1, 2, 3, 4, 7]; an argparse type (bad text, or no seed, raises
+    ``argparse.ArgumentTypeError`` quoting ``whole``, the argument ``text`` came from, or ``text``)."""
+    import argparse
+
+    whole = text if whole is None else whole
+
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        try:
+            seeds += range(int(lo), int(hi or lo) + 1)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{whole!r}: seeds must be integers or ranges, e.g. 1-4") from None
+    if not seeds:
+        raise argparse.ArgumentTypeError(f"{whole!r}: no seed")
+    return seeds
+
+
 def sessions_arg(text: str) -> list[Path]:
     """``NAME:SEEDS`` (e.g. ``canopy:1-4`` or ``exp4:1,3``) → the session folders, simulated into
     the cache when absent; an argparse type (bad text raises ``argparse.ArgumentTypeError``)."""
@@ -49,14 +68,7 @@ def sessions_arg(text: str) -> list[Path]:
     name, _, seeds = text.partition(":")
     if not seeds:
         raise argparse.ArgumentTypeError(f"{text!r}: expected NAME:SEEDS, e.g. canopy:1-4 or exp4:1,3")
-    out = []
-    for part in seeds.split(","):
-        lo, _, hi = part.partition("-")
-        try:
-            out += [session_dir(name, s) for s in range(int(lo), int(hi or lo) + 1)]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: seeds must be integers or ranges, e.g. 1-4")
-    return out
+    return [session_dir(name, s) for s in seeds_arg(seeds, text)]
 
 
 def detector_model():

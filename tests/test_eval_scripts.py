@@ -13,10 +13,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
-from eval_demo import parse_seeds, table  # noqa: E402
+from eval_demo import table  # noqa: E402
 from eval_fusion import exact_observations, half_visible_in_both  # noqa: E402
 from fusion.synthetic import synthetic_scenario  # noqa: E402
 from oracle_view_odds import odds, rms_error  # noqa: E402
+from perception_eval import seeds_arg  # noqa: E402
 from pipeline.estimate import project_ideal, rectified_rig  # noqa: E402
 from pipeline.frames import invert_transform, transform_points  # noqa: E402
 from pipeline.rig import triangulate_rectified  # noqa: E402
@@ -63,10 +64,10 @@ def test_half_visible_in_both_images_needs_both_in_the_same_view():
 def test_eval_demo_seeds_and_totals():
     import argparse
 
-    assert parse_seeds("1-4,7") == [1, 2, 3, 4, 7]
-    assert parse_seeds("16") == [16]
+    assert seeds_arg("1-4,7") == [1, 2, 3, 4, 7]
+    assert seeds_arg("16") == [16]
     with pytest.raises(argparse.ArgumentTypeError, match="'1-x'"):
-        parse_seeds("1-x")
+        seeds_arg("1-x")
     run = {"true": 32, "picked": 32, "left": 0, "empty": 5, "empty_last_try": 4, "last_try_found": 1,
            "unreachable": 0, "reappeared": 0, "depth_pct": 0.2, "seconds": 80.0, "status": "done"}
     text = table([{**run, "seed": 1}, {**run, "seed": 2, "picked": 31, "left": 1, "status": "step limit"}])
