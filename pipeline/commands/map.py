@@ -31,6 +31,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--model", default=None, metavar="PATH", help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
     parser.add_argument("--no-cloud", action="store_true",
                         help="skip the dense-stereo canopy cloud (the planner's foliage obstacles) for stereo sessions")
+    from .recording import add_recording_arguments
+
+    add_recording_arguments(parser, "each view this run ingests (its images, fruit masks, fitted ellipses, "
+                                    "matched pairs and estimates), the map after each view, and the canopy cloud")
 
 
 def parse_view_range(text: str | None, n: int) -> range:
@@ -83,7 +87,8 @@ def run(args) -> int:
     perception_method = {"stereo": "stereo", "statistical": "statistical", "both": "best"}[args.method]
     # a detection without a stereo match gets the dense stereo depth of its own pixels where the
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
-    config = PerceptionConfig(method=perception_method, dense=args.dense)
+    # the recording shows each view's fruit masks; keeping them changes no estimate
+    config = PerceptionConfig(method=perception_method, dense=args.dense, keep_masks=args.rrd is not None)
     model = model_for_session(session.root, args.model)
     ingested_ids: list[str] = []
     new_file = not Path(args.db).exists()
@@ -114,7 +119,11 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     update_s = []
     if os.path.exists(args.db) and not os.access(args.db, os.W_OK):  # before any perception runs
         raise MapStoreError(f"{args.db}: the map file is read-only; `citrusmap map` writes to it")
-    with MapStore(args.db) as store:
+    from .recording import check_recording_path, open_recording, size_text
+
+    check_recording_path(args)
+    view_index = {v.id: k for k, v in enumerate(session.views)}  # the recording's `view` timeline
+    with MapStore(args.db) as store, open_recording(args, "map") as log:
         try:
             mapper = Mapper(store, session.rig, session=name)
         except RigMismatchError:  # the stored observations are re-read through the stored rig
@@ -129,7 +138,8 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                 _warn_if_pose_changed(view, stored_poses.get(view.id), args.db)
                 continue
             try:
-                observations = perceive_view(view, session.rig, model, config).observations
+                vr = perceive_view(view, session.rig, model, config)
+                observations = vr.observations
                 r = mapper.ingest(view, observations)
             except BaseException:
                 if ingested_ids:  # they stay: each view was its own transaction
@@ -150,11 +160,15 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
             for code, n in r.reasons.items():
                 reasons[code] = reasons.get(code, 0) + n
             update_s.append(r.update_seconds)
+            if log is not None:
+                _log_view(log, view_index[view.id], view, session.rig, config.method != "statistical", vr, store)
         if args.batch:
             mapper.optimize_batch()
         cloud_note = _update_canopy_cloud(store, session, name, cloud_covers, args)
         fruits = store.fruits(include_lost=True)
         n_views = len(store.views())
+        if log is not None:
+            _log_end(log, store, fruits, ingested_ids)
     by_status = {s: sum(f.status == s for f in fruits) for s in ("confirmed", "tentative", "picked", "lost")}
     mean_ms = 1000 * sum(update_s) / len(update_s) if update_s else 0.0
     print(f"{args.db}: ingested {totals['ingested']} views ({totals['skipped']} already in the map), "
@@ -176,7 +190,32 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
           + (", batch LM re-optimised" if args.batch else ""))
     if cloud_note:
         print(cloud_note)
+    if args.rrd is not None:
+        print(f"recording: {args.rrd} ({len(ingested_ids)} views, {size_text(args.rrd)})")
     return 0
+
+
+def _log_view(log, index: int, view, rig, with_right: bool, vr, store) -> None:
+    """One ingested view in the recording (its images read again: a decode costs a few ms, against
+    perception's tens), and the map as it stands after it."""
+    log.set_time(view=index, pick=0)
+    right = view.load_right() if with_right else None
+    log.log_view(view.id, view.world_T_left, rig, view.load_left(), right, left_mask=vr.left_mask, right_mask=vr.right_mask,
+                 left_detections=vr.left_detections, right_detections=vr.right_detections,
+                 matches=vr.matches, observations=vr.observations)
+    log.log_map(store.fruits(include_lost=True))
+
+
+def _log_end(log, store, fruits, ingested_ids: list[str]) -> None:
+    """The recording's last rows: the canopy cloud and the map as the run leaves it (a batch
+    re-optimisation moves it; a run that ingests nothing shows it too)."""
+    from planning.obstacles import CANOPY_CLOUD_NAME
+
+    cloud = store.get_cloud(CANOPY_CLOUD_NAME)
+    if cloud is not None and len(cloud):
+        log.log_canopy(cloud)
+    log.log_map(fruits)
+    log.text(f"ingested {len(ingested_ids)} views: {', '.join(ingested_ids) or 'none'}; map: {len(fruits)} fruits")
 
 
 def _warn_if_pose_changed(view, stored_pose, db) -> None:

@@ -36,6 +36,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-sigma", type=float, default=PLACED_SIGMA_M, metavar="M",
                         help=f"plan only fruit the map places within this 3-D σ, m (default {PLACED_SIGMA_M}; "
                              "the others are listed as skipped; inf plans every active fruit)")
+    from .recording import add_recording_arguments
+
+    add_recording_arguments(parser, "the plan: the map's fruit, the canopy obstacles, the legs and the order")
 
 
 def run(args) -> int:
@@ -56,6 +59,9 @@ def run(args) -> int:
             raise PlanningInputError(f"--{opt} {text!r}: expected three comma-separated numbers x,y,z (metres)") \
                 from None
 
+    from .recording import check_recording_path, open_recording, size_text
+
+    check_recording_path(args)
     start, drop = point("start", args.start), point("drop", args.drop)
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
@@ -81,6 +87,9 @@ def run(args) -> int:
     plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
     plan.skipped += [(f.id, reason) for f, reason in unplaced]
     Path(args.output).write_text(plan.to_json())
+    with open_recording(args, "plan") as log:
+        if log is not None:
+            _log_plan(log, plan, every, ws.canopy, n_picked)
     print(f"{args.output}: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
           f"{n_picked} already picked; total length {plan.total_length:.3f} m "
           f"(travel {plan.travel_length:.3f} m + approaches {plan.approach_length:.3f} m), "
@@ -93,4 +102,22 @@ def run(args) -> int:
         for name in ("planned", "greedy", "scan_order"):
             print(f"{name:<12}  {c[name]:8.3f}   {100.0 * (c[name] / c['planned'] - 1.0):+6.1f} %")
         print("(lengths over the path-cost matrix incl. approaches; plan.json holds the simplified legs)")
+    if args.rrd is not None:
+        print(f"recording: {args.rrd} ({size_text(args.rrd)})")
     return 0
+
+
+def _log_plan(log, plan, fruits, canopy, n_picked: int) -> None:
+    """The plan in the recording, at ``pick`` step ``n_picked``: every map fruit, the canopy points
+    the planner avoided, the legs and the order (labels "<rank> <fruit id>" at the fruit)."""
+    import numpy as np
+
+    log.set_time(pick=n_picked)
+    log.log_map(fruits)
+    if len(canopy):
+        log.log_canopy(canopy)
+    at = {f.id: f.position for f in fruits}
+    log.log_plan([leg.waypoints for leg in plan.legs], plan.order,
+                 np.array([at[i] for i in plan.order], float).reshape(-1, 3), start=plan.start)
+    log.text(f"plan: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
+             f"total length {plan.total_length:.3f} m")
