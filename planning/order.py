@@ -7,6 +7,11 @@ Node 0 of every cost matrix is the start; nodes 1..n are the fruit (their pre-gr
   The open path uses a dummy node next to the start: d(dummy, start) = 0, d(dummy, j) = M with
   M > any edge, so every tour pays M exactly once and the optimum keeps dummy beside the start;
   cutting it out leaves a Hamiltonian path from the start with a free end.
+* fast-tsp searches for a fixed wall-clock time, so on a loaded machine it can stop at another of
+  several tours of the same cost (two fruit whose legs cost the same either way round), and a
+  plan would not repeat.  Above fast-tsp's own exact range its tour is therefore settled by
+  :func:`settle_tour`: a deterministic local search over integer micrometres that also takes
+  equal-cost moves to a lexicographically smaller tour, so every tour of a tie reaches the same one.
 * ``drop``: a drop-off after every fruit makes the cost start→f₁ + Σ(fᵢ→drop) + Σ_{i≥2}(drop→fᵢ),
   so only the first fruit matters; it is chosen exactly.
 """
@@ -17,6 +22,9 @@ import itertools
 import numpy as np
 
 EXACT_MAX = 12
+#: fast-tsp solves problems of up to this many nodes exactly (its ``find_tour`` docs); above it,
+#: its time-budgeted local search, whose tour :func:`settle_tour` settles
+FAST_TSP_EXACT_NODES = 20
 
 
 def path_cost(cost: np.ndarray, order, closed: bool = False) -> float:
@@ -101,17 +109,100 @@ def fast_tsp_order(cost: np.ndarray, closed: bool = False, time_budget: float = 
         aug[m, 1:m] = aug[1:m, m] = M
         c = aug
     # fast-tsp wants integers below 2¹⁶ per edge: scale so the largest edge fits
+    sym = 0.5 * (c + c.T)
     scale = 60000.0 / max(c.max(), 1e-9)
-    d = _int_matrix(0.5 * (c + c.T), scale)
-    tour = fast_tsp.find_tour(d.tolist(), float(time_budget), stop_when_converged=True)
+    tour = fast_tsp.find_tour(_int_matrix(sym, scale).tolist(), float(time_budget), stop_when_converged=True)
     i0 = tour.index(0)
     tour = tour[i0:] + tour[:i0]
+    if len(tour) > FAST_TSP_EXACT_NODES:
+        tour = settle_tour(_int_matrix(sym, 1e6), tour)
     if not closed:
         dummy = len(c) - 1
         if tour[-1] != dummy:          # dummy sits right after 0: walk the tour the other way
             tour = [0] + tour[1:][::-1]
         tour = [t for t in tour if t != dummy]
     return [t for t in tour if t != 0]
+
+
+def settle_tour(d: np.ndarray, tour: list[int]) -> list[int]:
+    """A closed tour improved by 2-opt and by moving runs of 1–3 nodes, until no move helps.
+
+    A move is taken when it lowers the tour's cost, or keeps it and makes the tour (node list from
+    ``tour[0]``, which stays first) lexicographically smaller.  So the result depends only on
+    ``d`` and on which tie the start belongs to: fast-tsp stopped by its clock at either of two
+    equal-cost tours gives the same tour here (why: the module docstring).  The best move of a
+    sweep is taken (the first in scan order among equals); equal-cost moves only when no move
+    lowers the cost.
+
+    Parameters
+    ----------
+    d : (m, m) int64 symmetric costs (integers, so that equal costs compare equal).
+    tour : a permutation of 0..m-1.
+
+    Returns
+    -------
+    list[int] : the settled tour, starting with ``tour[0]``.
+    """
+    d = np.asarray(d, np.int64)
+    t = np.array(tour, np.int64)
+    m = len(t)
+    if m < 4:
+        return [int(x) for x in t]
+    while True:
+        nxt = np.roll(t, -1)
+        edge = d[t, nxt]                      # edge[k]: cost of t[k] → t[k+1]
+        best = (0, None)                      # (cost change, candidate tour)
+        ties = []
+        # 2-opt: reverse t[i..j] (1 ≤ i < j ≤ m-1); t[0] stays first
+        for i in range(1, m - 1):
+            j = np.arange(i + 1, m)
+            a, b = t[i - 1], t[i]
+            delta = d[a, t[j]] + d[b, nxt[j]] - edge[i - 1] - edge[j]
+            k = int(np.argmin(delta))
+            if delta[k] < best[0]:
+                best = (int(delta[k]), ("rev", i, int(j[k])))
+            ties.extend(("rev", i, int(jj)) for jj in j[delta == 0])
+        # move the run t[i..i+L-1] between t[k] and t[k+1], either way round
+        for L in (1, 2, 3):
+            for i in range(1, m - L + 1):
+                s0, sL = t[i], t[i + L - 1]
+                a, b = t[i - 1], t[(i + L) % m]
+                gain = edge[i - 1] + edge[i + L - 1] - d[a, b]
+                k = np.array([x for x in range(m) if not i - 1 <= x <= i + L - 1], np.int64)
+                if len(k) == 0:
+                    continue
+                p, q = t[k], nxt[k]
+                for flip in (False, True):
+                    first, last = (sL, s0) if flip else (s0, sL)
+                    delta = d[p, first] + d[last, q] - d[p, q] - gain
+                    kk = int(np.argmin(delta))
+                    if delta[kk] < best[0]:
+                        best = (int(delta[kk]), ("move", i, L, int(k[kk]), flip))
+                    ties.extend(("move", i, L, int(x), flip) for x in k[delta == 0])
+        if best[1] is not None:
+            t = _apply_move(t, best[1])
+            continue
+        smaller = [c for c in (_apply_move(t, mv) for mv in ties) if _lex_less(c, t)]
+        if not smaller:
+            return [int(x) for x in t]
+        t = min(smaller, key=lambda c: tuple(c.tolist()))
+
+
+def _apply_move(t: np.ndarray, move) -> np.ndarray:
+    """The tour after one :func:`settle_tour` move."""
+    if move[0] == "rev":
+        _, i, j = move
+        return np.concatenate([t[:i], t[i:j + 1][::-1], t[j + 1:]])
+    _, i, L, k, flip = move
+    run = t[i:i + L][::-1] if flip else t[i:i + L]
+    rest = np.concatenate([t[:i], t[i + L:]])
+    at = k if k < i else k - L               # t[k]'s place once the run is out
+    return np.concatenate([rest[:at + 1], run, rest[at + 1:]])
+
+
+def _lex_less(a: np.ndarray, b: np.ndarray) -> bool:
+    diff = np.flatnonzero(a != b)
+    return bool(len(diff) and a[diff[0]] < b[diff[0]])
 
 
 def solve_order(cost: np.ndarray, closed: bool = False, time_budget: float = 0.2) -> list[int]:

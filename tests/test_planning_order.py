@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from planning.order import (brute_force, drop_order, fast_tsp_order, greedy_order, held_karp, path_cost,
-                            solve_order)
+                            settle_tour, solve_order)
 
 
 def _points_cost(n, seed):
@@ -65,3 +65,47 @@ def test_drop_order_is_exact():
     import itertools
     best = min(cost(p) for p in itertools.permutations(fruits))
     assert cost(o) == pytest.approx(best)
+
+
+def _tour_cost(d, t):
+    return int(sum(d[a, b] for a, b in zip(t, t[1:] + t[:1])))
+
+
+def test_settle_tour_reaches_a_local_optimum_and_never_costs_more():
+    rng = np.random.default_rng(4)
+    p = rng.uniform(0, 1, (30, 3))
+    d = np.rint(1e6 * np.linalg.norm(p[:, None] - p[None], axis=2)).astype(np.int64)
+    start = [0, *rng.permutation(np.arange(1, 30)).tolist()]
+    t = settle_tour(d, start)
+    assert t[0] == 0 and sorted(t) == list(range(30))
+    assert _tour_cost(d, t) < _tour_cost(d, start)
+    for i in range(1, 29):  # no 2-opt move lowers it
+        for j in range(i + 1, 30):
+            assert _tour_cost(d, t[:i] + t[i:j + 1][::-1] + t[j + 1:]) >= _tour_cost(d, t)
+
+
+def test_settle_tour_gives_one_tour_for_every_tour_of_a_tie():
+    """Nodes 3 and 5 sit at one place: a tour and the same tour with them swapped cost the same,
+    and fast-tsp, stopped by its clock, can return either.  Both settle to the same tour."""
+    rng = np.random.default_rng(5)
+    p = rng.uniform(0, 1, (24, 3))
+    p[5] = p[3]
+    d = np.rint(1e6 * np.linalg.norm(p[:, None] - p[None], axis=2)).astype(np.int64)
+    a = settle_tour(d, list(range(24)))
+    i, j = a.index(3), a.index(5)
+    b = list(a)
+    b[i], b[j] = 5, 3
+    assert _tour_cost(d, a) == _tour_cost(d, b) and a != b
+    assert settle_tour(d, b) == settle_tour(d, a) == min(a, b)
+
+
+def test_fast_tsp_order_repeats_whatever_the_budget():
+    """Above fast-tsp's exact range its search stops by the clock; the order must not depend on
+    it (a plan, and so the demo, repeats).  Eight pairs of fruit share a place here."""
+    rng = np.random.default_rng(6)
+    p = rng.uniform(0, 1, (31, 3))
+    p[16:24] = p[1:9]
+    C = np.linalg.norm(p[:, None] - p[None], axis=2)
+    orders = {tuple(fast_tsp_order(C, time_budget=b)) for b in (0.002, 0.01, 0.05, 0.2, 0.01)}
+    assert len(orders) == 1
+    assert sorted(next(iter(orders))) == list(range(1, 31))
