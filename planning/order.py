@@ -124,20 +124,22 @@ def fast_tsp_order(cost: np.ndarray, closed: bool = False, time_budget: float = 
     return [t for t in tour if t != 0]
 
 
-def settle_tour(d: np.ndarray, tour: list[int]) -> list[int]:
+def settle_tour(d: np.ndarray, tour: list[int], max_steps: int | None = None) -> list[int]:
     """A closed tour improved by 2-opt and by moving runs of 1–3 nodes, until no move helps.
 
     A move is taken when it lowers the tour's cost, or keeps it and makes the tour (node list from
     ``tour[0]``, which stays first) lexicographically smaller.  So the result depends only on
     ``d`` and on which tie the start belongs to: fast-tsp stopped by its clock at either of two
-    equal-cost tours gives the same tour here (why: the module docstring).  The best move of a
-    sweep is taken (the first in scan order among equals); equal-cost moves only when no move
-    lowers the cost.
+    equal-cost tours gives the same tour here (why: the module docstring).  Each step takes the
+    move that lowers the cost most (the first in scan order among equals); only when none does, the
+    equal-cost move whose tour differs first at the earliest place, with the smallest node there.
 
     Parameters
     ----------
     d : (m, m) int64 symmetric costs (integers, so that equal costs compare equal).
     tour : a permutation of 0..m-1.
+    max_steps : at most this many moves (default 2 m): a bound for costs with many ties, where
+        ordering the tied nodes could take many steps; still deterministic.
 
     Returns
     -------
@@ -148,27 +150,30 @@ def settle_tour(d: np.ndarray, tour: list[int]) -> list[int]:
     m = len(t)
     if m < 4:
         return [int(x) for x in t]
-    while True:
+    for _ in range(2 * m if max_steps is None else max_steps):
         nxt = np.roll(t, -1)
         edge = d[t, nxt]                      # edge[k]: cost of t[k] → t[k+1]
-        best = (0, None)                      # (cost change, candidate tour)
-        ties = []
-        # 2-opt: reverse t[i..j] (1 ≤ i < j ≤ m-1); t[0] stays first
+        best_delta, best_move = 0, None
+        tie = None                            # ((place of the first change, node there), move)
+        # 2-opt: reverse t[i..j] (1 ≤ i < j ≤ m-1); t[0] stays first; the tour changes first at i
         for i in range(1, m - 1):
             j = np.arange(i + 1, m)
-            a, b = t[i - 1], t[i]
-            delta = d[a, t[j]] + d[b, nxt[j]] - edge[i - 1] - edge[j]
+            delta = d[t[i - 1], t[j]] + d[t[i], nxt[j]] - edge[i - 1] - edge[j]
             k = int(np.argmin(delta))
-            if delta[k] < best[0]:
-                best = (int(delta[k]), ("rev", i, int(j[k])))
-            ties.extend(("rev", i, int(jj)) for jj in j[delta == 0])
+            if delta[k] < best_delta:
+                best_delta, best_move = int(delta[k]), ("rev", i, int(j[k]))
+            if best_move is None:
+                z = j[(delta == 0) & (t[j] < t[i])]
+                if len(z):
+                    jj = int(z[np.argmin(t[z])])
+                    tie = min(tie, ((i, int(t[jj])), ("rev", i, jj)), key=_tie_key)
         # move the run t[i..i+L-1] between t[k] and t[k+1], either way round
         for L in (1, 2, 3):
             for i in range(1, m - L + 1):
                 s0, sL = t[i], t[i + L - 1]
                 a, b = t[i - 1], t[(i + L) % m]
                 gain = edge[i - 1] + edge[i + L - 1] - d[a, b]
-                k = np.array([x for x in range(m) if not i - 1 <= x <= i + L - 1], np.int64)
+                k = np.concatenate([np.arange(0, i - 1), np.arange(i + L, m)])
                 if len(k) == 0:
                     continue
                 p, q = t[k], nxt[k]
@@ -176,16 +181,31 @@ def settle_tour(d: np.ndarray, tour: list[int]) -> list[int]:
                     first, last = (sL, s0) if flip else (s0, sL)
                     delta = d[p, first] + d[last, q] - d[p, q] - gain
                     kk = int(np.argmin(delta))
-                    if delta[kk] < best[0]:
-                        best = (int(delta[kk]), ("move", i, L, int(k[kk]), flip))
-                    ties.extend(("move", i, L, int(x), flip) for x in k[delta == 0])
-        if best[1] is not None:
-            t = _apply_move(t, best[1])
-            continue
-        smaller = [c for c in (_apply_move(t, mv) for mv in ties) if _lex_less(c, t)]
-        if not smaller:
-            return [int(x) for x in t]
-        t = min(smaller, key=lambda c: tuple(c.tolist()))
+                    if delta[kk] < best_delta:
+                        best_delta, best_move = int(delta[kk]), ("move", i, L, int(k[kk]), flip)
+                    if best_move is None:
+                        # forward (k ≥ i+L): the tour changes first at i, to t[i+L];
+                        # backward (k < i-1): at k+1, to the run's first node
+                        place = np.where(k > i, i, k + 1)
+                        node = np.where(k > i, t[(i + L) % m], first)
+                        ok = (delta == 0) & (node < t[place])
+                        if ok.any():
+                            c = np.flatnonzero(ok)
+                            c = c[np.lexsort((node[c], place[c]))[0]]
+                            tie = min(tie, ((int(place[c]), int(node[c])), ("move", i, L, int(k[c]), flip)),
+                                      key=_tie_key)
+        if best_move is not None:
+            t = _apply_move(t, best_move)
+        elif tie is not None:
+            t = _apply_move(t, tie[1])
+        else:
+            break
+    return [int(x) for x in t]
+
+
+def _tie_key(entry):
+    """Order of equal-cost candidates in :func:`settle_tour`; None (no candidate yet) last."""
+    return (1, ()) if entry is None else (0, entry[0])
 
 
 def _apply_move(t: np.ndarray, move) -> np.ndarray:
@@ -198,11 +218,6 @@ def _apply_move(t: np.ndarray, move) -> np.ndarray:
     rest = np.concatenate([t[:i], t[i + L:]])
     at = k if k < i else k - L               # t[k]'s place once the run is out
     return np.concatenate([rest[:at + 1], run, rest[at + 1:]])
-
-
-def _lex_less(a: np.ndarray, b: np.ndarray) -> bool:
-    diff = np.flatnonzero(a != b)
-    return bool(len(diff) and a[diff[0]] < b[diff[0]])
 
 
 def solve_order(cost: np.ndarray, closed: bool = False, time_budget: float = 0.2) -> list[int]:
