@@ -35,6 +35,7 @@ the 3D view shows the current camera image only; scrubbing back shows the old on
 """
 from __future__ import annotations
 
+import errno
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -148,7 +149,12 @@ class RerunLog:
         if serve_web:
             sinks.append(rr.GrpcServerSink(port=grpc_port + 1 if spawn else grpc_port))
         if sinks:
-            self.stream.set_sinks(*sinks)
+            try:
+                self.stream.set_sinks(*sinks)
+            except RuntimeError as exc:  # Rerun reports a file it cannot create as a RuntimeError
+                if self.path is None:
+                    raise
+                raise OSError(errno.EIO, f"cannot create the recording ({exc})", str(self.path)) from None
         if serve_web:
             url = f"rerun+http://127.0.0.1:{grpc_port + 1 if spawn else grpc_port}/proxy"
             try:

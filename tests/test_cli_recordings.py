@@ -74,3 +74,20 @@ def test_recording_never_overwrites_the_map_or_the_plan(canopy_root, tmp_path, c
     assert main(["plan", "--db", str(db), "-o", str(plan), "--rrd", str(plan)]) == 2
     assert f"--rrd {plan}: is the plan file" in capsys.readouterr().err
     assert not plan.exists() and db.read_bytes() == before
+
+
+def test_a_recording_that_cannot_be_made_stops_the_command_before_any_work(canopy_root, tmp_path, capsys):
+    db = tmp_path / "m.sqlite"
+    assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--rrd", str(tmp_path)]) == 2
+    assert f"--rrd {tmp_path}: is a folder" in capsys.readouterr().err
+    assert not db.exists()   # nothing was mapped, so no map file is left behind
+    (tmp_path / "afile").write_text("")
+    assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--rrd", str(tmp_path / "afile" / "x.rrd")]) == 2
+    assert "afile: exists and is not a folder" in capsys.readouterr().err
+    assert not db.exists()
+    assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--views", "0"]) == 0
+    plan = tmp_path / "plan.json"
+    capsys.readouterr()
+    assert main(["plan", "--db", str(db), "-o", str(plan), "--rrd", str(tmp_path / "afile" / "x.rrd")]) == 2
+    assert "afile: exists and is not a folder" in capsys.readouterr().err
+    assert not plan.exists()  # the recording is made before the planning

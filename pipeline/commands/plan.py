@@ -71,23 +71,24 @@ def run(args) -> int:
                     ("max-sigma", args.max_sigma)):
         if not v > 0:
             raise PlanningInputError(f"--{name} {v}: must be > 0")
-    with MapStore(args.db, create=False) as store:
-        every = store.fruits(include_picked=True)
-        fruits, unplaced = placed_fruits([f for f in every if f.status in ACTIVE_STATUSES], args.max_sigma)
-        ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
-        cloud_stored = args.cloud in store.cloud_names()
-    n_picked = sum(1 for f in every if f.status == "picked")
-    if len(ws.canopy) == 0:
-        print(f"{args.db}: {'the stored' if cloud_stored else 'no'} '{args.cloud}' cloud "
-              f"{'is empty' if cloud_stored else 'stored'}; planning with fruit bodies as the only obstacles")
-    if start is None:
-        seen = [f.seen_from for f in fruits if len(f.seen_from)]
-        start = np.vstack(seen).mean(0) if seen else np.zeros(3)
-    cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start)
-    plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
-    plan.skipped += [(f.id, reason) for f, reason in unplaced]
-    Path(args.output).write_text(plan.to_json())
+    # the recording's file is made before the planning: one that cannot be made stops the command here
     with open_recording(args, "plan") as log:
+        with MapStore(args.db, create=False) as store:
+            every = store.fruits(include_picked=True)
+            fruits, unplaced = placed_fruits([f for f in every if f.status in ACTIVE_STATUSES], args.max_sigma)
+            ws = load_workspace_from_store(store, fruits, ee_radius=args.ee_radius, cloud_name=args.cloud)
+            cloud_stored = args.cloud in store.cloud_names()
+        n_picked = sum(1 for f in every if f.status == "picked")
+        if len(ws.canopy) == 0:
+            print(f"{args.db}: {'the stored' if cloud_stored else 'no'} '{args.cloud}' cloud "
+                  f"{'is empty' if cloud_stored else 'stored'}; planning with fruit bodies as the only obstacles")
+        if start is None:
+            seen = [f.seen_from for f in fruits if len(f.seen_from)]
+            start = np.vstack(seen).mean(0) if seen else np.zeros(3)
+        cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start)
+        plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
+        plan.skipped += [(f.id, reason) for f, reason in unplaced]
+        Path(args.output).write_text(plan.to_json())
         if log is not None:
             _log_plan(log, plan, every, ws.canopy, n_picked)
     print(f"{args.output}: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "

@@ -15,24 +15,32 @@ def add_recording_arguments(parser, what: str) -> None:
 
 
 def check_recording_path(args) -> None:
-    """Refuse an ``--rrd`` that names the command's map (``--db``) or plan (``-o``) file, before
-    any work: the recording would overwrite it.
+    """Refuse, before any work, an ``--rrd`` that names the command's map (``--db``) or plan
+    (``-o``) file (the recording would overwrite it), a folder, or a file in a folder that exists
+    and cannot be written (the run would be done before the recording failed).
 
     Raises
     ------
     CitrusmapError
         Naming the option and the file.
     """
+    import os
     from pathlib import Path
 
     from pipeline.errors import CitrusmapError
 
     if args.rrd is None:
         return
+    rrd = Path(args.rrd)
     for opt, what in (("db", "map"), ("output", "plan")):
         other = getattr(args, opt, None)
-        if other is not None and Path(args.rrd).resolve() == Path(other).resolve():
+        if other is not None and rrd.resolve() == Path(other).resolve():
             raise CitrusmapError(f"--rrd {args.rrd}: is the {what} file; the recording needs a file of its own")
+    if rrd.is_dir():
+        raise CitrusmapError(f"--rrd {args.rrd}: is a folder; name the recording's file, e.g. {rrd / 'map.rrd'}")
+    parent = next((q for q in [rrd.resolve().parent, *rrd.resolve().parents] if q.exists()), None)
+    if parent is not None and not os.access(parent, os.W_OK):
+        raise CitrusmapError(f"--rrd {args.rrd}: cannot write in {parent}")
 
 
 def open_recording(args, name: str):
