@@ -91,3 +91,19 @@ def test_a_recording_that_cannot_be_made_stops_the_command_before_any_work(canop
     assert main(["plan", "--db", str(db), "-o", str(plan), "--rrd", str(tmp_path / "afile" / "x.rrd")]) == 2
     assert "afile: exists and is not a folder" in capsys.readouterr().err
     assert not plan.exists()  # the recording is made before the planning
+
+
+def test_detect_recording_holds_every_view(canopy_root, tmp_path, capsys):
+    """`citrusmap detect --rrd`: each view's images and ellipses, and the observations the CSV holds."""
+    from pipeline.observations_io import read_observations
+
+    rrd = tmp_path / "detect.rrd"
+    assert main(["detect", str(canopy_root), "--out", str(tmp_path / "d"), "--method", "best", "--rrd", str(rrd)]) == 0
+    assert f"recording: {rrd} (2 views, " in capsys.readouterr().out
+    rows = read_observations(tmp_path / "d" / "observations.csv")
+    summary = read_recording_summary(rrd)
+    for k, vid in enumerate(("v000", "v001")):
+        for cam in ("left", "right"):
+            assert summary["rows"][f"/world/rig/{vid}/{cam}/image"]["EncodedImage:blob"] == 1
+        labels = summary["last"][f"/world/rig/{vid}/observations"]["Points3D:labels"]
+        assert len(labels) == sum(r.view == vid for r in rows) > 0

@@ -32,6 +32,10 @@ def add_arguments(parser) -> None:
                         help="ignore the detector model's verifier (pipeline/verify.py) and use the detector's own gates")
     parser.add_argument("--overlays", action="store_true",
                         help="also write DIR/overlays/<view>.png (mask and fitted ellipses on the left image)")
+    from .recording import add_recording_arguments
+
+    add_recording_arguments(parser, "every view: its images, fruit masks, fitted ellipses, matched pairs and "
+                                    "estimates, on the view timeline")
 
 
 def run(args) -> int:
@@ -44,12 +48,15 @@ def run(args) -> int:
     from pipeline.segment import model_for_session
     from pipeline.session import load_session
 
+    from .recording import check_recording_path, log_perceived_view, open_recording, size_text
+
+    check_recording_path(args)
     session = load_session(args.session)
     model = model_for_session(session.root, args.model)
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,
                               stereo_disparity=args.stereo_disparity,
-                              keep_masks=bool(args.overlays),
+                              keep_masks=bool(args.overlays) or args.rrd is not None,
                               detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -60,15 +67,20 @@ def run(args) -> int:
                 old.unlink()
     observations = []
     n_det = 0
-    for view in progress(session.views, desc="detect"):
-        left = view.load_left()  # decoded once, for perception and the overlay
-        right = view.load_right() if config.method != "statistical" else None
-        result = perceive_images(view.id, left, right, session.rig, view.world_T_left, model, config)
-        observations.extend(result.observations)
-        n_det += len(result.left_detections)
-        if args.overlays:
-            from pipeline.overlay import draw_overlay, write_png
-            write_png(out / "overlays" / f"{view.id}.png", draw_overlay(left, result, session.rig.left))
+    with open_recording(args, "detect") as log:
+        for k, view in enumerate(progress(session.views, desc="detect")):
+            left = view.load_left()  # decoded once, for perception, the overlay and the recording
+            right = view.load_right() if config.method != "statistical" else None
+            result = perceive_images(view.id, left, right, session.rig, view.world_T_left, model, config)
+            observations.extend(result.observations)
+            n_det += len(result.left_detections)
+            if args.overlays:
+                from pipeline.overlay import draw_overlay, write_png
+                write_png(out / "overlays" / f"{view.id}.png", draw_overlay(left, result, session.rig.left))
+            if log is not None:
+                log_perceived_view(log, k, view, session.rig, left, right, result)
     path = write_observations(out / "observations.csv", observations)
     print(f"{len(session.views)} views, {n_det} left detections, {len(observations)} observations → {path}")
+    if args.rrd is not None:
+        print(f"recording: {args.rrd} ({len(session.views)} views, {size_text(args.rrd)})")
     return 0

@@ -198,11 +198,9 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
 def _log_view(log, index: int, view, rig, with_right: bool, vr, store) -> None:
     """One ingested view in the recording (its images read again: a decode costs a few ms, against
     perception's tens), and the map as it stands after it."""
-    log.set_time(view=index, pick=0)
-    right = view.load_right() if with_right else None
-    log.log_view(view.id, view.world_T_left, rig, view.load_left(), right, left_mask=vr.left_mask, right_mask=vr.right_mask,
-                 left_detections=vr.left_detections, right_detections=vr.right_detections,
-                 matches=vr.matches, observations=vr.observations)
+    from .recording import log_perceived_view
+
+    log_perceived_view(log, index, view, rig, view.load_left(), view.load_right() if with_right else None, vr)
     log.log_map(store.fruits(include_lost=True))
 
 

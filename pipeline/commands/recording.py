@@ -1,4 +1,4 @@
-"""The ``--rrd`` option that ``citrusmap map`` and ``citrusmap plan`` share: a Rerun recording of
+"""The ``--rrd`` option that ``citrusmap detect``, ``map`` and ``plan`` share: a Rerun recording of
 what the command did, written by :class:`pipeline.rerun_log.RerunLog` (the one module that talks
 to Rerun)."""
 from __future__ import annotations
@@ -54,6 +54,16 @@ def open_recording(args, name: str):
     from pipeline.rerun_log import RerunLog
 
     return RerunLog(args.rrd, application_id=f"citrusmap {name}", world_up=args.world_up)
+
+
+def log_perceived_view(log, index: int, view, rig, left, right, result) -> None:
+    """One view as perception saw it (``result``: a :class:`pipeline.perceive.ViewResult` with its
+    masks), at ``index`` on the recording's ``view`` timeline; ``right`` None for a left-only view."""
+    log.set_time(view=index, pick=0)
+    log.log_view(view.id, view.world_T_left, rig, left, right, left_mask=result.left_mask,
+                 right_mask=result.right_mask, left_detections=result.left_detections,
+                 right_detections=result.right_detections, matches=result.matches,
+                 observations=result.observations)
 
 
 def size_text(path) -> str:
