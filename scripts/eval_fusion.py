@@ -253,7 +253,8 @@ def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
         "half_visible_pair": len(half_visible_pair),
         "found_half_visible_pair": len(half_visible_pair & matched_true),
         "found_half_visible_left_only": len((half_visible - half_visible_pair) & matched_true),
-        "precision": score["precision"], "fused_rms_mm": 1000 * score["rms"],
+        "precision": score["precision"], "false_map_fruits": len(fruits) - len(score["matched"]),
+        "fused_rms_mm": 1000 * score["rms"],
         "tentative": sum(f.status == "tentative" for f in fruits),
         "precision_9cm": loose["precision"],
         "recall_9cm_half_visible": len(half_visible & {ids[c] for _, c in loose["matched"]}) / max(1, len(half_visible)),
@@ -345,10 +346,11 @@ def summary_table(results: list[dict]) -> str:
     for (scenario, method), ms in groups.items():
         def total(key):
             return sum(m[key] for m in ms)
-        found = sum(round(m["recall_half_visible"] * m["half_visible"]) for m in ms)
-        false = sum(m["map_fruits"] - round(m["precision"] * m["map_fruits"]) for m in ms if m["map_fruits"])
+        # the counts themselves, not the ratios times their denominators rounded back
+        found = total("found_half_visible_pair") + total("found_half_visible_left_only")
         pair, single = total("half_visible_pair"), total("half_visible") - total("half_visible_pair")
-        lines.append(f"| {scenario} {method} | {found} / {total('half_visible')} | {false} of {total('map_fruits')} "
+        lines.append(f"| {scenario} {method} | {found} / {total('half_visible')} | {total('false_map_fruits')} "
+                     f"of {total('map_fruits')} "
                      f"| {total('found_half_visible_pair')} / {pair} "
                      f"| {total('found_half_visible_left_only')} / {single} |")
     return "\n".join(lines)
