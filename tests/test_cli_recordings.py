@@ -1,20 +1,14 @@
-"""``citrusmap map --rrd`` and ``citrusmap plan --rrd``: Rerun recordings of a real command run,
+"""``citrusmap detect|map|plan --rrd``: Rerun recordings of a real command run,
 read back with Rerun's own reader."""
 import json
 
 import numpy as np
-import pytest
 
 from pipeline.cli import main
 from pipeline.rerun_log import read_recording_summary
 
 
-@pytest.fixture(scope="module")
-def canopy_root(tmp_path_factory):
-    sim = pytest.importorskip("pipeline.sim")
-    root = tmp_path_factory.mktemp("sim") / "canopy"
-    sim.simulate_session("canopy", 3, root, n_views=2)
-    return root
+# canopy_root: the two-view canopy session of tests/conftest.py
 
 
 def _fruits(db):

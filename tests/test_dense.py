@@ -156,11 +156,6 @@ def test_mapper_takes_dense_over_statistical_for_one_detection(view, tmp_path):
         assert {m for (m,) in rows} <= {"dense", "statistical"}
 
 
-@pytest.fixture(scope="module")
-def canopy_root(tmp_path_factory):
-    return _simulated(tmp_path_factory, "canopy", 3, 2)
-
-
 def test_map_command_uses_dense_estimates_unless_told_not_to(canopy_root, tmp_path, capsys):
     """`citrusmap map` asks perception for dense estimates (canopy fruit the right camera cannot
     match); with `--no-dense` there are none.  Either way the map holds fruit, and the summary
