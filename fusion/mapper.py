@@ -54,6 +54,8 @@ REASONS = {
                           "picked_clear_radius_m of a picked fruit",
     "centre_pair_low_quality": "stereo from the two centres' disparity (no shared edges), gates with no "
                                "fruit, quality below new_centre_pair_min_quality",
+    "stereo_wide_range": "stereo, gates with no fruit, its range σ along the line of sight above "
+                         "new_stereo_max_rel_sigma of the range",
     # action 'absorbed'
     "at_picked_fruit": "within the association's absorb_radius_m of a picked fruit (its empty place)",
 }
@@ -130,6 +132,16 @@ class MapperConfig:
         canopy sessions 8, 6 of them phantoms).  Views without stereo observations (the
         statistical method alone) are left alone, since no better measurement is coming there
         (exp4, statistical method: fused depth error 1.08 %, against 1.47 % with the rule there).
+    new_stereo_max_rel_sigma : the same rule for stereo observations: one whose range σ along its
+        line of sight (from its covariance) exceeds this fraction of its range starts no new
+        fruit; it may still match one the map has (None: no such limit).  With the pipeline's
+        honest σ for pairs that share no silhouette edge (``NoiseModel.fallback_gain``) these are
+        the pairs of two partial fits, whose centres' disparity is a median 82 mm off: on the
+        canopy sessions, the fruit such a pair alone started had a σ of 10–20 cm, whether or not
+        it happened to land within 4 cm of a fruit. With ``fallback_gain`` 1.0 and 0.1 here the
+        canopy maps' false fruit fall from 71 to 34 (found 612 → 598 of 691), but the demo then
+        left a fruit on seed 7, so both stay opt-in (docs/fusion.md, "Honest σ for stereo pairs,
+        and no fruit from a range it does not know").
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.
         The picked fruit's neighbours have just moved and are seen around its empty place, and a
@@ -161,6 +173,7 @@ class MapperConfig:
     bearing_absorb_skip_edge_stereo: bool = False
     bearing_absorb_stereo_tentative: bool = False
     new_centre_pair_min_quality: float | None = None
+    new_stereo_max_rel_sigma: float | None = None
 
 
 @dataclass
@@ -207,6 +220,15 @@ class _Fruit:
 def _fruit_number(fid: str) -> int:
     m = re.search(r"(\d+)$", fid)
     return int(m.group(1)) if m else 0
+
+
+def _range_rel_sigma(o: Observation) -> float:
+    """1-σ of an observation's range along its line of sight (from its left-frame covariance),
+    over the range."""
+    p = np.asarray(o.p_left, float)
+    r = float(np.linalg.norm(p))
+    u = p / r
+    return float(np.sqrt(max(float(u @ np.asarray(o.cov_left, float) @ u), 0.0))) / r
 
 
 # one observation per left detection: stereo, else dense stereo of its pixels, else statistical
@@ -455,6 +477,9 @@ class Mapper:
                     and cfg.new_centre_pair_min_quality is not None \
                     and obs[k].quality < cfg.new_centre_pair_min_quality:
                 why[k] = "centre_pair_low_quality"
+            elif obs[k].method == "stereo" and cfg.new_stereo_max_rel_sigma is not None \
+                    and _range_rel_sigma(obs[k]) > cfg.new_stereo_max_rel_sigma:
+                why[k] = "stereo_wide_range"
             elif single and stereo_view and cfg.new_single_max_rel_sigma is not None \
                     and obs[k].range_m is not None \
                     and obs[k].range_sigma_m > cfg.new_single_max_rel_sigma * obs[k].range_m:

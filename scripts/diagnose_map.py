@@ -28,15 +28,18 @@ placed from the bearings of several views would need.
 
 Usage::
 
-    python scripts/diagnose_map.py SESSION [SESSION …] [--method best|stereo|statistical] [--dense] [-v]
+    python scripts/diagnose_map.py SESSION [SESSION …] [--method best|stereo|statistical] [--dense]
+        [--mapper JSON] [--noise JSON] [-v]
 
 Perception runs as in ``scripts/eval_fusion.py`` (same cache); the map is built in a temporary
-file with the default :class:`fusion.mapper.MapperConfig`. ``diagnose`` itself works on any
+file with the default :class:`fusion.mapper.MapperConfig` (or ``--mapper`` / ``--noise`` overrides,
+as in ``scripts/eval_fusion.py``). ``diagnose`` itself works on any
 :class:`fusion.store.MapStore`.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 from collections import Counter
@@ -144,7 +147,7 @@ def diagnose_session(root: Path, method: str) -> dict:
     """Perceive (cached), fuse into a temporary map and :func:`diagnose` one simulated session."""
     import eval_fusion
 
-    from fusion.mapper import Mapper
+    from fusion.mapper import Mapper, MapperConfig
     from fusion.store import MapStore
     from pipeline.session import load_session
     from pipeline.sim import read_view_visibility
@@ -154,7 +157,7 @@ def diagnose_session(root: Path, method: str) -> dict:
     half = {r["fruit"] for r in read_view_visibility(root) if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
     obs = eval_fusion.perceive_all(session, root)
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
-        mapper = Mapper(store, session.rig, session=root.name)
+        mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**eval_fusion.MAPPER_OVERRIDES))
         for v in session.views:
             mapper.ingest(v, eval_fusion.select(obs[v.id], method))
         return diagnose(store, np.array([g.center for g in truth]), [g.id for g in truth], half)
@@ -166,11 +169,15 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="best", choices=("best", "stereo", "statistical"))
     ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
                     help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
+    ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, as in eval_fusion.py")
+    ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, as in eval_fusion.py")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per missed fruit and phantom")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import eval_fusion
 
+    eval_fusion.NOISE_OVERRIDES.update(json.loads(args.noise))
+    eval_fusion.MAPPER_OVERRIDES.update(json.loads(args.mapper))
     if args.dense:
         eval_fusion.PERCEPTION_OVERRIDES["dense"] = True
     missed, phantoms, on_rays = Counter(), Counter(), Counter()

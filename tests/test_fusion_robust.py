@@ -149,6 +149,34 @@ def test_poor_centre_pair_starts_no_fruit_but_measures_one(tmp_path):
         assert (r.new, r.ignored) == (3, 0)
 
 
+def test_stereo_pair_with_a_wide_range_starts_no_fruit_but_measures_one(tmp_path):
+    """A stereo observation whose range σ along its line of sight is above
+    ``new_stereo_max_rel_sigma`` of its range (here 15 % against a 10 % limit) starts no fruit; a
+    narrow one of the same view does, and the wide one still measures a fruit the map has.
+    Without the limit (the default) it starts a fruit."""
+    rig = thesis_rig()
+    views = _views(2)
+    stereo, _ = synthetic_observations(views[0][0], views[0][1], CENTRES, rig, np.random.default_rng(4))
+    o = stereo[1]
+    u = o.p_left / np.linalg.norm(o.p_left)
+    scale = 0.15 / (float(np.sqrt(u @ o.cov_left @ u)) / np.linalg.norm(o.p_left))
+    wide = replace(o, cov_left=o.cov_left * scale ** 2, cov_world=o.cov_world * scale ** 2,
+                   stereo_sigma_px=o.stereo_sigma_px * scale)
+    config = MapperConfig(new_stereo_max_rel_sigma=0.1)
+    with MapStore(tmp_path / "m.sqlite") as store:
+        mapper = Mapper(store, rig, config)
+        r = mapper.ingest(views[0][0], [stereo[0], wide, stereo[2]])
+        assert (r.new, r.ignored) == (2, 1)
+        assert r.reasons == {"stereo_wide_range": 1}
+        again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+        mapper.ingest(views[1][0], again)
+        r = mapper.ingest(replace(views[0][0], id="again"), [replace(wide, view_id="again")])
+        assert (r.matched, r.ignored) == (1, 0)
+    with MapStore(tmp_path / "off.sqlite") as store:
+        r = Mapper(store, rig).ingest(views[0][0], [stereo[0], wide, stereo[2]])
+        assert (r.new, r.ignored) == (3, 0)
+
+
 def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
     """A fruit started by one poor stereo fit 6 cm too far, and then a good stereo observation of
     the fruit on its image that gates with it not: a tentative fruit absorbs it only with
