@@ -125,6 +125,15 @@ def test_wide_single_camera_range_starts_no_fruit_on_a_stereo_rig(tmp_path):
         assert (r.new, r.ignored) == (2, 0)
 
 
+def _measures_a_map_fruit(mapper, rig, views, observation) -> bool:
+    """After a full stereo view of ``CENTRES`` from ``views[1]``, ``observation`` (of
+    ``views[0]``) ingested again in a new view matches a map fruit and is not ignored."""
+    again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
+    mapper.ingest(views[1][0], again)
+    r = mapper.ingest(replace(views[0][0], id="again"), [replace(observation, view_id="again")])
+    return (r.matched, r.ignored) == (1, 0)
+
+
 def test_poor_centre_pair_starts_no_fruit_but_measures_one(tmp_path):
     """A stereo observation whose disparity is its two centres' (no ``stereo_rho``: the silhouettes
     shared no usable edges) starts a fruit only with ``new_centre_pair_min_quality`` (opt-in); an edge pair
@@ -140,10 +149,7 @@ def test_poor_centre_pair_starts_no_fruit_but_measures_one(tmp_path):
         r = mapper.ingest(views[0][0], [stereo[0], centre_pair, edge_pair])
         assert (r.new, r.ignored) == (2, 1)
         assert r.reasons == {"centre_pair_low_quality": 1}
-        again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
-        mapper.ingest(views[1][0], again)
-        r = mapper.ingest(replace(views[0][0], id="again"), [replace(centre_pair, view_id="again")])
-        assert (r.matched, r.ignored) == (1, 0)
+        assert _measures_a_map_fruit(mapper, rig, views, centre_pair)
     with MapStore(tmp_path / "off.sqlite") as store:  # the default: no such limit
         r = Mapper(store, rig).ingest(views[0][0], [stereo[0], centre_pair, edge_pair])
         assert (r.new, r.ignored) == (3, 0)
@@ -168,10 +174,7 @@ def test_stereo_pair_with_a_wide_range_starts_no_fruit_but_measures_one(tmp_path
         r = mapper.ingest(views[0][0], [stereo[0], wide, stereo[2]])
         assert (r.new, r.ignored) == (2, 1)
         assert r.reasons == {"stereo_wide_range": 1}
-        again, _ = synthetic_observations(views[1][0], views[1][1], CENTRES, rig, np.random.default_rng(6))
-        mapper.ingest(views[1][0], again)
-        r = mapper.ingest(replace(views[0][0], id="again"), [replace(wide, view_id="again")])
-        assert (r.matched, r.ignored) == (1, 0)
+        assert _measures_a_map_fruit(mapper, rig, views, wide)
     with MapStore(tmp_path / "off.sqlite") as store:
         r = Mapper(store, rig).ingest(views[0][0], [stereo[0], wide, stereo[2]])
         assert (r.new, r.ignored) == (3, 0)
