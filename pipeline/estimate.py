@@ -114,7 +114,8 @@ class NoiseModel:
     # the hidden share of the less visible outline; 1.0 gives 72 % / 95 % there (dev seeds 21–26:
     # 84 % / 99 %). Off by default: with it the demo left fruit on the tree on seeds 7 and 2
     # (docs/fusion.md, "Honest σ for stereo pairs without usable edges"), and with the map's
-    # MapperConfig.new_stereo_max_rel_sigma 0.1 as well, on seed 7 (2026-12-25)
+    # MapperConfig.new_stereo_max_rel_sigma 0.1 as well it picked 1019 of 1024 on seeds 1–32,
+    # against 1021 without (2026-12-25)
     fallback_gain: float = 0.0
     # a stereo pair's disparity from its shared silhouette edges (pipeline.edge_disparity) is
     # used when their column differences agree within edge_max_spread_px (1.4826 MAD); its σ
