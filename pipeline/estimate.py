@@ -89,7 +89,7 @@ class NoiseModel:
     the true silhouette's) at τ = 0.683, so σ is the conditional 68th percentile.  The
     remaining heavy tail (wrong fits) is left to fusion's robust (Huber) kernel rather than
     folded into σ.  ``base_px`` is a floor (exact detections have no residual).  A stereo pair
-    adds :meth:`pair_sigma` to its disparity, and (opt-in, ``fallback_gain``) a term for a
+    adds :meth:`pair_sigma` to its disparity, and (``fallback_gain``, on by default) a term for a
     disparity that comes from the centres, not from shared edges.  Held-out seeds:
     71–75 % of centre and size errors within 1σ, 96 % within 3σ (per coordinate); exp4's
     leaf-covered fruit are the worst (centre / size 83 % / 77 % within 3σ); docs/perception.md has the table.
@@ -112,11 +112,10 @@ class NoiseModel:
     # and their centres' disparity is off by 8–14 px (median), beyond its σ (41 % / 70 % within
     # 1σ / 3σ). fallback_gain > 0 adds (in quadrature) fallback_gain × the mean semi-major axis ×
     # the hidden share of the less visible outline; 1.0 gives 72 % / 95 % there (dev seeds 21–26:
-    # 84 % / 99 %). Off by default: with it the demo left fruit on the tree on seeds 7 and 2
-    # (docs/fusion.md, "Honest σ for stereo pairs without usable edges"), and with the map's
-    # MapperConfig.new_stereo_max_rel_sigma 0.1 as well it picked 1019 of 1024 on seeds 1–32,
-    # against 1021 without (2026-12-25)
-    fallback_gain: float = 0.0
+    # 84 % / 99 %). On by default since 2026-12-25: the demo picked 1022 of 1024 fruit on seeds
+    # 1–32 with it against 1021 without, and found 160 places empty against 201 (docs/fusion.md,
+    # "Honest σ for centre pairs on by default"); 0.0 is the behaviour before
+    fallback_gain: float = 1.0
     # a stereo pair's disparity from its shared silhouette edges (pipeline.edge_disparity) is
     # used when their column differences agree within edge_max_spread_px (1.4826 MAD); its σ
     # is hypot(edge_base_px, edge_spread_gain × spread). Calibrated on simulated canopy seeds

@@ -116,8 +116,9 @@ def test_exact_pair_gives_the_centre_either_way(rig):
     mean_major = 0.5 * (dl.semi_axes[0] + dr.semi_axes[0])
     assert np.sqrt(extra) == pytest.approx(1.0 * mean_major * 0.5)
     assert np.linalg.norm(fallback.p - plain.p) == 0.0  # only σ changes
-    # off by default
-    np.testing.assert_allclose(stereo_estimate(*half_hidden, rig, fruit=SPHERE).stereo_sigma_px, plain.stereo_sigma_px)
+    # on by default (1.0)
+    np.testing.assert_allclose(stereo_estimate(*half_hidden, rig, fruit=SPHERE).stereo_sigma_px,
+                               fallback.stereo_sigma_px)
     assert fallback.stereo_sigma_px[2] == plain.stereo_sigma_px[2]  # the row is measured as before
 
 
