@@ -141,8 +141,8 @@ class MapperConfig:
         it happened to land within 4 cm of a fruit. With ``fallback_gain`` 1.0 and 0.1 here the
         canopy maps' false fruit fall from 71 to 34 (found 612 → 598 of 691), but the demo then
         picked 1019 of 1024 fruit on seeds 1–32, against 1022 with ``fallback_gain`` alone (the
-        default since) and 1021 with neither, so this rule stays opt-in (docs/fusion.md, "Honest σ for stereo pairs,
-        and no fruit from a range it does not know").
+        default since) and 1021 with neither, so this rule stays opt-in (docs/fusion.md, "Honest
+        σ for stereo pairs, and no fruit from a range it does not know").
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.
         The picked fruit's neighbours have just moved and are seen around its empty place, and a
