@@ -45,12 +45,12 @@ def check_recording_path(args) -> None:
 
 def open_recording(args, name: str):
     """A :class:`pipeline.rerun_log.RerunLog` writing ``--rrd`` (application id "citrusmap
-    ``name``"), or a context that gives None when there is no ``--rrd``."""
+    ``name``"), or a context that gives None when there is no ``--rrd``.  The command has checked
+    the path with :func:`check_recording_path` before its work began."""
     import contextlib
 
     if args.rrd is None:
         return contextlib.nullcontext(None)
-    check_recording_path(args)
     from pipeline.rerun_log import RerunLog
 
     return RerunLog(args.rrd, application_id=f"citrusmap {name}", world_up=args.world_up)
