@@ -39,7 +39,6 @@ as in ``scripts/eval_fusion.py``). ``diagnose`` itself works on any
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 from collections import Counter
@@ -147,7 +146,6 @@ def diagnose_session(root: Path, method: str) -> dict:
     """Perceive (cached), fuse into a temporary map and :func:`diagnose` one simulated session."""
     import eval_fusion
 
-    from fusion.mapper import Mapper, MapperConfig
     from fusion.store import MapStore
     from pipeline.session import load_session
     from pipeline.sim import read_view_visibility
@@ -157,9 +155,7 @@ def diagnose_session(root: Path, method: str) -> dict:
     half = {r["fruit"] for r in read_view_visibility(root) if r["camera"] == "left" and r["visible_fraction"] >= 0.5}
     obs = eval_fusion.perceive_all(session, root)
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
-        mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**eval_fusion.MAPPER_OVERRIDES))
-        for v in session.views:
-            mapper.ingest(v, eval_fusion.select(obs[v.id], method))
+        eval_fusion.fuse_views(store, session, root, obs, method)
         return diagnose(store, np.array([g.center for g in truth]), [g.id for g in truth], half)
 
 
@@ -176,8 +172,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import eval_fusion
 
-    eval_fusion.NOISE_OVERRIDES.update(json.loads(args.noise))
-    eval_fusion.MAPPER_OVERRIDES.update(json.loads(args.mapper))
+    eval_fusion.apply_overrides(ap, args.noise, args.mapper)
     if args.dense:
         eval_fusion.PERCEPTION_OVERRIDES["dense"] = True
     missed, phantoms, on_rays = Counter(), Counter(), Counter()

@@ -124,6 +124,15 @@ def select(observations, method):
     return [o for o in observations if o.method == method]
 
 
+def fuse_views(store, session, root: Path, obs_by_view, method: str):
+    """Ingest every view's ``method`` observations into ``store``, in session order, with the
+    mapper settings of ``--mapper`` (:data:`MAPPER_OVERRIDES`).  Returns the mapper and each
+    view's update time in seconds."""
+    mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**MAPPER_OVERRIDES))
+    update = [mapper.ingest(v, select(obs_by_view[v.id], method)).update_seconds for v in session.views]
+    return mapper, update
+
+
 def rotation_deg(A, B):
     R = A[:3, :3].T @ B[:3, :3]
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
@@ -213,11 +222,7 @@ def evaluate(root: Path, method: str, exact_measurements: bool = False) -> dict:
 
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp, MapStore(Path(tmp) / "map.sqlite") as store:
-        mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**MAPPER_OVERRIDES))
-        update = []
-        for v in session.views:
-            r = mapper.ingest(v, select(obs_by_view[v.id], method))
-            update.append(r.update_seconds)
+        mapper, update = fuse_views(store, session, root, obs_by_view, method)
         fruits = store.fruits(include_picked=True, include_lost=False)
         # the map reports its marginals plus the view-correlated centre bias floor
         # (fusion.model.CENTRE_BIAS_SIGMA_M); the plain marginals, for comparison:
@@ -290,14 +295,8 @@ def main(argv=None) -> int:
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
     import json
-    NOISE_OVERRIDES.update(json.loads(args.noise))
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
-    import dataclasses
-    mapper = json.loads(args.mapper)
-    unknown = sorted(set(mapper) - {f.name for f in dataclasses.fields(MapperConfig)})
-    if unknown:
-        ap.error(f"--mapper: no MapperConfig field {', '.join(unknown)}")
-    MAPPER_OVERRIDES.update(mapper)
+    apply_overrides(ap, args.noise, args.mapper)
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []
@@ -309,6 +308,21 @@ def main(argv=None) -> int:
     print()
     print(summary_table(results))
     return 0
+
+
+def apply_overrides(ap, noise_json: str, mapper_json: str) -> None:
+    """``--noise`` and ``--mapper`` (JSON objects of NoiseModel / MapperConfig fields) into
+    :data:`NOISE_OVERRIDES` and :data:`MAPPER_OVERRIDES`; an unknown MapperConfig field is an
+    argparse error of ``ap``."""
+    import dataclasses
+    import json
+
+    NOISE_OVERRIDES.update(json.loads(noise_json))
+    mapper = json.loads(mapper_json)
+    unknown = sorted(set(mapper) - {f.name for f in dataclasses.fields(MapperConfig)})
+    if unknown:
+        ap.error(f"--mapper: no MapperConfig field {', '.join(unknown)}")
+    MAPPER_OVERRIDES.update(mapper)
 
 
 def summary_table(results: list[dict]) -> str:
