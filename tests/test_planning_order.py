@@ -68,7 +68,9 @@ def test_drop_order_is_exact():
 
 
 def _tour_cost(d, t):
-    return int(sum(d[a, b] for a, b in zip(t, t[1:] + t[:1])))
+    """Closed-tour cost of ``t`` (which starts at node 0, as settle_tour keeps it)."""
+    assert t[0] == 0
+    return path_cost(d, t[1:], closed=True)
 
 
 def test_settle_tour_reaches_a_local_optimum_and_never_costs_more():
