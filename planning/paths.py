@@ -228,6 +228,13 @@ class PathPlanner:
         planner = og.RRTConnect(self.si)
         planner.setRange(0.15)
         planner.setup()
+        if not self.state_valid(a):
+            # A start in an occupied voxel of the conservative grid (a tight approach point)
+            # has no RRT path: OMPL would print "start tree could not be initialized" and
+            # return.  Checked after the planner is built, as OMPL does in solve() before it
+            # draws any random state, so OMPL's seed sequence, and every later path, is the
+            # same as without this check.
+            return None
         path, _ = self._solve(planner, a, b, time_limit)
         if path is None:
             return None
