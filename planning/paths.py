@@ -228,12 +228,16 @@ class PathPlanner:
         planner = og.RRTConnect(self.si)
         planner.setRange(0.15)
         planner.setup()
+        # An end in an occupied voxel of the conservative grid (a tight approach point) has no
+        # RRT path.  OMPL would find that out in solve(), print an error, and for the goal wait
+        # out the whole time limit.  Checked here instead, after the planner is built, and
+        # leaving OMPL's seed sequence as solve() would (it returns before drawing anything
+        # for a bad start; for a bad goal it has first allocated its state sampler, which
+        # takes the next seed), so every later path is the same as without the checks.
         if not self.state_valid(a):
-            # A start in an occupied voxel of the conservative grid (a tight approach point)
-            # has no RRT path: OMPL would print "start tree could not be initialized" and
-            # return.  Checked after the planner is built, as OMPL does in solve() before it
-            # draws any random state, so OMPL's seed sequence, and every later path, is the
-            # same as without this check.
+            return None
+        if not self.state_valid(b):
+            self.si.allocStateSampler()
             return None
         path, _ = self._solve(planner, a, b, time_limit)
         if path is None:

@@ -251,9 +251,10 @@ def test_approach_search_stops_early_with_the_exhaustive_choice():
     assert {"ok", "none"} <= outcomes
 
 
-def test_rrt_connect_from_an_occupied_start_is_refused_quietly(capfd):
-    # a start inside the conservative grid's obstacles has no RRT path; OMPL must not be asked
-    # (it printed "Motion planning start tree could not be initialized!" on stderr)
+def test_rrt_connect_to_or_from_an_occupied_point_is_refused_quietly(capfd):
+    # an end inside the conservative grid's obstacles has no RRT path; OMPL must not be asked (it
+    # printed "Motion planning start tree could not be initialized!", or for the goal "Unable to
+    # sample any valid states for goal tree" after waiting out the whole time limit)
     g = np.linspace(-0.4, 0.4, 60)
     Y, Z = np.meshgrid(g, g)
     ws = Workspace(canopy=np.c_[np.zeros(Y.size), Y.ravel(), Z.ravel()], ee_radius=0.03)
@@ -261,5 +262,7 @@ def test_rrt_connect_from_an_occupied_start_is_refused_quietly(capfd):
     inside, free = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.0, 0.0])
     assert not pp.state_valid(inside) and pp.state_valid(free)
     assert pp.rrt_connect(inside, free, 0.2) is None
-    assert "start tree" not in capfd.readouterr().err
+    assert pp.rrt_connect(free, inside, 2.0) is None   # OMPL waited out these 2 s
+    err = capfd.readouterr().err
+    assert "start tree" not in err and "goal tree" not in err
     assert pp.rrt_connect(np.array([-0.3, 0.0, 0.0]), free, 1.0) is not None
