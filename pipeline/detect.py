@@ -21,11 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-import math
-
 import cv2
 import numpy as np
 
+from .ellipse import (angular_coverage, ellipse_distance, fit_conic_thesis, fit_ellipse_direct, frame_coverage,
+                      frame_distance, frame_of_columns, inside_ellipse, ramanujan_perimeter)
 from .highlights import HighlightConfig
 from .observation import Detection
 from .segment import (LDAModel, channel_scores, channels_green_red, finite_median, load_model, median_green_red,
@@ -34,7 +34,6 @@ from .segment import (LDAModel, channel_scores, channels_green_red, finite_media
 # Boundary-pixel centres of a filled blob lie about half a pixel inside the true outline;
 # measured on analytically rasterised ellipses (tests/test_detect.py), see docs/detection.md.
 BOUNDARY_OFFSET_PX = 0.5
-_ANGLE_BINS = 36  # 10° bins of the ellipse parameter for the visible-boundary fraction
 
 
 @dataclass
@@ -138,160 +137,8 @@ class DetectorConfig:
 
 
 # --------------------------------------------------------------------------------------------
-# ellipse helpers
+# the robust fit (fit='robust'); the ellipse geometry is in pipeline.ellipse
 # --------------------------------------------------------------------------------------------
-
-def ramanujan_perimeter(a: float, b: float) -> float:
-    """Perimeter of an ellipse with semi-axes a, b (Ramanujan's second approximation)."""
-    h = ((a - b) / (a + b)) ** 2 if a + b > 0 else 0.0
-    return float(np.pi * (a + b) * (1 + 3 * h / (10 + np.sqrt(4 - 3 * h))))
-
-
-def conic_to_ellipse(conic):
-    """Centre, semi-axes and angle of the ellipse ``ax² + bxy + cy² + 2dx + 2fy + g = 0``.
-
-    Parameters
-    ----------
-    conic : (6,) coefficients ``(a, b, c, d, f, g)``, or the symmetric (3, 3) conic matrix
-        ``[[a, b/2, d], [b/2, c, f], [d, f, g]]`` (any scale, either sign).
-
-    Returns
-    -------
-    (centre (2,), semi-axes (2,) major first, angle of the major axis in [−π/2, π/2)), or None
-    when the conic is not a real ellipse.
-    """
-    C = np.asarray(conic, float)
-    if C.shape != (3, 3):
-        a, b, c, d, f, g = C.ravel()
-        C = np.array([[a, b / 2, d], [b / 2, c, f], [d, f, g]])
-    C = (C + C.T) / 2
-    A2, v = C[:2, :2], C[:2, 2]
-    det = np.linalg.det(A2)
-    if not np.isfinite(det) or det <= 0:
-        return None
-    centre = -np.linalg.solve(A2, v)
-    f0 = C[2, 2] + v @ centre  # value of the form at the centre
-    if f0 == 0:
-        return None
-    evals, evecs = np.linalg.eigh(A2 / -f0)
-    if np.any(evals <= 0):
-        return None
-    axes = 1.0 / np.sqrt(evals)  # ascending eigenvalues → descending axes
-    return centre, axes, _wrap_angle(float(np.arctan2(evecs[1, 0], evecs[0, 0])))
-
-
-def fit_conic_thesis(points: np.ndarray):
-    """The thesis's least-squares conic fit through the pseudo-inverse.
-
-    Solves ``[x², xy, y², 2x, 2y] · (a, b, c, d, f)ᵀ = 1`` (i.e. g = −1) in coordinates centred
-    on the points' mean (so that the origin lies inside the ellipse), then shifts back.
-
-    Parameters
-    ----------
-    points : (N, 2) boundary points, N ≥ 5.
-
-    Returns
-    -------
-    (centre, semi_axes, angle) or None if the points do not give an ellipse.
-    """
-    p = np.asarray(points, float).reshape(-1, 2)
-    if len(p) < 5:
-        return None
-    mean = p.mean(0)
-    x, y = (p - mean).T
-    A = np.column_stack([x * x, x * y, y * y, 2 * x, 2 * y])
-    a, b, c, d, f = np.linalg.pinv(A) @ np.ones(len(p))
-    res = conic_to_ellipse([a, b, c, d, f, -1.0])
-    if res is None:
-        return None
-    centre, axes, angle = res
-    return centre + mean, axes, angle
-
-
-def fit_ellipse_direct(points: np.ndarray):
-    """Fitzgibbon's direct least-squares ellipse fit (``cv2.fitEllipseDirect``).
-
-    Returns (centre (2,), semi-axes (2,) major first, angle of major axis, radians) or None.
-    """
-    p = np.asarray(points, np.float32).reshape(-1, 1, 2)
-    if len(p) < 5:
-        return None
-    try:
-        (cx, cy), (w, h), ang = cv2.fitEllipseDirect(p)
-    except cv2.error:
-        return None
-    if not (math.isfinite(cx + cy + w + h + ang) and w > 0 and h > 0):
-        return None
-    ang = math.radians(ang)
-    if w >= h:
-        axes, angle = np.array([w / 2, h / 2]), ang
-    else:
-        axes, angle = np.array([h / 2, w / 2]), ang + math.pi / 2
-    return np.array([cx, cy]), axes, _wrap_angle(angle)
-
-
-def _wrap_angle(a: float) -> float:
-    """Angle of an axis (period π) into [−π/2, π/2)."""
-    return float((a + math.pi / 2) % math.pi - math.pi / 2)
-
-
-def ellipse_distance(points: np.ndarray, centre, axes, angle) -> np.ndarray:
-    """Approximate signed distance of points to an ellipse, pixels (> 0 outside).
-
-    Uses the radial approximation ``(ρ − 1) · r(θ)`` where ρ is the normalised radius; exact
-    for circles, within a few per cent for the near-circular shapes of fruit.
-    """
-    return _frame_distance(*_ellipse_frame(points, centre, angle), axes)
-
-
-def _ellipse_frame(points, centre, angle) -> tuple[np.ndarray, np.ndarray]:
-    """(u, v): points (N, 2) relative to ``centre``, rotated so that u runs along the major axis.
-
-    Split out so that a caller testing one shape with both :func:`ellipse_distance` and
-    :func:`_angular_coverage` rotates its points once (:func:`_frame_distance`,
-    :func:`_frame_coverage` take the result).
-    """
-    p = np.asarray(points, float).reshape(-1, 2)
-    return _frame_of_columns(p[:, 0], p[:, 1], centre, angle)
-
-
-def _frame_of_columns(x: np.ndarray, y: np.ndarray, centre, angle) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_ellipse_frame` of points given as x and y columns (N,) (contiguous columns, made
-    once by a caller rotating the same points for several shapes, cost less per rotation)."""
-    px, py = x - centre[0], y - centre[1]
-    c, s = np.cos(angle), np.sin(angle)
-    return px * c + py * s, -px * s + py * c
-
-
-def _inside_ellipse(points: np.ndarray, centre, axes, angle, frac: float) -> np.ndarray:
-    """(N,) bool: points (N, 2) inside the ellipse (centre, semi-axes, angle) shrunk by ``frac``."""
-    u, v = _frame_of_columns(points[:, 0], points[:, 1], centre, angle)
-    return (u / axes[0]) ** 2 + (v / axes[1]) ** 2 < frac ** 2
-
-
-def _frame_distance(u: np.ndarray, v: np.ndarray, axes) -> np.ndarray:
-    """:func:`ellipse_distance` of points given in the ellipse's frame (:func:`_ellipse_frame`)."""
-    rho = np.sqrt((u / axes[0]) ** 2 + (v / axes[1]) ** 2)
-    dist = np.hypot(u, v)
-    r_on = np.divide(dist, rho, out=np.full_like(dist, axes[1]), where=rho > 1e-9)
-    return (rho - 1.0) * r_on
-
-
-def _angular_coverage(points, centre, axes, angle) -> float:
-    """Share of 10° bins of the ellipse parameter that contain at least one point."""
-    if len(points) == 0:
-        return 0.0
-    return _frame_coverage(*_ellipse_frame(points, centre, angle), axes)
-
-
-def _frame_coverage(u: np.ndarray, v: np.ndarray, axes) -> float:
-    """:func:`_angular_coverage` of points given in the ellipse's frame (:func:`_ellipse_frame`)."""
-    if len(u) == 0:
-        return 0.0
-    t = np.arctan2(v / axes[1], u / axes[0])
-    bins = np.floor((t + np.pi) / (2 * np.pi) * _ANGLE_BINS).astype(int) % _ANGLE_BINS
-    return float(np.count_nonzero(np.bincount(bins, minlength=_ANGLE_BINS)) / _ANGLE_BINS)
-
 
 def _robust_fit(points: np.ndarray, free: np.ndarray, tol: float, radius_range, iters: int, rng):
     """RANSAC over Fitzgibbon fits of the free boundary points.
@@ -780,9 +627,9 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
 
         def refit(tol_frac, centre, axes, angle):
             """Fitzgibbon on the owned points near the current shape, or None."""
-            u, v = _frame_of_columns(own_x, own_y, centre, angle)  # rotated once for both tests
-            sel = np.abs(_frame_distance(u, v, axes)) <= max(1.2 * k, tol_frac * axes[0])
-            if np.count_nonzero(sel) < 8 or _frame_coverage(u[sel], v[sel], axes) < 0.4:
+            u, v = frame_of_columns(own_x, own_y, centre, angle)  # rotated once for both tests
+            sel = np.abs(frame_distance(u, v, axes)) <= max(1.2 * k, tol_frac * axes[0])
+            if np.count_nonzero(sel) < 8 or frame_coverage(u[sel], v[sel], axes) < 0.4:
                 return None, sel
             fit = fit_ellipse_direct(own32[sel])
             if fit is None:
@@ -809,8 +656,8 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
             centre, axes, angle = fit
         # the final shape's distances and rotated points serve the selection, the residual and
         # the coverage alike
-        u, v = _frame_of_columns(own_x, own_y, centre, angle)
-        d = _frame_distance(u, v, axes)
+        u, v = frame_of_columns(own_x, own_y, centre, angle)
+        d = frame_distance(u, v, axes)
         keep = np.abs(d) <= max(1.2 * k, 0.04 * axes[0])
         ideal = own[keep]
         if len(ideal) < 5:
@@ -818,7 +665,7 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         d = d[keep]
         residual = float(np.sqrt(np.mean(d ** 2)))
         axes = axes + BOUNDARY_OFFSET_PX * k
-        visible = _frame_coverage(u[keep], v[keep], axes)
+        visible = frame_coverage(u[keep], v[keep], axes)
         if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
             continue
         quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
@@ -905,7 +752,7 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     if hc.clump_min_spots is not None:
         owners = owned.sum(axis=1)  # detections explaining each spot
         for k, (d, (c, a)) in enumerate(zip(detections, ellipses)):
-            inside = _inside_ellipse(spots, c, a, d.angle, _HELD_FRAC)
+            inside = inside_ellipse(spots, c, a, d.angle, _HELD_FRAC)
             held = spots[inside & (owners - owned[:, k] == 0)]  # not another detection's
             # two fruit's highlights lie ~2 fruit radii apart; the pieces of one that a leaf cuts lie close
             clump[k] = len(held) >= hc.clump_min_spots and np.max(
@@ -980,7 +827,7 @@ def _highlight_pass(image, mask, contours, detections, px_scale, radius_range, c
     seeded = np.array(new_c[len(detections):])
     keep = []
     for d, (c, a), is_lit, cl in zip(detections, ellipses, lit, clump):
-        if not is_lit and np.count_nonzero(_inside_ellipse(seeded, c, a, d.angle, _HELD_FRAC)) >= (1 if cl else 2):
+        if not is_lit and np.count_nonzero(inside_ellipse(seeded, c, a, d.angle, _HELD_FRAC)) >= (1 if cl else 2):
             continue  # one ellipse over fruit now found one by one
         keep.append(d)
     return keep + new
@@ -1125,7 +972,7 @@ def _fit_region(region, blob, at_border, offset, px_scale, radius_range, camera,
     inliers = support[inl] if inl.any() else support
     residual = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float(np.sqrt(np.mean(d ** 2)))
     axes = axes + BOUNDARY_OFFSET_PX * k
-    visible = _angular_coverage(inliers, centre, axes, angle)
+    visible = angular_coverage(inliers, centre, axes, angle)
     area = area_px * sx * sy
     fill = area / (np.pi * axes[0] * axes[1])
     if (axes[0] / axes[1] > config.max_aspect or visible < config.min_visible or fill < config.min_fill

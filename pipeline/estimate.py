@@ -42,7 +42,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .observation import Detection
-from .detect import ramanujan_perimeter
+from .ellipse import ramanujan_perimeter
 from .rig import Camera, Rectification, StereoRig, ideal_to_rectified, rectify
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .detect import conic_to_ellipse, ramanujan_perimeter
+from .ellipse import conic_to_ellipse, ramanujan_perimeter
 from .observation import Detection
 
 

@@ -3,8 +3,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detect import (DetectorConfig, detect_fruits, detection_boxes, fit_conic_thesis,
-                             fit_ellipse_direct, ramanujan_perimeter)
+from pipeline.detect import DetectorConfig, detect_fruits, detection_boxes
+from pipeline.ellipse import fit_conic_thesis, fit_ellipse_direct, ramanujan_perimeter
 from pipeline.rig import Camera
 from pipeline.segment import load_model, pixels_from_mask, train_lda
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.detect import conic_to_ellipse
+from pipeline.ellipse import conic_to_ellipse
 from pipeline.estimate import (FruitModel, NoiseModel, block_statistical, detection_cone,
                                ellipse_to_conic, match_costs, match_detections, match_greedy, match_hungarian,
                                order_corners, ramanujan_perimeter, rectified_covariance, rectified_point,
