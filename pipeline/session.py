@@ -11,6 +11,7 @@ calibration.yaml says 640×480``.
 from __future__ import annotations
 
 import csv
+import difflib
 import math
 import os
 import struct
@@ -29,6 +30,8 @@ FORMAT = "citrus-session/1"
 # libyaml's C parser reads a 2000-view session.yaml ~10× faster than the pure-Python one.
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 QUATERNION_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted (then renormalised): 4-decimal hand-typed q pass
+SESSION_KEYS = ("format", "calibration", "views")
+VIEW_KEYS = ("id", "left", "right", "stamp", "pose", "pose_sigma")
 
 
 def image_header(path: Path) -> tuple[str, int, int, int, int]:
@@ -148,6 +151,7 @@ class Session:
     rig: StereoRig
     views: list[View]
     calibration_path: Path
+    warnings: tuple[str, ...] = ()  # keys that look like misspelt format keys (read, then ignored)
 
     def view(self, view_id: str) -> View:
         """The view with id ``view_id`` (KeyError naming the session if there is none)."""
@@ -182,6 +186,51 @@ def _finite_list(value, n, where):
     if not np.all(np.isfinite(out)):
         raise SessionError(f"{where}: contains NaN or infinity: {value!r}")
     return out
+
+
+def _near_miss(key, known: tuple[str, ...]) -> str | None:
+    """The format key that ``key`` looks like a misspelling of, or None.
+
+    Version 1 readers ignore keys they do not know (the format's extensions rely on that), so a
+    misspelt ``pose_sigma`` would silently make a view's pose exact.  Only keys this close to a
+    known one are reported; other unknown keys are taken as some writer's extension.
+    """
+    if not isinstance(key, str) or key in known:
+        return None
+    lowered = {k.lower(): k for k in known}
+    if key.lower() in lowered:
+        return lowered[key.lower()]
+    close = difflib.get_close_matches(key.lower(), list(lowered), n=1, cutoff=0.75)
+    return lowered[close[0]] if close else None
+
+
+def _misspelt_key_warnings(meta: dict, views: list, meta_path: Path) -> tuple[str, ...]:
+    """One message per misspelt-looking key, naming the file, the views and the key meant."""
+    out = []
+    for key in meta:
+        meant = _near_miss(key, SESSION_KEYS)
+        if meant is not None and meant not in meta:
+            out.append(f"{meta_path}: key {key!r} is not a key of {FORMAT} and is ignored; did you mean {meant!r}?")
+    by_key: dict[tuple[str, str], list[str]] = {}
+    for rv in views:
+        for key in rv:
+            meant = _near_miss(key, VIEW_KEYS)
+            if meant is not None and meant not in rv:
+                by_key.setdefault((key, meant), []).append(str(rv.get("id")))
+    for (key, meant), ids in by_key.items():
+        listed = ", ".join(ids[:3]) + (f" … ({len(ids)} views)" if len(ids) > 3 else "")
+        effect = " Those views are taken as exact poses." if meant == "pose_sigma" else ""
+        out.append(f"{meta_path}: view {listed}: key {key!r} is not a key of {FORMAT} and is ignored; "
+                   f"did you mean {meant!r}?{effect}")
+    return tuple(out)
+
+
+def _missing(key: str, mapping: dict) -> str:
+    """' (found 'Pose': misspelt?)' when ``mapping`` has a key that looks like ``key``."""
+    for other in mapping:
+        if isinstance(other, str) and _near_miss(other, (key,)) == key:
+            return f" (found {other!r}: misspelt?)"
+    return ""
 
 
 def _parse_pose(pose, where) -> np.ndarray:
@@ -263,10 +312,12 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
         raise SessionError(f"{meta_path}: expected a mapping with keys 'format', 'calibration', 'views'")
     fmt = meta.get("format")
     if fmt != FORMAT:
-        raise SessionError(f"{meta_path}: key 'format': unknown format version {fmt!r}, expected '{FORMAT}'")
+        raise SessionError(f"{meta_path}: key 'format': unknown format version {fmt!r}, expected '{FORMAT}'"
+                           f"{_missing('format', meta) if fmt is None else ''}")
     calib_name = meta.get("calibration")
     if not isinstance(calib_name, str) or not calib_name:
-        raise SessionError(f"{meta_path}: key 'calibration' must name the calibration file, got {calib_name!r}")
+        raise SessionError(f"{meta_path}: key 'calibration' must name the calibration file, got {calib_name!r}"
+                           f"{_missing('calibration', meta) if calib_name is None else ''}")
     calib_path = root / calib_name
     if not calib_path.is_file():
         raise SessionError(f"{calib_path}: calibration file not found (key 'calibration' in {meta_path})")
@@ -276,21 +327,22 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
         raise SessionError(f"{exc} (key 'calibration' in {meta_path})") from None
     raw_views = meta.get("views")
     if not isinstance(raw_views, list) or not raw_views:
-        raise SessionError(f"{meta_path}: key 'views' must be a non-empty list")
+        raise SessionError(f"{meta_path}: key 'views' must be a non-empty list"
+                           f"{_missing('views', meta) if raw_views is None else ''}")
     views: list[View] = []
     seen: dict[str, int] = {}
     for i, rv in enumerate(raw_views):
         if not isinstance(rv, dict):
             raise SessionError(f"{meta_path}: views[{i}]: expected a mapping, got {rv!r}")
         if rv.get("id") is None or str(rv["id"]) == "":
-            raise SessionError(f"{meta_path}: views[{i}]: key 'id' is missing")
+            raise SessionError(f"{meta_path}: views[{i}]: key 'id' is missing{_missing('id', rv)}")
         vid = str(rv["id"])
         where = f"{meta_path}: view '{vid}'"
         if vid in seen:
             raise SessionError(f"{where}: key 'id': duplicate view id (views[{seen[vid]}] and views[{i}])")
         seen[vid] = i
         if not isinstance(rv.get("left"), str) or not rv["left"]:
-            raise SessionError(f"{where}: key 'left' is missing or not a path")
+            raise SessionError(f"{where}: key 'left' is missing or not a path{_missing('left', rv)}")
         left = root / rv["left"]
         right = None
         if rv.get("right") is not None:
@@ -310,7 +362,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
             elif not path.is_file():
                 raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
         if "pose" not in rv:
-            raise SessionError(f"{where}: key 'pose' is missing")
+            raise SessionError(f"{where}: key 'pose' is missing{_missing('pose', rv)}")
         pose = _parse_pose(rv["pose"], where)
         sigma = _parse_sigma(rv.get("pose_sigma"), where)
         stamp = rv.get("stamp")
@@ -324,7 +376,8 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
             if not math.isfinite(stamp):
                 raise SessionError(f"{where}: key 'stamp': NaN or infinity")
         views.append(View(vid, left, right, pose, sigma, stamp, rig.image_size))
-    return Session(root=root, rig=rig, views=views, calibration_path=calib_path)
+    return Session(root=root, rig=rig, views=views, calibration_path=calib_path,
+                   warnings=_misspelt_key_warnings(meta, raw_views, meta_path))
 
 
 def validate_images(session: Session, show_progress: bool = True) -> None:

@@ -266,6 +266,37 @@ def test_other_bad_inputs(tmp_path):
     _expect(tmp_path, ["session.yaml", "not valid YAML"])
 
 
+
+def test_misspelt_keys_are_named(tmp_path):
+    """A misspelt optional key would be ignored silently (version 1 readers skip keys they do not
+    know): a misspelt pose_sigma would make a view's pose exact. The reader warns, naming the file,
+    the views and the key meant; a misspelt required key is named in its error."""
+    make_session(tmp_path)
+    assert load_session(tmp_path).warnings == ()
+    _edit(tmp_path, lambda m: m["views"][1].__setitem__("pose_sigmx", m["views"][1].pop("pose_sigma")))
+    s = load_session(tmp_path)
+    assert s.views[1].pose_sigma is None  # the format says so: the key is ignored
+    (warning,) = s.warnings
+    for part in (str(tmp_path / "session.yaml"), "v001", "'pose_sigmx'", "did you mean 'pose_sigma'", "exact"):
+        assert part in warning, f"{part!r} not in {warning!r}"
+    _edit(tmp_path, lambda m: m["views"][1].pop("pose_sigmx") and m["views"][2].__setitem__("exposure", 0.01))
+    assert load_session(tmp_path).warnings == ()  # an extension key is not a misspelling
+    _edit(tmp_path, lambda m: m["views"][0].__setitem__("Pose", m["views"][0].pop("pose")))
+    _expect(tmp_path, ["view 'v000'", "key 'pose' is missing", "found 'Pose'"])
+    _edit(tmp_path, lambda m: m["views"][0].__setitem__("pose", m["views"][0].pop("Pose"))
+          or m.__setitem__("view", m.pop("views")))
+    _expect(tmp_path, ["key 'views'", "found 'view'"])
+
+
+def test_cli_prints_the_session_warnings(tmp_path, capsys):
+    from pipeline.cli import main
+
+    make_session(tmp_path / "S")
+    _edit(tmp_path / "S", lambda m: m["views"][1].__setitem__("pose_sigmx", m["views"][1].pop("pose_sigma")))
+    main(["detect", str(tmp_path / "S"), "--out", str(tmp_path / "D"), "--method", "statistical"])
+    err = capsys.readouterr().err
+    assert "citrusmap detect: warning:" in err and "did you mean 'pose_sigma'" in err
+
 def test_right_image_with_mono_calibration(tmp_path):
     make_session(tmp_path, mono=True)
     cv2.imwrite(str(tmp_path / "right/v000.png"), _image(0))

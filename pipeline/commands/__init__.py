@@ -43,3 +43,15 @@ def positive_integer(text: str) -> int:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{text} is not a whole number > 0")
     return value
+
+
+def open_session(args):
+    """``load_session(args.session)``, its warnings (misspelt-looking keys) on standard error."""
+    import sys
+
+    from pipeline.session import load_session
+
+    session = load_session(args.session)
+    for warning in session.warnings:
+        print(f"citrusmap {args.command}: warning: {warning}", file=sys.stderr)
+    return session

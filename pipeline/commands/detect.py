@@ -46,12 +46,12 @@ def run(args) -> int:
     from pipeline.perceive import PerceptionConfig, perceive_images
     from pipeline.progress import progress
     from pipeline.segment import model_for_session
-    from pipeline.session import load_session
 
+    from . import open_session
     from .recording import check_recording_path, log_perceived_view, open_recording, size_text
 
     check_recording_path(args)
-    session = load_session(args.session)
+    session = open_session(args)
     model = model_for_session(session.root, args.model)
     config = PerceptionConfig(method=args.method, statistical_mode=args.statistical_mode,
                               matching=args.matching, triangulation=args.triangulation,

@@ -73,9 +73,10 @@ def run(args) -> int:
     from pipeline.perceive import PerceptionConfig
     from pipeline.errors import CitrusmapError
     from pipeline.segment import model_for_session
-    from pipeline.session import load_session
 
-    session = load_session(args.session)
+    from . import open_session
+
+    session = open_session(args)
     if args.session_name is not None and not args.session_name.strip():
         raise CitrusmapError("--session-name: must not be empty")
     name = args.session_name or Path(args.session).resolve().name
