@@ -85,6 +85,28 @@ class PerceptionConfig:
             raise ValueError(f"stereo_disparity must be one of {STEREO_DISPARITIES}, got {self.stereo_disparity!r}")
 
 
+def with_fruit_prior(config: PerceptionConfig, prior) -> PerceptionConfig:
+    """``config`` for the fruit of a session's ``fruit`` key (:class:`pipeline.session.FruitPrior`).
+
+    The fruit size enters perception in two places, and both follow it: the size prior
+    (``config.fruit``: the single-camera range, the matcher's size check, the dense and clump
+    checks) and the detector's radius range (``DetectorConfig.fruit_radius_m``: smallest to
+    largest semi-axis).  A size spread the prior leaves out keeps ``config.fruit``'s.
+    ``prior`` None returns ``config`` itself.
+    """
+    import dataclasses
+
+    from .detect import DetectorConfig
+
+    if prior is None:
+        return config
+    axes = tuple(float(x) for x in prior.semi_axes)
+    sigma = config.fruit.size_sigma if prior.size_sigma is None else float(prior.size_sigma)
+    detect = config.detect_config if config.detect_config is not None else DetectorConfig()
+    detect = dataclasses.replace(detect, fruit_radius_m=(min(axes), max(axes)))
+    return dataclasses.replace(config, fruit=FruitModel(semi_axes=axes, size_sigma=sigma), detect_config=detect)
+
+
 @dataclass
 class ViewResult:
     """What perception made of one view.

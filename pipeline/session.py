@@ -30,7 +30,7 @@ FORMAT = "citrus-session/1"
 # libyaml's C parser reads a 2000-view session.yaml ~10× faster than the pure-Python one.
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 QUATERNION_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted (then renormalised): 4-decimal hand-typed q pass
-SESSION_KEYS = ("format", "calibration", "views")
+SESSION_KEYS = ("format", "calibration", "views", "fruit")  # fruit: a citrusmap extension
 VIEW_KEYS = ("id", "left", "right", "stamp", "pose", "pose_sigma")
 
 
@@ -138,6 +138,30 @@ class View:
         return None if self.right is None else self._load(self.right, "right")
 
 
+FRUIT_SEMI_AXIS_RANGE_M = (0.005, 0.25)  # a semi-axis outside it is a unit error (44.5 is millimetres)
+
+
+@dataclass(frozen=True)
+class FruitPrior:
+    """The ``fruit`` key of ``session.yaml`` (a citrusmap extension): the size of the fruit of
+    the scanned tree, which the single-camera range, the detector's radius range and the
+    matcher's size check rest on.
+
+    semi_axes : (a, b, c) metres; a, b equatorial, c polar (along the stalk).
+    size_sigma : 1-σ of the equatorial semi-axis from fruit to fruit, metres, or None for the
+        perception's default (:class:`pipeline.estimate.FruitModel`).
+    """
+
+    semi_axes: tuple[float, float, float]
+    size_sigma: float | None = None
+
+    def to_yaml(self) -> dict:
+        out = {"semi_axes": [float(x) for x in self.semi_axes]}
+        if self.size_sigma is not None:
+            out["size_sigma"] = float(self.size_sigma)
+        return out
+
+
 @dataclass
 class GroundTruthFruit:
     id: str
@@ -152,6 +176,7 @@ class Session:
     views: list[View]
     calibration_path: Path
     warnings: tuple[str, ...] = ()  # keys that look like misspelt format keys (read, then ignored)
+    fruit: FruitPrior | None = None  # the session's fruit size, when it gives one
 
     def view(self, view_id: str) -> View:
         """The view with id ``view_id`` (KeyError naming the session if there is none)."""
@@ -233,6 +258,20 @@ def _missing(key: str, mapping: dict) -> str:
     return ""
 
 
+def _number(value, where: str) -> float:
+    """``float(value)``, or a SessionError naming ``where``: a bool, a word, NaN or infinity is not
+    a number of this format."""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        out = float(value)
+    except (TypeError, ValueError):
+        raise SessionError(f"{where}: not a number: {value!r}") from None
+    if not math.isfinite(out):
+        raise SessionError(f"{where}: NaN or infinity, got {value!r}")
+    return out
+
+
 def _parse_pose(pose, where) -> np.ndarray:
     if not isinstance(pose, dict) or "t" not in pose or "q" not in pose:
         raise SessionError(f"{where}, key 'pose': needs keys 't' (metres) and 'q' (w x y z), got {pose!r}")
@@ -253,15 +292,30 @@ def _parse_sigma(sigma, where) -> PoseSigma | None:
         raise SessionError(f"{where}, key 'pose_sigma': needs keys 't' (metres) and 'r' (radians), got {sigma!r}")
     values = {}
     for key in ("t", "r"):
-        try:
-            if isinstance(sigma[key], bool):
-                raise TypeError
-            values[key] = float(sigma[key])
-        except (TypeError, ValueError):
-            raise SessionError(f"{where}, key 'pose_sigma.{key}': not a number: {sigma[key]!r}") from None
-        if not math.isfinite(values[key]) or values[key] < 0:
-            raise SessionError(f"{where}, key 'pose_sigma.{key}': must be finite and ≥ 0, got {sigma[key]!r}")
+        values[key] = _number(sigma[key], f"{where}, key 'pose_sigma.{key}'")
+        if values[key] < 0:
+            raise SessionError(f"{where}, key 'pose_sigma.{key}': must be ≥ 0, got {sigma[key]!r}")
     return PoseSigma(values["t"], values["r"])
+
+
+def _parse_fruit(value, where) -> FruitPrior | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict) or "semi_axes" not in value:
+        raise SessionError(f"{where}, key 'fruit': needs key 'semi_axes' ([a, b, c] metres) and optionally "
+                           f"'size_sigma' (metres), got {value!r}")
+    axes = _finite_list(value["semi_axes"], 3, f"{where}, key 'fruit.semi_axes'")
+    lo, hi = FRUIT_SEMI_AXIS_RANGE_M
+    if not np.all((axes >= lo) & (axes <= hi)):
+        hint = " (millimetres? the format wants metres)" if np.all(axes > hi) else ""
+        raise SessionError(f"{where}, key 'fruit.semi_axes': {axes.tolist()} is outside {lo:g}–{hi:g} m{hint}")
+    sigma = value.get("size_sigma")
+    if sigma is not None:
+        sigma = _number(sigma, f"{where}, key 'fruit.size_sigma'")
+        if not 0 <= sigma < float(axes.min()):
+            raise SessionError(f"{where}, key 'fruit.size_sigma': must be ≥ 0 and below the smallest semi-axis "
+                               f"({axes.min():g} m), got {value['size_sigma']!r}")
+    return FruitPrior(tuple(float(x) for x in axes), sigma)
 
 
 def _check_image(path: Path, vid: str, which: str, size: tuple[int, int] | None, calib_path: Path) -> None:
@@ -325,6 +379,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
         rig = load_calibration(calib_path)
     except CalibrationError as exc:
         raise SessionError(f"{exc} (key 'calibration' in {meta_path})") from None
+    fruit = _parse_fruit(meta.get("fruit"), str(meta_path))
     raw_views = meta.get("views")
     if not isinstance(raw_views, list) or not raw_views:
         raise SessionError(f"{meta_path}: key 'views' must be a non-empty list"
@@ -367,17 +422,10 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
         sigma = _parse_sigma(rv.get("pose_sigma"), where)
         stamp = rv.get("stamp")
         if stamp is not None:
-            try:
-                if isinstance(stamp, bool):
-                    raise TypeError
-                stamp = float(stamp)
-            except (TypeError, ValueError):
-                raise SessionError(f"{where}: key 'stamp': not a number: {stamp!r}") from None
-            if not math.isfinite(stamp):
-                raise SessionError(f"{where}: key 'stamp': NaN or infinity")
+            stamp = _number(stamp, f"{where}: key 'stamp'")
         views.append(View(vid, left, right, pose, sigma, stamp, rig.image_size))
     return Session(root=root, rig=rig, views=views, calibration_path=calib_path,
-                   warnings=_misspelt_key_warnings(meta, raw_views, meta_path))
+                   warnings=_misspelt_key_warnings(meta, raw_views, meta_path), fruit=fruit)
 
 
 def validate_images(session: Session, show_progress: bool = True) -> None:
@@ -442,16 +490,19 @@ def read_session_yaml(path: str | Path):
 
 
 def write_session(root: str | Path, rig: StereoRig, views: list[dict],
-                  ground_truth: list[GroundTruthFruit] | None = None) -> Path:
+                  ground_truth: list[GroundTruthFruit] | None = None, fruit: FruitPrior | None = None) -> Path:
     """Write ``session.yaml``, ``calibration.yaml`` and (optionally) ``ground_truth.csv``.
 
     ``views`` are dicts as :func:`view_entry` takes them; the images must be written by the
-    caller.
+    caller.  ``fruit``: the session's fruit size (the ``fruit`` key), or None to leave it out.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     save_calibration(rig, root / "calibration.yaml")
-    meta = {"format": FORMAT, "calibration": "calibration.yaml", "views": [view_entry(v) for v in views]}
+    meta = {"format": FORMAT, "calibration": "calibration.yaml"}
+    if fruit is not None:
+        meta["fruit"] = fruit.to_yaml()
+    meta["views"] = [view_entry(v) for v in views]
     write_session_yaml(root / "session.yaml", meta)
     if ground_truth is not None:
         write_ground_truth(root / "ground_truth.csv", ground_truth)

@@ -236,3 +236,44 @@ def test_detect_command_stereo_disparity_choice(small_session, tmp_path):
     for (view, _), r in rows["edges"].items():
         c = min(truth, key=lambda c: np.linalg.norm(r.xyz - c))
         assert np.linalg.norm(r.xyz - c) < max(0.01 * np.linalg.norm(c - cam[view]), 3 * np.linalg.norm(r.sigma))
+
+
+def test_a_sessions_fruit_size_reaches_perception(tmp_path):
+    """Mandarin-sized fruit (30 / 27 mm semi-axes) simulated with `--fruit-size`: the session's
+    `fruit` key makes `citrusmap detect` expect them. With it every fruit is matched in stereo
+    within 1 % of its distance and the known-size ranges are within 15 %; with the key removed
+    (the thesis's 44.5 mm fruit expected) the ranges come out 43–53 % long and no pair is
+    matched (measured)."""
+    import yaml
+
+    from pipeline.cli import main
+    from pipeline.session import FruitPrior, load_session
+
+    root = tmp_path / "small"
+    assert main(["simulate", "--scenario", "exp2", "--seed", "5", "--views", "2", "--scale", "0.5",
+                 "--fruit-size", "0.030,0.027", "--out", str(root)]) == 0
+    session = load_session(root)
+    assert session.fruit == FruitPrior((0.030, 0.030, 0.027), 0.0015)
+    truth = [g.center for g in session.ground_truth()]
+
+    def range_errors(session_root, out):
+        assert main(["detect", str(session_root), "--out", str(out), "--model", "sim"]) == 0
+        errors = {"stereo": [], "statistical": []}
+        cams = {v.id: v.world_T_left[:3, 3] for v in load_session(session_root).views}  # exp2: exact poses
+        for r in read_observations(out / "observations.csv"):
+            cam = cams[r.view]
+            c = min(truth, key=lambda c: np.linalg.norm(np.cross(r.xyz - cam, c - cam)) / np.linalg.norm(c - cam))
+            errors[r.method].append(np.linalg.norm(r.xyz - cam) / np.linalg.norm(c - cam) - 1.0)
+        return {k: np.array(v) for k, v in errors.items()}
+
+    with_key = range_errors(root, tmp_path / "with")
+    assert len(with_key["stereo"]) >= 2 * (len(truth) - 1)
+    assert np.all(np.abs(with_key["stereo"]) < 0.01)
+    assert len(with_key["statistical"]) >= 2 * len(truth) and np.all(np.abs(with_key["statistical"]) < 0.15)
+
+    meta = yaml.safe_load((root / "session.yaml").read_text())
+    meta.pop("fruit")
+    (root / "session.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    without = range_errors(root, tmp_path / "without")
+    assert len(without["stereo"]) == 0
+    assert len(without["statistical"]) >= 2 * len(truth) and np.median(without["statistical"]) > 0.3

@@ -297,6 +297,26 @@ def test_cli_prints_the_session_warnings(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "citrusmap detect: warning:" in err and "did you mean 'pose_sigma'" in err
 
+
+def test_fruit_key_round_trip_and_errors(tmp_path):
+    from pipeline.session import FruitPrior
+
+    make_session(tmp_path)
+    assert load_session(tmp_path).fruit is None
+    _edit(tmp_path, lambda m: m.__setitem__("fruit", {"semi_axes": [0.03, 0.03, 0.027], "size_sigma": 0.002}))
+    assert load_session(tmp_path).fruit == FruitPrior((0.03, 0.03, 0.027), 0.002)
+    _edit(tmp_path, lambda m: m["fruit"].pop("size_sigma"))
+    assert load_session(tmp_path).fruit == FruitPrior((0.03, 0.03, 0.027), None)
+    for bad, parts in (({"semi_axes": [44.5, 44.5, 37.5]}, ["key 'fruit.semi_axes'", "millimetres?"]),
+                       ({"semi_axes": [0.03, 0.027]}, ["key 'fruit.semi_axes'", "list of 3"]),
+                       ({"semi_axes": [0.03, -0.03, 0.027]}, ["key 'fruit.semi_axes'", "outside"]),
+                       ({"semi_axes": [0.03, 0.03, 0.027], "size_sigma": 0.05}, ["key 'fruit.size_sigma'"]),
+                       ({"size_sigma": 0.001}, ["key 'fruit'", "semi_axes"]), (0.03, ["key 'fruit'"])):
+        _edit(tmp_path, lambda m: m.__setitem__("fruit", bad))
+        _expect(tmp_path, [str(tmp_path / "session.yaml")] + parts)
+    _edit(tmp_path, lambda m: m.pop("fruit") and m.__setitem__("Fruit", {"semi_axes": [0.03, 0.03, 0.027]}))
+    assert "did you mean 'fruit'" in load_session(tmp_path).warnings[0]
+
 def test_right_image_with_mono_calibration(tmp_path):
     make_session(tmp_path, mono=True)
     cv2.imwrite(str(tmp_path / "right/v000.png"), _image(0))

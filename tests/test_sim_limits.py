@@ -59,20 +59,27 @@ def test_a_canopy_that_holds_all_its_fruit_warns_of_nothing():
     assert exp.n_fruits_requested is None and exp.fruit_shortfall == 0 and shortfall_warning(exp) is None
 
 
-def test_simulate_warns_on_stderr_when_the_canopy_is_short_of_fruit(tmp_path, capsys, monkeypatch):
-    import pipeline.sim
+def test_simulate_warns_on_stderr_when_the_canopy_is_short_of_fruit(tmp_path, capsys):
     from pipeline.cli import main
 
-    build = pipeline.sim.build_scenario
-    # the CLI has no option for fruit size: crowd the crown through the library instead
-    monkeypatch.setattr(pipeline.sim, "build_scenario",
-                        lambda *a, **kw: build(*a, **kw, semi_axes=CROWDED["semi_axes"]))
-    root = tmp_path / "s"
+    root = tmp_path / "s"  # fruit of 12 / 10 cm crowd the crown
     assert main(["simulate", "--scenario", "canopy", "--fruits", "20", "--views", "1", "--scale", "0.05",
-                 "--out", str(root)]) == 0
+                 "--fruit-size", ",".join(str(x) for x in CROWDED["semi_axes"]), "--out", str(root)]) == 0
     captured = capsys.readouterr()
     assert f"warning: {CROWDED_WARNING}\n" in captured.err
     assert "14 of 20 fruits (no room for 6 more without overlap)" in captured.out
     assert len((root / "ground_truth.csv").read_text().strip().splitlines()) == 1 + 14
     meta = yaml.safe_load((root / "simulation.yaml").read_text())
     assert "14 of 20 fruits" in meta["description"]  # library callers of simulate_session see it too
+
+
+@pytest.mark.parametrize("text,why", [("44.5,37.5", "not millimetres"), ("0.03", "two comma-separated"),
+                                      ("0.03,abc", "two comma-separated"), ("0.03,nan", "0.005-0.25 m")])
+def test_simulate_refuses_a_fruit_size_it_cannot_mean(tmp_path, capsys, text, why):
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", "--scenario", "exp2", "--fruit-size", text, "--out", str(tmp_path / "s")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "--fruit-size" in err and why in err and not (tmp_path / "s").exists()

@@ -46,7 +46,8 @@ def positive_integer(text: str) -> int:
 
 
 def open_session(args):
-    """``load_session(args.session)``, its warnings (misspelt-looking keys) on standard error."""
+    """``load_session(args.session)``: its warnings (misspelt-looking keys) on standard error, and
+    the fruit size it gives, which perception then takes (:func:`pipeline.perceive.with_fruit_prior`)."""
     import sys
 
     from pipeline.session import load_session
@@ -54,4 +55,8 @@ def open_session(args):
     session = load_session(args.session)
     for warning in session.warnings:
         print(f"citrusmap {args.command}: warning: {warning}", file=sys.stderr)
+    if session.fruit is not None:
+        sigma = "" if session.fruit.size_sigma is None else f", spread σ {session.fruit.size_sigma:.4f} m"
+        print(f"fruit size from {session.root / 'session.yaml'}: semi-axes "
+              + ", ".join(f"{x:.4f}" for x in session.fruit.semi_axes) + f" m{sigma}")
     return session

@@ -29,8 +29,25 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scale", type=float, default=None,
                         help=f"image scale, {SCALE_RANGE[0]:g}-{SCALE_RANGE[1]:g}, e.g. 0.5 for 320x240 "
                              f"(the calibration is scaled to match)")
+    parser.add_argument("--fruit-size", default=None, metavar="A,C", type=_fruit_size,
+                        help="the fruit's mean semi-axes in metres, equatorial A and polar C (default: the "
+                             "thesis's 0.0445,0.0375); written to session.yaml's 'fruit' key, which perception reads")
     parser.add_argument("--overwrite", action="store_true",
                         help="write into a non-empty folder, replacing a previous simulated session there")
+
+
+def _fruit_size(text: str) -> tuple[float, float]:
+    import argparse
+    import math
+
+    try:
+        a, c = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': expected two comma-separated semi-axes A,C in metres, "
+                                         f"e.g. 0.030,0.027") from None
+    if not all(math.isfinite(x) and 0.005 <= x <= 0.25 for x in (a, c)):
+        raise argparse.ArgumentTypeError(f"'{text}': semi-axes must be 0.005-0.25 m (metres, not millimetres)")
+    return a, c
 
 
 def run(args) -> int:
@@ -46,7 +63,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("out") / f"sim-{args.scenario}-{args.seed}"
     t0 = time.perf_counter()
     spec = build_scenario(args.scenario, args.seed, n_fruits=args.fruits, n_views=args.views,
-                          image_format=args.format, scale=args.scale)
+                          image_format=args.format, scale=args.scale, semi_axes=args.fruit_size)
     print(describe(spec))
     shortfall = shortfall_warning(spec)
     if shortfall:  # the session holds fewer fruit than asked for: say so where it cannot be missed

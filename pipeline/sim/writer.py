@@ -24,10 +24,11 @@ import yaml
 from ..frames import make_transform, matrix_to_quaternion, quaternion_to_matrix
 from ..progress import progress
 from ..rig import StereoRig, load_calibration
-from ..session import (FORMAT, GroundTruthFruit, PoseSigma, read_session_yaml, view_entry, write_ground_truth,
-                       write_session, write_session_yaml)
+from ..session import (FORMAT, FruitPrior, GroundTruthFruit, PoseSigma, read_session_yaml, view_entry,
+                       write_ground_truth, write_session, write_session_yaml)
 from .render import RenderedView, fruit_visibility, render_view
-from .scenarios import ScenarioSpec, SimulationError, build_scenario, describe
+from .scenarios import (DEFAULT_SEMI_AXES, DEFAULT_SIZE_SIGMA, ScenarioSpec, SimulationError, build_scenario,
+                        describe)
 from .scene import Scene
 
 POSES_FILE = "ground_truth_poses.csv"
@@ -115,7 +116,7 @@ def write_scenario(spec: ScenarioSpec, out_dir, overwrite: bool = False) -> Path
                       "world_T_left": spec.reported_poses[i], "pose_sigma": spec.pose_sigma})
         pose_rows.append(_pose_row(vid, spec.true_poses[i]))
         vis_rows += [_view_row(r) for r in rows]
-    write_session(root, spec.rig, views, spec.ground_truth)
+    write_session(root, spec.rig, views, spec.ground_truth, fruit=fruit_prior(spec))
     (root / POSES_FILE).unlink(missing_ok=True)
     (root / VIEWS_FILE).unlink(missing_ok=True)
     _append_csv(root / POSES_FILE, POSE_HEADER, pose_rows)
@@ -126,6 +127,18 @@ def write_scenario(spec: ScenarioSpec, out_dir, overwrite: bool = False) -> Path
             "pose_sigma": None if spec.pose_sigma is None else {"t": spec.pose_sigma.t, "r": spec.pose_sigma.r}}
     (root / SIM_FILE).write_text(yaml.safe_dump(meta, sort_keys=False))
     return root
+
+
+def fruit_prior(spec: ScenarioSpec) -> FruitPrior | None:
+    """The ``fruit`` key for a scenario built with other fruit than the thesis's (``semi_axes`` or
+    ``size_sigma`` given), so that perception expects the fruit the scene holds; None otherwise,
+    which leaves the session files of the default scenarios as they were."""
+    o = spec.overrides
+    if o.get("semi_axes") is None and o.get("size_sigma") is None:
+        return None
+    a, c = o.get("semi_axes") or DEFAULT_SEMI_AXES
+    sigma = o.get("size_sigma")
+    return FruitPrior((float(a), float(a), float(c)), float(DEFAULT_SIZE_SIGMA if sigma is None else sigma))
 
 
 def _plain(v):
