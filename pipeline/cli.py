@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 
 from .errors import CitrusmapError
@@ -59,8 +60,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_NEGATIVE_NUMBER_LIST = re.compile(r"^-(\d|\.\d)[^,]*(,[^,]*)+$")
+
+
+def attach_negative_lists(argv: list[str]) -> list[str]:
+    """``['--start', '-0.3,0,1']`` → ``['--start=-0.3,0,1']``.
+
+    argparse reads a value that starts with '-' as an option unless it is one plain negative
+    number, so ``--start -0.3,0,1`` (a world point left of the origin) was refused with
+    "expected one argument". A comma-separated list of numbers is never an option name, so it is
+    joined to the option before it.
+    """
+    out: list[str] = []
+    for token in argv:
+        if (out and _NEGATIVE_NUMBER_LIST.match(token) and out[-1].startswith("--") and "=" not in out[-1]
+                and out[-1] != "--"):
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(attach_negative_lists(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args._run(args) or 0)
     except CitrusmapError as exc:

@@ -160,6 +160,17 @@ def draw_map_png(rrd: str | Path, out_png: str | Path, view: int | None = None, 
         s = np.array(strip, float)
         ax3.plot(*s.T, color="tab:blue", lw=1.0)
         ax2.plot(s[:, 0], s[:, 1], color="tab:blue", lw=0.8)
+    box = get("/world/plan/reach_box")
+    if "Boxes3D:centers" in box:  # the arm's reach: its outline from above, its edges in 3D
+        centre, half = np.array(_single(box["Boxes3D:centers"]), float), np.array(_single(box["Boxes3D:half_sizes"]), float)
+        lo_b, hi_b = centre - half, centre + half
+        from matplotlib.patches import Rectangle
+        ax2.add_patch(Rectangle(lo_b[:2], *(hi_b - lo_b)[:2], fill=False, ls="--", color="0.4", lw=0.9))
+        corners = np.array([[x, y, z] for x in (lo_b[0], hi_b[0]) for y in (lo_b[1], hi_b[1]) for z in (lo_b[2], hi_b[2])])
+        for i in range(8):
+            for j in range(i + 1, 8):
+                if np.count_nonzero(corners[i] != corners[j]) == 1:
+                    ax3.plot(*corners[[i, j]].T, color="0.4", ls="--", lw=0.6)
     op = np.array(order.get("Points3D:positions", []), float).reshape(-1, 3)
     for k, lab in enumerate(order.get("Points3D:labels", [])[:len(op)]):
         ax2.annotate(lab.split()[0], op[k, :2], fontsize=6, color="tab:blue", xytext=(-8, -9),
@@ -175,6 +186,8 @@ def draw_map_png(rrd: str | Path, out_png: str | Path, view: int | None = None, 
     handles += [Line2D([], [], marker="o", ls="", mfc="none", color="k", label="truth"),
                 Line2D([], [], color="tab:blue", label="plan"), Line2D([], [], marker="^", ls="", color="k",
                                                                      label="cameras")]
+    if "Boxes3D:centers" in box:
+        handles.append(Line2D([], [], color="0.4", ls="--", label="reach box"))
     ax2.legend(handles=handles, fontsize=7, loc="upper right")
     ax2.set_aspect("equal")
     ax2.set_xlabel("x (m)")

@@ -323,7 +323,7 @@ class RerunLog:
         self.stream.log("world/canopy", rr.Points3D(points, colors=colors, radii=0.003))
 
     def log_plan(self, legs: Sequence[np.ndarray], order: Sequence[str], targets: np.ndarray,
-                 start: np.ndarray | None = None) -> None:
+                 start: np.ndarray | None = None, reach_box=None) -> None:
         """Log a picking plan.
 
         Parameters
@@ -332,7 +332,13 @@ class RerunLog:
         order : fruit ids in picking order.
         targets : (N, 3) the fruit (or approach) points in that order.
         start : (3,) the end-effector's start, or None.
+        reach_box : ((3,), (3,)) low and high corners of the arm's workspace, or None.
         """
+        if reach_box is not None:
+            lo, hi = (np.asarray(c, float).reshape(3) for c in reach_box)
+            self.stream.log("world/plan/reach_box", rr.Boxes3D(centers=[(lo + hi) / 2], half_sizes=[(hi - lo) / 2],
+                                                               colors=(200, 200, 200), labels=["reach box"],
+                                                               radii=0.002))
         strips = [np.asarray(l, float).reshape(-1, 3) for l in legs if len(l) >= 2]
         self.stream.log("world/plan/path", rr.LineStrips3D(strips, colors=PLAN_COLOR, radii=0.002))
         targets = np.asarray(targets, float).reshape(-1, 3)

@@ -96,7 +96,8 @@ def candidate_directions(fruit, fallback_towards=None, rng=None, n_cone: int = 2
 
 def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, step: float = 0.005,
                   standoff_factors=(1.0, 1.5, 2.0, 3.0), fallback_towards=None,
-                  retreat: float = 0.25, clearance: float = 0.03) -> tuple[Approach | None, str]:
+                  retreat: float = 0.25, clearance: float = 0.03,
+                  reach_box=None) -> tuple[Approach | None, str]:
     """Pre-grasp point and final approach for ``fruit``, or (None, reason).
 
     The pre-grasp point must be free with every obstacle (the legs between fruits end there);
@@ -106,7 +107,9 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     is free and whose pre-grasp point has ``clearance`` (m) beyond the end-effector radius: a
     pre-grasp point in a pocket of leaves may be free yet unreachable from outside (and too
     tight for the path planner's inflated obstacles), while one on a free line of sight with
-    some room around it leads out of the canopy.
+    some room around it leads out of the canopy.  With ``reach_box`` ((3,) low and high corners,
+    world metres) a pre-grasp point must also lie in that box, the arm's workspace; the final
+    approach then does too, as the box is convex and holds the fruit's centre.
     """
     p = np.asarray(fruit.position, float)
     r = float(fruit.radius)
@@ -115,15 +118,17 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     # Candidates in order: stand-off factor major, direction order within.  The first candidate
     # of the best score wins, so a factor holding a candidate of the top score (a free retreat
     # and room) ends the search: the factors after it cannot hold an earlier one.
-    blocked = {"pregrasp": 0, "approach": 0}
+    blocked = {"pregrasp": 0, "approach": 0, "outside": 0}
     found, found_score = None, -1
     for factor in standoff_factors:
         pre = p + dirs * (r + approach_distance * factor)
-        pre_ok = ~workspace.in_collision(pre)
-        ok = np.flatnonzero(pre_ok)
+        free = ~workspace.in_collision(pre)
+        inside = in_box(pre, reach_box) if reach_box is not None else np.ones(len(pre), bool)
+        ok = np.flatnonzero(free & inside)
         final_ok = workspace.segments_free(pre[ok], np.broadcast_to(p, (len(ok), 3)), step, excl)
         usable = ok[final_ok]
-        blocked["pregrasp"] += int((~pre_ok).sum())
+        blocked["pregrasp"] += int((~free).sum())
+        blocked["outside"] += int((free & ~inside).sum())
         blocked["approach"] += int((~final_ok).sum())
         if not len(usable):
             continue
@@ -141,6 +146,14 @@ def find_approach(fruit, workspace: Workspace, approach_distance: float = 0.08, 
     if found is not None:
         reason = "ok" if found_score == 2 else "ok (tight: no free retreat or little room)"
         return found, reason
+    outside = f", {blocked['outside']} outside the reach box" if reach_box is not None else ""
     return None, (f"no collision-free approach: {len(dirs) * len(standoff_factors)} candidate "
-                  f"pre-grasp points tried, {blocked['pregrasp']} inside obstacles, "
+                  f"pre-grasp points tried, {blocked['pregrasp']} inside obstacles{outside}, "
                   f"{blocked['approach']} with a blocked final approach")
+
+
+def in_box(points, box) -> np.ndarray:
+    """(N,) bool: which of ``points`` (N, 3) lie in ``box`` = (low (3,), high (3,)), edges included."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    lo, hi = (np.asarray(c, float) for c in box)
+    return np.all((pts >= lo) & (pts <= hi), axis=1)

@@ -40,6 +40,9 @@ class PathPlanner:
     ----------
     workspace : obstacles.
     bounds : (lo, hi) (3,) arrays of the state space box; default workspace bounds + 0.3 m.
+    reach_box : (lo, hi) (3,) corners of the arm's workspace, world metres, or None; the state
+        space is cut to it, so no path leaves it (a straight leg between two points in it stays
+        in it too: the box is convex).
     step : dense validation step, metres (≤ 0.005).
     ompl_resolution : OMPL motion-check spacing, metres (obstacles inflated by half of it).
     seed : OMPL RNG seed (planning is then repeatable).
@@ -47,7 +50,7 @@ class PathPlanner:
 
     def __init__(self, workspace: Workspace, bounds=None, step: float = 0.005,
                  ompl_resolution: float = 0.02, seed: int = 1, extra_points=None,
-                 margin: float = 0.4):
+                 margin: float = 0.4, reach_box=None):
         from ompl import base as ob
         from ompl import util as ou
 
@@ -72,6 +75,9 @@ class PathPlanner:
                 lo, hi = pts.min(0) - margin, pts.max(0) + margin
         else:
             lo, hi = (np.asarray(b, float) for b in bounds)
+        if reach_box is not None:  # every state OMPL samples or checks lies where the arm reaches
+            lo = np.maximum(lo, np.asarray(reach_box[0], float))
+            hi = np.minimum(hi, np.asarray(reach_box[1], float))
         self.lo, self.hi = lo, hi
         # OMPL's validity callback is a Python call per state: answer it from a conservative
         # occupancy grid (one array lookup) rather than a tree search.

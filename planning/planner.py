@@ -26,7 +26,7 @@ import numpy as np
 
 from pipeline.errors import CitrusmapError
 
-from .approach import Approach, find_approach
+from .approach import Approach, find_approach, in_box
 from .obstacles import Workspace, polyline_length
 from .order import drop_order, greedy_order, path_cost, solve_order
 
@@ -72,6 +72,9 @@ class PlannerConfig:
     simplify: bool = True
     fruit_cloud_margin: float | None = 0.015  # drop canopy points within radius + this of a fruit (None: keep)
     seed: int = 1
+    # where the end effector can go, ((xmin, ymin, zmin), (xmax, ymax, zmax)) world metres: the
+    # arm's workspace as a box, like MoveIt's workspace_parameters. None: anywhere
+    reach_box: tuple | None = None
 
 
 @dataclass
@@ -298,9 +301,24 @@ class PickingPlanner:
         if hit is not None and hit[0] == key:
             return hit[1], hit[2]
         app, reason = find_approach(fruit, self.ws, self.config.approach_distance, self.config.step,
-                                    fallback_towards=start)
+                                    fallback_towards=start, reach_box=self._reach_box())
         self._approach_cache[fruit.id] = (key, app, reason)
         return app, reason
+
+    def _reach_box(self):
+        """``config.reach_box`` as two (3,) arrays, or None; PlanningInputError naming it when bad."""
+        box = self.config.reach_box
+        if box is None:
+            return None
+        try:
+            lo, hi = (np.asarray(c, float).reshape(3) for c in box)
+        except (TypeError, ValueError):
+            raise PlanningInputError(f"reach box {box!r}: expected two corners (xmin, ymin, zmin), "
+                                     f"(xmax, ymax, zmax) in world metres") from None
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise PlanningInputError(f"reach box {lo.tolist()}–{hi.tolist()}: needs finite corners with "
+                                     f"min < max on every axis (world metres)")
+        return lo, hi
 
     def _path_planner(self, points):
         from .paths import PathPlanner
@@ -311,7 +329,7 @@ class PickingPlanner:
             if np.all(pts >= lo) and np.all(pts <= hi):
                 return self._paths
         self._paths = PathPlanner(self.ws, step=self.config.step, ompl_resolution=self.config.ompl_resolution,
-                                  seed=self.config.seed, extra_points=pts)
+                                  seed=self.config.seed, extra_points=pts, reach_box=self._reach_box())
         self._paths_extent = (self._paths.lo, self._paths.hi)
         return self._paths
 
@@ -470,6 +488,7 @@ class PickingPlanner:
         # every mapped fruit that is still on the tree is an obstacle for the others
         self._sync_fruit_bodies(active)
 
+        box = self._reach_box()
         lo, hi = self.ws.bounds(0.0)
         for name, p in (("start", start), ("drop", drop)):
             if p is None:
@@ -483,10 +502,16 @@ class PickingPlanner:
                                          f"expected within {MAX_OFFSET_M:g} m (world metres)")
             if self.ws.in_collision(p[None])[0]:
                 raise PlanningInputError(f"{name} position {p.tolist()} is inside an obstacle")
+            if box is not None and not in_box(p, box)[0]:
+                raise PlanningInputError(f"{name} position {p.tolist()} is outside the reach box "
+                                         f"{box[0].tolist()}–{box[1].tolist()} (world metres)")
 
         t0 = time.perf_counter()
         approaches, candidates = {}, []
         for f in active:
+            if box is not None and not in_box(f.position, box)[0]:
+                plan.skipped.append((f.id, "outside the reach box"))
+                continue
             app, reason = self._approach(f, start)
             if app is None:
                 plan.skipped.append((f.id, reason))

@@ -55,6 +55,12 @@ def test_plan_recording_holds_the_plan_it_wrote(canopy_root, tmp_path, capsys):
     assert len(last["/world/canopy"]["Points3D:positions"]) > 0
     live = sorted(f.id for f in _fruits(db) if f.status not in ("picked", "lost"))
     assert sorted(last["/world/map/fruits"]["Ellipsoids3D:labels"]) == live
+    assert "/world/plan/reach_box" not in last
+    boxed = tmp_path / "boxed.rrd"
+    assert main(["plan", "--db", str(db), "-o", str(plan), "--rrd", str(boxed),
+                 "--reach-box", "-10,-10,-10,10,10,20"]) == 0
+    box = read_recording_summary(boxed)["last"]["/world/plan/reach_box"]
+    assert np.allclose(box["Boxes3D:centers"], [[0, 0, 5]]) and np.allclose(box["Boxes3D:half_sizes"], [[10, 10, 15]])
 
 
 def test_recording_never_overwrites_the_map_or_the_plan(canopy_root, tmp_path, capsys):

@@ -92,3 +92,33 @@ def test_cli_plan_says_when_the_stored_cloud_is_empty(tmp_path, capsys):
     assert "the stored 'canopy' cloud is empty" in capsys.readouterr().out
     assert main(["plan", "--db", str(db), "--start", start, "--cloud", "other", "-o", str(tmp_path / "q.json")]) == 0
     assert "no 'other' cloud stored" in capsys.readouterr().out
+
+
+def test_cli_plan_reach_box(tmp_path, capsys):
+    sc = make_canopy(10, seed=2)
+    db = tmp_path / "map.sqlite"
+    _write_map(db, sc)
+    start = ",".join(f"{v:.3f}" for v in sc.start)
+    z_cut = float(np.median([f.position[2] for f in sc.fruits]))
+    below = {f.id for f in sc.fruits if f.position[2] <= z_cut}
+    box = ",".join(str(v) for v in (-5, -5, -5, 5, 5, z_cut))
+    out = tmp_path / "plan.json"
+    assert main(["plan", "--db", str(db), "--start", start, "-o", str(out), "--reach-box", box]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["order"]) <= below
+    assert {s["id"] for s in doc["skipped"] if s["reason"] == "outside the reach box"} == \
+        {f.id for f in sc.fruits} - below
+    assert "outside the reach box" in capsys.readouterr().out
+    assert main(["plan", "--db", str(db), "--start", start, "-o", str(out), "--reach-box", "0,0,0,1,1"]) == 2
+    assert "--reach-box '0,0,0,1,1': expected six" in capsys.readouterr().err
+
+
+def test_a_point_left_of_the_origin_is_taken_as_a_value():
+    """argparse reads '-0.3,0,1' as an option; the CLI joins such number lists to their option."""
+    from pipeline.cli import attach_negative_lists
+
+    assert attach_negative_lists(["plan", "--start", "-0.3,0,1", "--drop", "-.5,-1,2", "-o", "p.json"]) == \
+        ["plan", "--start=-0.3,0,1", "--drop=-.5,-1,2", "-o", "p.json"]
+    for unchanged in (["simulate", "--seed", "-1"], ["plan", "--start=-1,2,3"], ["x", "--", "-1,2"],
+                      ["plan", "--compare", "--start", "1,2,3"]):
+        assert attach_negative_lists(unchanged) == unchanged

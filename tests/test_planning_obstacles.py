@@ -76,6 +76,26 @@ def test_wall_forces_planned_path_that_is_dense_valid():
     assert r2 is None or ws.path_free(r2.waypoints, 0.005)
 
 
+
+def test_paths_stay_in_the_reach_box():
+    """The same wall: a reach box that leaves the gap over its top gives a detour inside the box;
+    one that closes every gap gives no path at all, rather than one through the arm's limits."""
+    from planning.approach import in_box
+
+    g = np.linspace(-0.4, 0.4, 60)
+    Y, Z = np.meshgrid(g, g)
+    ws = Workspace(canopy=np.c_[np.zeros(Y.size), Y.ravel(), Z.ravel()], ee_radius=0.03)
+    a, b = np.array([-0.3, 0.0, 0.0]), np.array([0.3, 0.0, 0.0])
+    bounds = (np.array([-0.6, -0.7, -0.7]), np.array([0.6, 0.7, 0.7]))
+    over_the_top = (np.array([-0.6, -0.3, -0.2]), np.array([0.6, 0.3, 0.7]))
+    pp = PathPlanner(ws, bounds=bounds, reach_box=over_the_top)
+    assert np.allclose(pp.lo, over_the_top[0]) and np.allclose(pp.hi, over_the_top[1])
+    res = pp.rrt_connect(a, b, 1.0)
+    assert res is not None and ws.path_free(res.waypoints, 0.005)
+    assert np.all(in_box(res.waypoints, over_the_top)) and res.waypoints[:, 2].max() > 0.4
+    closed = (np.array([-0.6, -0.3, -0.3]), np.array([0.6, 0.3, 0.3]))
+    assert PathPlanner(ws, bounds=bounds, reach_box=closed).rrt_connect(a, b, 0.3) is None
+
 @pytest.mark.parametrize("ee_radius", [0.03, 0.09])
 def test_occupancy_grid_is_conservative_up_to_its_edges(ee_radius):
     # a free voxel must mean a free position, also next to obstacles just outside the grid's box

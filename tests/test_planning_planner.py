@@ -213,3 +213,32 @@ def test_batched_leg_distances_are_bitwise_the_per_leg_ones():
         assert np.array_equal(poly.near_any(bodies, reach, extra), old)
         assert 0 < old.sum() < len(lines)  # both outcomes occur
     assert _Polylines([]).near_any(bodies, reach).shape == (0,)
+
+
+def test_a_reach_box_keeps_the_plan_inside_it(canopy50):
+    """The arm's workspace as a box: fruit outside it are skipped with that reason, and every
+    pre-grasp point, approach and leg of the plan stays inside it; a start outside it, or a box
+    that is not one, is refused with an error naming it."""
+    from planning.approach import in_box
+    from planning.planner import PlanningInputError
+
+    fr = canopy50.fruits[:12]
+    ws = Workspace(canopy=canopy50.canopy, ee_radius=0.03)
+    box = (np.array([0.0, -2.0, 0.95]), np.array([2.0, 1.0, 1.8]))  # cuts off the fruit above z = 1.8
+    outside = {f.id for f in fr if not in_box(f.position, box)[0]}
+    assert len(outside) == 5
+    plan = plan_picking(fr, ws, canopy50.start, config=PlannerConfig(reach_box=box))
+    reasons = dict(plan.skipped)
+    assert {i for i, r in reasons.items() if r == "outside the reach box"} == outside
+    assert not outside & set(plan.order) and len(plan.order) >= 5
+    for leg in plan.legs:
+        assert np.all(in_box(leg.waypoints, box)), leg
+    assert all(in_box(plan.approaches[i].pregrasp, box)[0] for i in plan.order)
+    assert _others_ok(ws, plan)
+    # without the box the same fruit are planned
+    free = plan_picking(fr, ws, canopy50.start)
+    assert outside <= set(free.order)
+    with pytest.raises(PlanningInputError, match="start position .* is outside the reach box"):
+        plan_picking(fr, ws, canopy50.start + [0.0, 0.0, 1.0], config=PlannerConfig(reach_box=box))
+    with pytest.raises(PlanningInputError, match="reach box .* min < max"):
+        plan_picking(fr, ws, canopy50.start, config=PlannerConfig(reach_box=(box[1], box[0])))

@@ -36,6 +36,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-sigma", type=float, default=PLACED_SIGMA_M, metavar="M",
                         help=f"plan only fruit the map places within this 3-D σ, m (default {PLACED_SIGMA_M}; "
                              "the others are listed as skipped; inf plans every active fruit)")
+    parser.add_argument("--reach-box", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                        help="the arm's workspace as a box, world metres: fruit outside it are skipped, "
+                             "and no path or pre-grasp point leaves it (default: anywhere)")
     from .recording import add_recording_arguments
 
     add_recording_arguments(parser, "the plan: the map's fruit, the canopy obstacles, the legs and the order")
@@ -63,6 +66,16 @@ def run(args) -> int:
 
     check_recording_path(args)
     start, drop = point("start", args.start), point("drop", args.drop)
+    reach_box = None
+    if args.reach_box is not None:
+        try:
+            corners = [float(x) for x in args.reach_box.split(",")]
+        except ValueError:
+            corners = []
+        if len(corners) != 6:
+            raise PlanningInputError(f"--reach-box {args.reach_box!r}: expected six comma-separated numbers "
+                                     f"xmin,ymin,zmin,xmax,ymax,zmax (world metres)")
+        reach_box = (corners[:3], corners[3:])
     if not Path(args.db).is_file():
         raise MapStoreError(f"{args.db}: map file not found")
     if not Path(args.output).resolve().parent.is_dir():  # before the planning, not after it
@@ -85,12 +98,13 @@ def run(args) -> int:
         if start is None:
             seen = [f.seen_from for f in fruits if len(f.seen_from)]
             start = np.vstack(seen).mean(0) if seen else np.zeros(3)
-        cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start)
+        cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start,
+                            reach_box=reach_box)
         plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
         plan.skipped += [(f.id, reason) for f, reason in unplaced]
         Path(args.output).write_text(plan.to_json())
         if log is not None:
-            _log_plan(log, plan, every, ws.canopy, n_picked)
+            _log_plan(log, plan, every, ws.canopy, n_picked, reach_box)
     print(f"{args.output}: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
           f"{n_picked} already picked; total length {plan.total_length:.3f} m "
           f"(travel {plan.travel_length:.3f} m + approaches {plan.approach_length:.3f} m), "
@@ -108,9 +122,10 @@ def run(args) -> int:
     return 0
 
 
-def _log_plan(log, plan, fruits, canopy, n_picked: int) -> None:
+def _log_plan(log, plan, fruits, canopy, n_picked: int, reach_box=None) -> None:
     """The plan in the recording, at ``pick`` step ``n_picked``: every map fruit, the canopy points
-    the planner avoided, the legs and the order (labels "<rank> <fruit id>" at the fruit)."""
+    the planner avoided, the legs and the order (labels "<rank> <fruit id>" at the fruit), and the
+    reach box when there is one."""
     import numpy as np
 
     log.set_time(pick=n_picked)
@@ -119,6 +134,7 @@ def _log_plan(log, plan, fruits, canopy, n_picked: int) -> None:
         log.log_canopy(canopy)
     at = {f.id: f.position for f in fruits}
     log.log_plan([leg.waypoints for leg in plan.legs], plan.order,
-                 np.array([at[i] for i in plan.order], float).reshape(-1, 3), start=plan.start)
+                 np.array([at[i] for i in plan.order], float).reshape(-1, 3), start=plan.start,
+                 reach_box=reach_box)
     log.text(f"plan: {len(plan.order)} fruit in order, {len(plan.skipped)} skipped, "
              f"total length {plan.total_length:.3f} m")
