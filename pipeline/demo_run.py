@@ -243,15 +243,15 @@ class DemoRun:
         """Attach the map store and the Rerun log; load the session, the detector model and the mapper."""
         from fusion.mapper import Mapper
 
-        from .perceive import PerceptionConfig, with_fruit_prior
+        from .perceive import PerceptionConfig, for_session
         from .segment import model_for_session
         from .session import load_session
 
         self.store, self.log = store, log
         self.model = model_for_session(self.session_dir, self.config.detector)
         self.session = load_session(self.session_dir)
-        self.pconf = with_fruit_prior(PerceptionConfig(method=self.config.method, keep_masks=True,
-                                                       dense=self.config.dense), self.session.fruit)
+        self.pconf = for_session(PerceptionConfig(method=self.config.method, keep_masks=True,
+                                                  dense=self.config.dense), self.session)
         self.mapper = Mapper(store, self.session.rig, session="demo")
 
     def see(self, view, pick_step: int, record: bool = True):

@@ -107,6 +107,35 @@ def with_fruit_prior(config: PerceptionConfig, prior) -> PerceptionConfig:
     return dataclasses.replace(config, fruit=FruitModel(semi_axes=axes, size_sigma=sigma), detect_config=detect)
 
 
+def with_working_distance(config: PerceptionConfig, working_distance) -> PerceptionConfig:
+    """``config`` for fruit at a session's ``working_distance`` (near, far), metres.
+
+    The distance bounds what perception looks for in two places, and both follow it: the
+    detector's radius range (``DetectorConfig.distance_m``: the smallest fruit at ``far`` to the
+    largest at ``near``; by default 0.25–1.6 m, so fruit beyond 1.6 m are dropped as too small)
+    and the dense stereo's disparity search (``DenseConfig.min_depth_m`` = ``near``).
+    ``working_distance`` None returns ``config`` itself.
+    """
+    import dataclasses
+
+    from .dense import DenseConfig
+    from .detect import DetectorConfig
+
+    if working_distance is None:
+        return config
+    near, far = (float(x) for x in working_distance)
+    detect = config.detect_config if config.detect_config is not None else DetectorConfig()
+    dense = config.dense_config if config.dense_config is not None else DenseConfig()
+    return dataclasses.replace(config, detect_config=dataclasses.replace(detect, distance_m=(near, far)),
+                               dense_config=dataclasses.replace(dense, min_depth_m=near))
+
+
+def for_session(config: PerceptionConfig, session) -> PerceptionConfig:
+    """``config`` with what a session's extension keys say of its fruit: their size
+    (:func:`with_fruit_prior`) and their distance from the camera (:func:`with_working_distance`)."""
+    return with_working_distance(with_fruit_prior(config, session.fruit), session.working_distance)
+
+
 @dataclass
 class ViewResult:
     """What perception made of one view.

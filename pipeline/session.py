@@ -30,7 +30,8 @@ FORMAT = "citrus-session/1"
 # libyaml's C parser reads a 2000-view session.yaml ~10× faster than the pure-Python one.
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 QUATERNION_TOLERANCE = 1e-3  # |‖q‖ − 1| accepted (then renormalised): 4-decimal hand-typed q pass
-SESSION_KEYS = ("format", "calibration", "views", "fruit")  # fruit: a citrusmap extension
+# fruit, working_distance: citrusmap extensions (docs/session-format.md)
+SESSION_KEYS = ("format", "calibration", "views", "fruit", "working_distance")
 VIEW_KEYS = ("id", "left", "right", "stamp", "pose", "pose_sigma")
 
 
@@ -139,6 +140,9 @@ class View:
 
 
 FRUIT_SEMI_AXIS_RANGE_M = (0.005, 0.25)  # a semi-axis outside it is a unit error (44.5 is millimetres)
+# camera-to-fruit distances a working_distance may give, metres: nearer than 5 cm no fruit fits in
+# a 640×480 image, and beyond 20 m it is a unit error (1500 is millimetres)
+WORKING_DISTANCE_RANGE_M = (0.05, 20.0)
 
 
 @dataclass(frozen=True)
@@ -177,6 +181,8 @@ class Session:
     calibration_path: Path
     warnings: tuple[str, ...] = ()  # keys that look like misspelt format keys (read, then ignored)
     fruit: FruitPrior | None = None  # the session's fruit size, when it gives one
+    # (near, far) camera-to-fruit distance of the session's fruit, metres, when it gives one
+    working_distance: tuple[float, float] | None = None
 
     def view(self, view_id: str) -> View:
         """The view with id ``view_id`` (KeyError naming the session if there is none)."""
@@ -298,6 +304,20 @@ def _parse_sigma(sigma, where) -> PoseSigma | None:
     return PoseSigma(values["t"], values["r"])
 
 
+def _parse_working_distance(value, where) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    key = f"{where}, key 'working_distance'"
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise SessionError(f"{key}: needs [near, far], the camera-to-fruit distances in metres, got {value!r}")
+    near, far = (_number(x, key) for x in value)
+    lo, hi = WORKING_DISTANCE_RANGE_M
+    if not lo <= near < far <= hi:
+        hint = " (millimetres? the format wants metres)" if far > hi else ""
+        raise SessionError(f"{key}: [{near:g}, {far:g}] must satisfy {lo:g} ≤ near < far ≤ {hi:g} m{hint}")
+    return near, far
+
+
 def _parse_fruit(value, where) -> FruitPrior | None:
     if value is None:
         return None
@@ -380,6 +400,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
     except CalibrationError as exc:
         raise SessionError(f"{exc} (key 'calibration' in {meta_path})") from None
     fruit = _parse_fruit(meta.get("fruit"), str(meta_path))
+    working_distance = _parse_working_distance(meta.get("working_distance"), str(meta_path))
     raw_views = meta.get("views")
     if not isinstance(raw_views, list) or not raw_views:
         raise SessionError(f"{meta_path}: key 'views' must be a non-empty list"
@@ -425,7 +446,8 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
             stamp = _number(stamp, f"{where}: key 'stamp'")
         views.append(View(vid, left, right, pose, sigma, stamp, rig.image_size))
     return Session(root=root, rig=rig, views=views, calibration_path=calib_path,
-                   warnings=_misspelt_key_warnings(meta, raw_views, meta_path), fruit=fruit)
+                   warnings=_misspelt_key_warnings(meta, raw_views, meta_path), fruit=fruit,
+                   working_distance=working_distance)
 
 
 def validate_images(session: Session, show_progress: bool = True) -> None:
@@ -490,11 +512,13 @@ def read_session_yaml(path: str | Path):
 
 
 def write_session(root: str | Path, rig: StereoRig, views: list[dict],
-                  ground_truth: list[GroundTruthFruit] | None = None, fruit: FruitPrior | None = None) -> Path:
+                  ground_truth: list[GroundTruthFruit] | None = None, fruit: FruitPrior | None = None,
+                  working_distance: tuple[float, float] | None = None) -> Path:
     """Write ``session.yaml``, ``calibration.yaml`` and (optionally) ``ground_truth.csv``.
 
     ``views`` are dicts as :func:`view_entry` takes them; the images must be written by the
-    caller.  ``fruit``: the session's fruit size (the ``fruit`` key), or None to leave it out.
+    caller.  ``fruit``: the session's fruit size (the ``fruit`` key), ``working_distance`` its
+    (near, far) fruit distances in metres (the ``working_distance`` key); None leaves a key out.
     """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -502,6 +526,8 @@ def write_session(root: str | Path, rig: StereoRig, views: list[dict],
     meta = {"format": FORMAT, "calibration": "calibration.yaml"}
     if fruit is not None:
         meta["fruit"] = fruit.to_yaml()
+    if working_distance is not None:
+        meta["working_distance"] = [float(x) for x in working_distance]
     meta["views"] = [view_entry(v) for v in views]
     write_session_yaml(root / "session.yaml", meta)
     if ground_truth is not None:

@@ -88,8 +88,23 @@ def free_space_votes(points: np.ndarray, depths, poses, rect, window: int = 5,
     return see_through, confirm
 
 
-def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_depth: float = 0.5,
-                              max_depth: float = 2.5, block_size: int = 5, carve: bool = True,
+#: The canopy cloud's default depth range, metres: the leaves around fruit at the thesis's 0.3–1.5 m.
+CLOUD_DEPTH_M = (0.5, 2.5)
+
+
+def cloud_depth_range(working_distance=None) -> tuple[float, float]:
+    """The depth range the canopy cloud searches for a session's ``working_distance`` (near, far)
+    of its fruit, metres: :data:`CLOUD_DEPTH_M`, widened to reach the nearest fruit and half a
+    metre behind the farthest (the leaves they hang in). None: :data:`CLOUD_DEPTH_M`."""
+    lo, hi = CLOUD_DEPTH_M
+    if working_distance is None:
+        return lo, hi
+    near, far = (float(x) for x in working_distance)
+    return min(lo, near), max(hi, far + 0.5)
+
+
+def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_depth: float | None = None,
+                              max_depth: float | None = None, block_size: int = 5, carve: bool = True,
                               progress_desc: str = "dense stereo") -> np.ndarray:
     """Canopy point cloud from dense stereo over a session's rectified pairs, world frame.
 
@@ -98,7 +113,8 @@ def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_dept
     session : pipeline.session.Session (stereo rig required).
     views : iterable of view ids or View objects; default all views.
     voxel : Open3D voxel size of the fused cloud, metres.
-    min_depth, max_depth : depth range searched by SGBM and kept, metres.
+    min_depth, max_depth : depth range searched by SGBM and kept, metres; None: that of
+        :func:`cloud_depth_range` for the session's ``working_distance``.
     block_size : SGBM block size, pixels.
     carve : drop points that more views saw through than confirmed (:func:`free_space_votes`).
 
@@ -112,6 +128,9 @@ def canopy_cloud_from_session(session, views=None, voxel: float = 0.01, min_dept
     rig = session.rig
     if not rig.is_stereo:
         raise WorkspaceError(f"session {session.root}: dense stereo needs a stereo rig (no right camera)")
+    default_min, default_max = cloud_depth_range(getattr(session, "working_distance", None))
+    min_depth = default_min if min_depth is None else min_depth
+    max_depth = default_max if max_depth is None else max_depth
     if not 0 < min_depth < max_depth:
         raise WorkspaceError(f"dense stereo depth range ({min_depth}, {max_depth}) m is empty")
     if views is None:

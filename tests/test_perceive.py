@@ -277,3 +277,42 @@ def test_a_sessions_fruit_size_reaches_perception(tmp_path):
     without = range_errors(root, tmp_path / "without")
     assert len(without["stereo"]) == 0
     assert len(without["statistical"]) >= 2 * len(truth) and np.median(without["statistical"]) > 0.3
+
+
+def test_a_sessions_working_distance_reaches_perception(tmp_path):
+    """exp2 backed away to 20 views: its last two views see the four fruit at 1.55–2.16 m. The
+    detector's default distance range (0.25–1.6 m) drops the two beyond 1.85 m as too small;
+    the session's `working_distance: [0.25, 2.5]` finds all four in both views, in stereo within
+    1 % of their distance (measured: two of four without the key, four with it)."""
+    import yaml
+
+    from pipeline.cli import main
+    from pipeline.perceive import PerceptionConfig, for_session
+    from pipeline.session import load_session
+
+    root = tmp_path / "far"
+    assert main(["simulate", "--scenario", "exp2", "--seed", "1", "--views", "20", "--scale", "0.5",
+                 "--out", str(root)]) == 0
+    meta = yaml.safe_load((root / "session.yaml").read_text())
+    meta["views"] = meta["views"][-2:]  # the two farthest
+    (root / "session.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    truth = [g.center for g in load_session(root).ground_truth()]
+
+    def stereo_range_errors(out):
+        assert main(["detect", str(root), "--out", str(out), "--model", "sim", "--method", "stereo"]) == 0
+        cams = {v.id: v.world_T_left[:3, 3] for v in load_session(root).views}  # exp2: exact poses
+        errors = []
+        for r in read_observations(out / "observations.csv"):
+            cam = cams[r.view]
+            c = min(truth, key=lambda c: np.linalg.norm(r.xyz - c))
+            errors.append(np.linalg.norm(r.xyz - cam) / np.linalg.norm(c - cam) - 1.0)
+        return np.array(errors)
+
+    assert len(stereo_range_errors(tmp_path / "default")) <= 2 * (len(truth) - 1)
+    meta["working_distance"] = [0.25, 2.5]
+    (root / "session.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    session = load_session(root)
+    config = for_session(PerceptionConfig(), session)
+    assert config.detect_config.distance_m == (0.25, 2.5) and config.dense_config.min_depth_m == 0.25
+    with_key = stereo_range_errors(tmp_path / "with")
+    assert len(with_key) == 2 * len(truth) and np.all(np.abs(with_key) < 0.01)

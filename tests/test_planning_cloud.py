@@ -52,6 +52,14 @@ def test_cloud_lies_on_true_scene_surfaces(small_canopy):
             assert near[:, j].sum() > 5, f"fruit {spec.scene.fruits[j].id} has no surface points"
 
 
+def test_cloud_depth_range_widens_to_the_sessions_working_distance():
+    from planning.cloud import CLOUD_DEPTH_M, cloud_depth_range
+
+    assert cloud_depth_range(None) == CLOUD_DEPTH_M == (0.5, 2.5)
+    assert cloud_depth_range((0.6, 1.2)) == (0.5, 2.5)  # within the defaults: unchanged
+    assert cloud_depth_range((0.3, 3.0)) == (0.3, 3.5)  # the nearest fruit, and leaves behind the farthest
+
+
 def test_free_space_carving_drops_a_floating_speckle():
     rig = thesis_rig()
     rect = rectify(rig)

@@ -317,6 +317,25 @@ def test_fruit_key_round_trip_and_errors(tmp_path):
     _edit(tmp_path, lambda m: m.pop("fruit") and m.__setitem__("Fruit", {"semi_axes": [0.03, 0.03, 0.027]}))
     assert "did you mean 'fruit'" in load_session(tmp_path).warnings[0]
 
+
+def test_working_distance_key_round_trip_and_errors(tmp_path):
+    from pipeline.session import write_session
+
+    make_session(tmp_path)
+    assert load_session(tmp_path).working_distance is None
+    _edit(tmp_path, lambda m: m.__setitem__("working_distance", [0.4, 2.2]))
+    session = load_session(tmp_path)
+    assert session.working_distance == (0.4, 2.2) and session.warnings == ()
+    write_session(tmp_path / "copy", session.rig, [], working_distance=(0.4, 2.2))
+    assert yaml.safe_load((tmp_path / "copy" / "session.yaml").read_text())["working_distance"] == [0.4, 2.2]
+    for bad, parts in (([300, 1500], ["millimetres?"]), ([1.5, 0.3], ["near < far"]), ([0.01, 1.0], ["near < far"]),
+                       (1.5, ["needs [near, far]"]), ([0.3, 1.0, 2.0], ["needs [near, far]"]),
+                       ([0.3, "far"], ["not a number"])):
+        _edit(tmp_path, lambda m: m.__setitem__("working_distance", bad))
+        _expect(tmp_path, [str(tmp_path / "session.yaml"), "key 'working_distance'"] + parts)
+    _edit(tmp_path, lambda m: m.pop("working_distance") and m.__setitem__("working_distances", [0.3, 1.5]))
+    assert "did you mean 'working_distance'" in load_session(tmp_path).warnings[0]
+
 def test_right_image_with_mono_calibration(tmp_path):
     make_session(tmp_path, mono=True)
     cv2.imwrite(str(tmp_path / "right/v000.png"), _image(0))

@@ -47,7 +47,7 @@ def positive_integer(text: str) -> int:
 
 def open_session(args):
     """``load_session(args.session)``: its warnings (misspelt-looking keys) on standard error, and
-    the fruit size it gives, which perception then takes (:func:`pipeline.perceive.with_fruit_prior`)."""
+    the fruit size and distance it gives, which perception then takes (:func:`pipeline.perceive.for_session`)."""
     import sys
 
     from pipeline.session import load_session
@@ -59,4 +59,7 @@ def open_session(args):
         sigma = "" if session.fruit.size_sigma is None else f", spread σ {session.fruit.size_sigma:.4f} m"
         print(f"fruit size from {session.root / 'session.yaml'}: semi-axes "
               + ", ".join(f"{x:.4f}" for x in session.fruit.semi_axes) + f" m{sigma}")
+    if session.working_distance is not None:
+        near, far = session.working_distance
+        print(f"fruit distance from {session.root / 'session.yaml'}: {near:g}–{far:g} m from the camera")
     return session

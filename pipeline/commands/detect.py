@@ -43,7 +43,7 @@ def run(args) -> int:
 
     from pipeline.detect import DetectorConfig
     from pipeline.observations_io import write_observations
-    from pipeline.perceive import PerceptionConfig, perceive_images, with_fruit_prior
+    from pipeline.perceive import PerceptionConfig, for_session, perceive_images
     from pipeline.progress import progress
     from pipeline.segment import model_for_session
 
@@ -58,7 +58,7 @@ def run(args) -> int:
                               stereo_disparity=args.stereo_disparity,
                               keep_masks=bool(args.overlays) or args.rrd is not None,
                               detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
-    config = with_fruit_prior(config, session.fruit)
+    config = for_session(config, session)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.overlays:  # overlays of views a previous run wrote and this session lacks would be stale

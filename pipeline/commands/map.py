@@ -70,7 +70,7 @@ def view_bounds(text: str | None, n: int) -> tuple[range, int]:
 def run(args) -> int:
     from pathlib import Path
 
-    from pipeline.perceive import PerceptionConfig, with_fruit_prior
+    from pipeline.perceive import PerceptionConfig, for_session
     from pipeline.errors import CitrusmapError
     from pipeline.segment import model_for_session
 
@@ -89,8 +89,8 @@ def run(args) -> int:
     # a detection without a stereo match gets the dense stereo depth of its own pixels where the
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
     # the recording shows each view's fruit masks; keeping them changes no estimate
-    config = with_fruit_prior(PerceptionConfig(method=perception_method, dense=args.dense,
-                                               keep_masks=args.rrd is not None), session.fruit)
+    config = for_session(PerceptionConfig(method=perception_method, dense=args.dense,
+                                          keep_masks=args.rrd is not None), session)
     model = model_for_session(session.root, args.model)
     ingested_ids: list[str] = []
     new_file = not Path(args.db).exists()
