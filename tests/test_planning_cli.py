@@ -39,6 +39,30 @@ def test_cli_plan_writes_json_and_compares(tmp_path, capsys):
     assert "scan_order" in text and "greedy" in text
 
 
+def test_cli_plan_is_a_function_of_the_map(tmp_path):
+    """Two `citrusmap plan` processes on one map write the same plan: the roadmap grows to a fixed
+    number of milestones (`--roadmap`) from OMPL's fixed seed, not for a time that the machine's
+    load turns into more or fewer. Each plan in its own process, as OMPL takes one seed a process.
+    On this map two runs with `--roadmap-time 0.2` wrote different plans (measured 2026-12-25)."""
+    import subprocess
+    import sys
+
+    sc = make_canopy(40, seed=3)  # two of its legs go round leaves on the roadmap
+    db = tmp_path / "map.sqlite"
+    _write_map(db, sc)
+    start = ",".join(f"{v:.3f}" for v in sc.start)
+    docs = []
+    for k in range(2):
+        out = tmp_path / f"plan{k}.json"
+        subprocess.run([sys.executable, "-m", "pipeline.cli", "plan", "--db", str(db), "--start", start,
+                        "-o", str(out), "--roadmap", "300"], check=True, capture_output=True)
+        doc = json.loads(out.read_text())
+        doc.pop("timings")
+        docs.append(doc)
+    assert any(len(leg["waypoints"]) > 2 for leg in docs[0]["legs"])  # the roadmap shapes some legs
+    assert docs[0] == docs[1]
+
+
 def test_cli_plan_skips_fruit_the_map_does_not_place(tmp_path, capsys):
     sc = make_canopy(6, seed=2)
     wide = sc.fruits[1].id

@@ -11,6 +11,10 @@ DESCRIPTION = (
 #: default ``--max-sigma``: the fruit the map places within this 3-D σ are planned, metres
 #: (docs/planning.md, "Which fruit are planned")
 PLACED_SIGMA_M = 0.03
+#: default ``--roadmap``: PRM* milestones. A roadmap of a fixed size makes the plan a function of
+#: the map (the same plan.json on any machine, at any load); 0.5 s grew 930–1340 on the 2-core
+#: AMD EPYC (2026-12-25), and this many took about as long (docs/planning.md)
+ROADMAP_MILESTONES = 1000
 
 
 def _xyz(text: str):
@@ -39,6 +43,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reach-box", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                         help="the arm's workspace as a box, world metres: fruit outside it are skipped, "
                              "and no path or pre-grasp point leaves it (default: anywhere)")
+    from . import positive_integer, positive_number
+
+    size = parser.add_mutually_exclusive_group()
+    size.add_argument("--roadmap", type=positive_integer, default=ROADMAP_MILESTONES, metavar="N",
+                      help=f"grow the PRM* roadmap to N milestones, so the same map gives the same plan "
+                           f"(default {ROADMAP_MILESTONES})")
+    size.add_argument("--roadmap-time", type=positive_number("s"), default=None, metavar="S",
+                      help="grow the roadmap for S seconds instead: bounded time on a slow machine, but "
+                           "the plan then differs from run to run")
     from .recording import add_recording_arguments
 
     add_recording_arguments(parser, "the plan: the map's fruit, the canopy obstacles, the legs and the order")
@@ -98,8 +111,10 @@ def run(args) -> int:
         if start is None:
             seen = [f.seen_from for f in fruits if len(f.seen_from)]
             start = np.vstack(seen).mean(0) if seen else np.zeros(3)
+        roadmap = ({"roadmap_milestones": args.roadmap} if args.roadmap_time is None
+                   else {"roadmap_time": args.roadmap_time, "roadmap_milestones": None})
         cfg = PlannerConfig(approach_distance=args.approach_distance, return_to_start=args.return_to_start,
-                            reach_box=reach_box)
+                            reach_box=reach_box, **roadmap)
         plan = PickingPlanner(ws, cfg).plan(fruits, start, drop=drop, compare=args.compare)
         plan.skipped += [(f.id, reason) for f, reason in unplaced]
         Path(args.output).write_text(plan.to_json())
