@@ -377,9 +377,14 @@ class PathPlanner:
         """Single query on the reused PRM* roadmap (``clearQuery`` keeps the graph)."""
         if self._roadmap is None:
             return None
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        # as in rrt_connect: an occupied end has no path, and PRM* would print an error for it
+        # (for the goal after waiting out the whole time limit)
+        if not (self.state_valid(a) and self.state_valid(b)):
+            return None
         planner = self._roadmap[2]
         planner.clearQuery()
-        path, _ = self._solve(planner, np.asarray(a, float), np.asarray(b, float), time_limit)
+        path, _ = self._solve(planner, a, b, time_limit)
         if path is None:
             return None
         return self._finish(self._to_array(path), "prmstar")

@@ -286,3 +286,8 @@ def test_rrt_connect_to_or_from_an_occupied_point_is_refused_quietly(capfd):
     err = capfd.readouterr().err
     assert "start tree" not in err and "goal tree" not in err
     assert pp.rrt_connect(np.array([-0.3, 0.0, 0.0]), free, 1.0) is not None
+    # the same for a single query on the roadmap (PathPlanner.roadmap_path, and so plan())
+    pp.build_roadmap(max_milestones=200)
+    assert pp.roadmap_path(inside, free, 1.0) is None and pp.roadmap_path(free, inside, 1.0) is None
+    out, err = capfd.readouterr()
+    assert "valid initial states" not in out + err and "valid goal states" not in out + err
