@@ -68,6 +68,12 @@ def test_recording_never_overwrites_the_map_or_the_plan(canopy_root, tmp_path, c
     assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--views", "0"]) == 0
     before = db.read_bytes()
     capsys.readouterr()
+    # the same view again, with another method: nothing changes, and the run says how to re-map it
+    assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--views", "0", "--method", "stereo"]) == 0
+    out = capsys.readouterr().out
+    assert "ingested 0 views (1 already in the map)" in out
+    assert "map into a new file or under another --session-name" in out
+    assert db.read_bytes() == before
     assert main(["map", str(canopy_root), "--db", str(db), "--no-cloud", "--rrd", str(db)]) == 2
     assert f"--rrd {db}: is the map file" in capsys.readouterr().err
     assert db.read_bytes() == before

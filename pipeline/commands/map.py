@@ -177,6 +177,9 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
           f"{totals['observations']} observations: {totals['matched']} matched, {totals['new']} new, "
           f"{totals['moved']} moved, {totals['absorbed']} absorbed at picked fruit, {totals['merged']} merged, "
           f"{totals['ignored']} ignored; {totals['rejected']} more rejected before association")
+    if totals["skipped"] and not totals["ingested"]:  # what a second run with other settings meets
+        print("(views already in the map keep what they were mapped with; to map them again, with "
+              "another --method or detector, map into a new file or under another --session-name)")
     if methods:
         print("estimates: " + ", ".join(f"{methods[m]} {m}" for m in ("stereo", "dense", "statistical") if m in methods))
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
