@@ -88,7 +88,8 @@ def free_space_votes(points: np.ndarray, depths, poses, rect, window: int = 5,
     return see_through, confirm
 
 
-#: The canopy cloud's default depth range, metres: the leaves around fruit at the thesis's 0.3–1.5 m.
+#: The canopy cloud's default depth range, metres: a canopy scanned from about a metre (the
+#: simulator's canopy scenario); a session's working_distance widens it (cloud_depth_range).
 CLOUD_DEPTH_M = (0.5, 2.5)
 
 

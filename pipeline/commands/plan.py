@@ -13,7 +13,7 @@ DESCRIPTION = (
 PLACED_SIGMA_M = 0.03
 #: default ``--roadmap``: PRM* milestones. A roadmap of a fixed size makes the plan a function of
 #: the map (the same plan.json on any machine, at any load); 0.5 s grew 930–1340 on the 2-core
-#: AMD EPYC (2026-12-25), and this many took about as long (docs/planning.md)
+#: Intel Xeon of 2026-12-25, and this many took about as long (docs/planning.md)
 ROADMAP_MILESTONES = 1000
 
 
