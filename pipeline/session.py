@@ -304,10 +304,11 @@ def _parse_sigma(sigma, where) -> PoseSigma | None:
     return PoseSigma(values["t"], values["r"])
 
 
-def _parse_working_distance(value, where) -> tuple[float, float] | None:
+def parse_working_distance(value, key: str) -> tuple[float, float] | None:
+    """``(near, far)`` metres from a ``working_distance`` value (None: None), or a SessionError
+    that starts with ``key``, the file and key (or option) the value came from."""
     if value is None:
         return None
-    key = f"{where}, key 'working_distance'"
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise SessionError(f"{key}: needs [near, far], the camera-to-fruit distances in metres, got {value!r}")
     near, far = (_number(x, key) for x in value)
@@ -338,7 +339,7 @@ def _parse_fruit(value, where) -> FruitPrior | None:
     return FruitPrior(tuple(float(x) for x in axes), sigma)
 
 
-def _check_image(path: Path, vid: str, which: str, size: tuple[int, int] | None, calib_path: Path) -> None:
+def check_image(path: Path, vid: str, which: str, size: tuple[int, int] | None, calib_path: Path) -> None:
     """Raise SessionError if ``path`` is missing, not a PNG/JPEG, or of the wrong size (header only)."""
     if not path.is_file():
         raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
@@ -400,7 +401,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
     except CalibrationError as exc:
         raise SessionError(f"{exc} (key 'calibration' in {meta_path})") from None
     fruit = _parse_fruit(meta.get("fruit"), str(meta_path))
-    working_distance = _parse_working_distance(meta.get("working_distance"), str(meta_path))
+    working_distance = parse_working_distance(meta.get("working_distance"), f"{meta_path}, key 'working_distance'")
     raw_views = meta.get("views")
     if not isinstance(raw_views, list) or not raw_views:
         raise SessionError(f"{meta_path}: key 'views' must be a non-empty list"
@@ -434,7 +435,7 @@ def load_session(root: str | Path, check_images: bool = True) -> Session:
             if path is None:
                 continue
             if check_images:
-                _check_image(path, vid, which, rig.image_size, calib_path)
+                check_image(path, vid, which, rig.image_size, calib_path)
             elif not path.is_file():
                 raise SessionError(f"{path}: view '{vid}', key '{which}': image file not found")
         if "pose" not in rv:

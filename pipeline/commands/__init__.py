@@ -63,3 +63,21 @@ def open_session(args):
         near, far = session.working_distance
         print(f"fruit distance from {session.root / 'session.yaml'}: {near:g}–{far:g} m from the camera")
     return session
+
+
+def fruit_size(text: str) -> tuple[float, float]:
+    """An argparse ``type`` for ``A,C``: the fruit's equatorial and polar semi-axes, metres."""
+    import argparse
+    import math
+
+    from pipeline.session import FRUIT_SEMI_AXIS_RANGE_M
+
+    try:
+        a, c = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}': expected two comma-separated semi-axes A,C in metres, "
+                                         f"e.g. 0.030,0.027") from None
+    lo, hi = FRUIT_SEMI_AXIS_RANGE_M
+    if not all(math.isfinite(x) and lo <= x <= hi for x in (a, c)):
+        raise argparse.ArgumentTypeError(f"'{text}': semi-axes must be {lo:g}-{hi:g} m (metres, not millimetres)")
+    return a, c

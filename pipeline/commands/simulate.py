@@ -3,6 +3,7 @@ from __future__ import annotations
 
 # the limits only: the rest of the simulator (NumPy, OpenCV) is imported in run()
 from ..sim import MAX_FRUITS, MAX_VIEWS, SCALE_RANGE, check_numbers
+from . import fruit_size
 
 HELP = "render a simulated scenario (thesis experiments or a canopy) into a session folder"
 DESCRIPTION = (
@@ -29,25 +30,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--scale", type=float, default=None,
                         help=f"image scale, {SCALE_RANGE[0]:g}-{SCALE_RANGE[1]:g}, e.g. 0.5 for 320x240 "
                              f"(the calibration is scaled to match)")
-    parser.add_argument("--fruit-size", default=None, metavar="A,C", type=_fruit_size,
+    parser.add_argument("--fruit-size", default=None, metavar="A,C", type=fruit_size,
                         help="the fruit's mean semi-axes in metres, equatorial A and polar C (default: the "
                              "thesis's 0.0445,0.0375); written to session.yaml's 'fruit' key, which perception reads")
     parser.add_argument("--overwrite", action="store_true",
                         help="write into a non-empty folder, replacing a previous simulated session there")
-
-
-def _fruit_size(text: str) -> tuple[float, float]:
-    import argparse
-    import math
-
-    try:
-        a, c = (float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}': expected two comma-separated semi-axes A,C in metres, "
-                                         f"e.g. 0.030,0.027") from None
-    if not all(math.isfinite(x) and 0.005 <= x <= 0.25 for x in (a, c)):
-        raise argparse.ArgumentTypeError(f"'{text}': semi-axes must be 0.005-0.25 m (metres, not millimetres)")
-    return a, c
 
 
 def run(args) -> int:

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import yaml
 
-from ..frames import make_transform, matrix_to_quaternion, quaternion_to_matrix
+from ..poses_io import POSES_HEADER, pose_row, read_poses_csv
 from ..progress import progress
 from ..rig import StereoRig, load_calibration
 from ..session import (FORMAT, FruitPrior, GroundTruthFruit, PoseSigma, read_session_yaml, view_entry,
@@ -34,7 +34,7 @@ from .scene import Scene
 POSES_FILE = "ground_truth_poses.csv"
 VIEWS_FILE = "ground_truth_views.csv"
 SIM_FILE = "simulation.yaml"
-POSE_HEADER = ["view", "tx", "ty", "tz", "qw", "qx", "qy", "qz"]
+POSE_HEADER = list(POSES_HEADER)  # the poses CSV of pipeline.poses_io
 VIEW_HEADER = ["view", "camera", "fruit", "visible_fraction", "visible_px", "full_px", "u", "v"]
 OUTPUTS = ("session.yaml", "calibration.yaml", "ground_truth.csv", POSES_FILE, VIEWS_FILE, SIM_FILE)
 SERIALISABLE_OPTIONS = ("n_fruits", "n_views", "size_sigma", "semi_axes", "pose_sigma", "scale", "image_format")
@@ -85,11 +85,6 @@ def _render_and_write(root: Path, scene: Scene, rig: StereoRig, view_id: str, wo
     return rv, left_rel, right_rel, rows
 
 
-def _pose_row(view_id, T):
-    q = matrix_to_quaternion(T[:3, :3])
-    return [view_id] + [f"{x:.9f}" for x in T[:3, 3]] + [f"{x:.12f}" for x in q]
-
-
 def _view_row(r):
     return [r["view"], r["camera"], r["fruit"], f"{r['visible_fraction']:.4f}", r["visible_px"], r["full_px"],
             f"{r['u']:.3f}", f"{r['v']:.3f}"]
@@ -114,7 +109,7 @@ def write_scenario(spec: ScenarioSpec, out_dir, overwrite: bool = False) -> Path
         views.append({"id": vid, "left": left_rel.as_posix(),
                       "right": right_rel.as_posix() if right_rel else None, "stamp": float(i),
                       "world_T_left": spec.reported_poses[i], "pose_sigma": spec.pose_sigma})
-        pose_rows.append(_pose_row(vid, spec.true_poses[i]))
+        pose_rows.append(pose_row(vid, spec.true_poses[i]))
         vis_rows += [_view_row(r) for r in rows]
     write_session(root, spec.rig, views, spec.ground_truth, fruit=fruit_prior(spec))
     (root / POSES_FILE).unlink(missing_ok=True)
@@ -224,7 +219,7 @@ def append_view(session_dir, scene: Scene, world_T_left: np.ndarray, *, view_id:
         stamp = (max(stamps) + 1.0) if stamps else float(len(views))
     world_T_left = np.asarray(world_T_left, float)
     rv, left_rel, right_rel, rows = _render_and_write(root, scene, rig, view_id, world_T_left, seed, image_format)
-    _append_csv(root / POSES_FILE, POSE_HEADER, [_pose_row(view_id, world_T_left)])
+    _append_csv(root / POSES_FILE, POSE_HEADER, [pose_row(view_id, world_T_left)])
     _append_csv(root / VIEWS_FILE, VIEW_HEADER, [_view_row(r) for r in rows])
     entry = view_entry({"id": view_id, "left": left_rel, "right": right_rel, "stamp": stamp, "pose_sigma": pose_sigma,
                         "world_T_left": world_T_left if reported_pose is None else np.asarray(reported_pose, float)})
@@ -242,13 +237,7 @@ def write_scene_ground_truth(session_dir, scene: Scene, name: str = "ground_trut
 
 def read_true_poses(session_dir) -> dict[str, np.ndarray]:
     """``ground_truth_poses.csv`` as {view id: (4, 4) true world_T_left}."""
-    out = {}
-    with open(Path(session_dir) / POSES_FILE, newline="") as f:
-        for row in csv.DictReader(f):
-            q = [float(row[k]) for k in ("qw", "qx", "qy", "qz")]
-            out[row["view"]] = make_transform(quaternion_to_matrix(np.array(q) / np.linalg.norm(q)),
-                                              [float(row[k]) for k in ("tx", "ty", "tz")])
-    return out
+    return {row.view: row.world_T_left for row in read_poses_csv(Path(session_dir) / POSES_FILE)}
 
 
 def read_view_visibility(session_dir) -> list[dict]:
