@@ -177,6 +177,43 @@ class MapperConfig:
     new_stereo_max_rel_sigma: float | None = None
 
 
+#: mean semi-axis, (a + b + c) / 3, of the fruit the distances of :class:`MapperConfig` and
+#: :class:`~fusion.associate.AssociationConfig` are set for: the thesis's 44.5 / 44.5 / 37.5 mm
+#: (``pipeline.estimate.FruitModel``'s default)
+THESIS_MEAN_SEMI_AXIS_M = (0.0445 + 0.0445 + 0.0375) / 3
+
+#: the distances that are neighbour spacings or fruit sizes, and so scale with the fruit
+#: (:func:`for_fruit_size`): MapperConfig fields, then AssociationConfig fields
+FRUIT_SIZED_FIELDS = ("merge_distance_m", "default_radius_m", "picked_clear_radius_m")
+FRUIT_SIZED_ASSOCIATION_FIELDS = ("move_radius_m", "absorb_radius_m")
+
+
+def for_fruit_size(config: MapperConfig, mean_semi_axis_m: float | None) -> MapperConfig:
+    """``config`` for fruit of mean semi-axis ``mean_semi_axis_m`` (metres; a session's ``fruit``
+    key, :attr:`pipeline.session.FruitPrior.mean_semi_axis_m`).
+
+    The distances of :data:`FRUIT_SIZED_FIELDS` and :data:`FRUIT_SIZED_ASSOCIATION_FIELDS` are set
+    for the thesis's fruit; they are multiplied by ``mean_semi_axis_m`` /
+    :data:`THESIS_MEAN_SEMI_AXIS_M`.  Of 30 / 27 mm fruit that touch, centres are 6 cm apart, and
+    the 6 cm move radius takes an unmapped neighbour of a mapped fruit for that fruit moved (before
+    any pick: ignored).  σ's (``model_sigma_m``, the centre-bias floor) are left as they are.
+    ``mean_semi_axis_m`` None, or the thesis's size, returns ``config`` itself.
+    """
+    import dataclasses
+
+    if mean_semi_axis_m is None:
+        return config
+    if not mean_semi_axis_m > 0:
+        raise ValueError(f"mean_semi_axis_m must be positive, got {mean_semi_axis_m!r}")
+    scale = float(mean_semi_axis_m) / THESIS_MEAN_SEMI_AXIS_M
+    if abs(scale - 1.0) < 1e-9:
+        return config
+    association = dataclasses.replace(config.association, **{
+        name: scale * getattr(config.association, name) for name in FRUIT_SIZED_ASSOCIATION_FIELDS})
+    return dataclasses.replace(config, association=association,
+                               **{name: scale * getattr(config, name) for name in FRUIT_SIZED_FIELDS})
+
+
 @dataclass
 class IngestResult:
     """What one :meth:`Mapper.ingest` did."""

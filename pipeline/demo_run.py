@@ -241,7 +241,7 @@ class DemoRun:
 
     def open(self, store, log) -> None:
         """Attach the map store and the Rerun log; load the session, the detector model and the mapper."""
-        from fusion.mapper import Mapper
+        from fusion.mapper import Mapper, MapperConfig, for_fruit_size
 
         from .perceive import PerceptionConfig, for_session
         from .segment import model_for_session
@@ -252,7 +252,9 @@ class DemoRun:
         self.session = load_session(self.session_dir)
         self.pconf = for_session(PerceptionConfig(method=self.config.method, keep_masks=True,
                                                   dense=self.config.dense), self.session)
-        self.mapper = Mapper(store, self.session.rig, session="demo")
+        # fusion's radii follow the session's fruit size, as in `citrusmap map`
+        self.mapper_config = for_fruit_size(MapperConfig(), self.session.fruit_mean_semi_axis_m)
+        self.mapper = Mapper(store, self.session.rig, session="demo", config=self.mapper_config)
 
     def see(self, view, pick_step: int, record: bool = True):
         """Perceive one view, ingest it (once), log it (unless not ``record``).
@@ -279,7 +281,7 @@ class DemoRun:
                     msg = f"view {view.id}: fusion failed ({type(exc).__name__}: {exc}); view skipped"
                     self.echo(msg)
                     log.text(msg, level="ERROR")
-                    self.mapper = Mapper(store, session.rig, session="demo")
+                    self.mapper = Mapper(store, session.rig, session="demo", config=self.mapper_config)
         if not record:
             return vr
         with self.phases("rerun logging"):

@@ -149,7 +149,8 @@ WORKING_DISTANCE_RANGE_M = (0.05, 20.0)
 class FruitPrior:
     """The ``fruit`` key of ``session.yaml`` (a citrusmap extension): the size of the fruit of
     the scanned tree, which the single-camera range, the detector's radius range and the
-    matcher's size check rest on.
+    matcher's size check rest on, and the distances fusion's association and merges use
+    (``fusion.mapper.for_fruit_size``).
 
     semi_axes : (a, b, c) metres; a, b equatorial, c polar (along the stalk).
     size_sigma : 1-σ of the equatorial semi-axis from fruit to fruit, metres, or None for the
@@ -158,6 +159,11 @@ class FruitPrior:
 
     semi_axes: tuple[float, float, float]
     size_sigma: float | None = None
+
+    @property
+    def mean_semi_axis_m(self) -> float:
+        """(a + b + c) / 3, metres: what fusion's distances follow (``fusion.mapper.for_fruit_size``)."""
+        return float(sum(self.semi_axes)) / 3.0
 
     def to_yaml(self) -> dict:
         out = {"semi_axes": [float(x) for x in self.semi_axes]}
@@ -183,6 +189,12 @@ class Session:
     fruit: FruitPrior | None = None  # the session's fruit size, when it gives one
     # (near, far) camera-to-fruit distance of the session's fruit, metres, when it gives one
     working_distance: tuple[float, float] | None = None
+
+    @property
+    def fruit_mean_semi_axis_m(self) -> float | None:
+        """The ``fruit`` key's mean semi-axis (:attr:`FruitPrior.mean_semi_axis_m`), None without
+        the key: what fusion's distances follow (``fusion.mapper.for_fruit_size``)."""
+        return None if self.fruit is None else self.fruit.mean_semi_axis_m
 
     def view(self, view_id: str) -> View:
         """The view with id ``view_id`` (KeyError naming the session if there is none)."""

@@ -11,6 +11,10 @@ the reported vs fused pose errors against ``ground_truth_poses.csv``.  The map i
 single views on the same fruit: the best view (chosen with the truth) and the view of the
 smallest reported σ (the one a user would choose).
 
+Perception takes the session's ``fruit`` and ``working_distance`` keys, and fusion's distances
+the ``fruit`` key's size (``fusion.mapper.for_fruit_size``; off with ``--no-fruit-radii``), as
+``citrusmap map`` does.
+
 ``--exact-measurements`` replaces perception by perfect measurements in each view's true frame
 (:func:`exact_observations`), so only the pose error is left: the ceiling of any fusion of these
 pose priors (docs/fusion.md, "Fused against the best single view").
@@ -28,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fusion.mapper import Mapper, MapperConfig  # noqa: E402
+from fusion.mapper import Mapper, MapperConfig, for_fruit_size  # noqa: E402
 from fusion.store import MapStore  # noqa: E402
 from fusion.synthetic import score_map  # noqa: E402
 from pipeline.frames import invert_transform, transform_points  # noqa: E402
@@ -38,6 +42,7 @@ from pipeline.session import load_session  # noqa: E402
 NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise models)
 MAPPER_OVERRIDES: dict = {}  # MapperConfig fields, from --mapper
 PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
+FRUIT_RADII = True  # fusion's distances follow the session's fruit size, as in `citrusmap map` (--no-fruit-radii)
 
 
 def perceive_all(session, root: Path):
@@ -45,7 +50,7 @@ def perceive_all(session, root: Path):
     import json
 
     from pipeline.estimate import NoiseModel
-    from pipeline.perceive import PerceptionConfig, perceive_view
+    from pipeline.perceive import PerceptionConfig, for_session, perceive_view
 
     import dataclasses
 
@@ -55,10 +60,13 @@ def perceive_all(session, root: Path):
     model = detector_model()
     # the cache is keyed by what made the observations (noise model, detector settings and
     # model): a changed detector or model must not reuse old observations
-    config = PerceptionConfig(method="both", noise=noise, **PERCEPTION_OVERRIDES)
+    # the session's fruit size and working distance (its `fruit` / `working_distance` keys), as
+    # `citrusmap map` applies them (pipeline.perceive.for_session)
+    config = for_session(PerceptionConfig(method="both", noise=noise, **PERCEPTION_OVERRIDES), session)
     from pipeline.dense import DenseConfig
 
-    what = {"noise": vars(noise), "detector": dataclasses.asdict(DetectorConfig()), "dense": config.dense,
+    what = {"noise": vars(noise), "detector": dataclasses.asdict(config.detect_config or DetectorConfig()),
+            "dense": config.dense, "fruit": dataclasses.asdict(config.fruit),
             "perception": {k: v for k, v in PERCEPTION_OVERRIDES.items() if k != "dense"},
             "dense_config": dataclasses.asdict(config.dense_config or DenseConfig()),
             "model": {"w": list(map(float, model.w)), "threshold": float(model.threshold)}}
@@ -126,11 +134,28 @@ def select(observations, method):
 
 def fuse_views(store, session, root: Path, obs_by_view, method: str):
     """Ingest every view's ``method`` observations into ``store``, in session order, with the
-    mapper settings of ``--mapper`` (:data:`MAPPER_OVERRIDES`).  Returns the mapper and each
-    view's update time in seconds."""
-    mapper = Mapper(store, session.rig, session=root.name, config=MapperConfig(**MAPPER_OVERRIDES))
+    mapper settings of ``--mapper`` (:data:`MAPPER_OVERRIDES`), their distances scaled to the
+    session's fruit size as `citrusmap map` does (unless ``--no-fruit-radii``).  Returns the
+    mapper and each view's update time in seconds."""
+    config = mapper_config()
+    if FRUIT_RADII:
+        config = for_fruit_size(config, session.fruit_mean_semi_axis_m)
+    mapper = Mapper(store, session.rig, session=root.name, config=config)
     update = [mapper.ingest(v, select(obs_by_view[v.id], method)).update_seconds for v in session.views]
     return mapper, update
+
+
+def mapper_config() -> MapperConfig:
+    """MapperConfig with :data:`MAPPER_OVERRIDES`; a nested config given as a JSON object
+    (``{"association": {"move_radius_m": 0.04}}``) overrides only the fields it names."""
+    import dataclasses
+
+    kw = dict(MAPPER_OVERRIDES)
+    base = MapperConfig()
+    for name in ("association", "graph"):
+        if isinstance(kw.get(name), dict):
+            kw[name] = dataclasses.replace(getattr(base, name), **kw[name])
+    return dataclasses.replace(base, **kw)
 
 
 def rotation_deg(A, B):
@@ -290,13 +315,18 @@ def main(argv=None) -> int:
     ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
                     "'{\"stereo_disparity\": \"centres\"}'")
     ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, e.g. "
-                    "'{\"confirm_views\": 3}'")
+                    "'{\"confirm_views\": 3}'; nested: '{\"association\": {\"move_radius_m\": 0.04}}'")
+    ap.add_argument("--fruit-radii", action=argparse.BooleanOptionalAction, default=True,
+                    help="scale fusion's distances to the session's `fruit` key, as `citrusmap map` "
+                    "(fusion.mapper.for_fruit_size; default) or keep the thesis fruit's")
     ap.add_argument("--exact-measurements", action="store_true",
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
     args = ap.parse_args(argv)
     import json
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
     apply_overrides(ap, args.noise, args.mapper)
+    global FRUIT_RADII
+    FRUIT_RADII = args.fruit_radii
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []

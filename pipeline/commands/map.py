@@ -109,7 +109,7 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     import os
     import sys
 
-    from fusion.mapper import Mapper, RigMismatchError
+    from fusion.mapper import Mapper, MapperConfig, RigMismatchError, for_fruit_size
     from fusion.store import MapStore, MapStoreError
     from pipeline.perceive import perceive_view
     from pipeline.progress import progress
@@ -127,7 +127,9 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     view_index = {v.id: k for k, v in enumerate(session.views)}  # the recording's `view` timeline
     with MapStore(args.db) as store, open_recording(args, "map") as log:
         try:
-            mapper = Mapper(store, session.rig, session=name)
+            # the association's radii and the merge distance follow the session's fruit size
+            mapper = Mapper(store, session.rig, session=name,
+                            config=for_fruit_size(MapperConfig(), session.fruit_mean_semi_axis_m))
         except RigMismatchError:  # the stored observations are re-read through the stored rig
             raise MapStoreError(f"{session.calibration_path}: differs from the calibration the map {store.path} "
                                 f"holds for session '{name}'; map it as another session (--session-name) "
