@@ -16,6 +16,7 @@ from .errors import CitrusmapError
 # (subcommand, module) in the order a user meets them.
 COMMANDS = [
     ("calibrate", "calibrate"),
+    ("calibrate-hand-eye", "hand_eye"),
     ("make-session", "make_session"),
     ("simulate", "simulate"),
     ("train-detector", "train_detector"),

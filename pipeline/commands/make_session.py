@@ -10,8 +10,8 @@ DESCRIPTION = (
     "into SESSION/left and SESSION/right (images already inside SESSION stay where they are) and "
     "write SESSION/calibration.yaml and SESSION/session.yaml (docs/session-format.md). The poses CSV "
     "has the header view,tx,ty,tz,qw,qx,qy,qz (optionally stamp): the left camera's pose world_T_left "
-    "in metres and a unit quaternion w x y z, or with --tool-T-left the tool flange's pose as the "
-    "robot reports it. Nothing is written when an input is wrong.")
+    "in metres and a unit quaternion w x y z, or with --tool-T-left or --hand-eye the tool flange's "
+    "pose as the robot reports it. Nothing is written when an input is wrong.")
 
 
 def _numbers(count: int, what: str):
@@ -40,9 +40,12 @@ def add_arguments(parser) -> None:
                         help="one pose a view: header view,tx,ty,tz,qw,qx,qy,qz[,stamp], metres, unit quaternion")
     parser.add_argument("--pose-sigma", type=_numbers(2, "T,R (metres, radians)"), metavar="T,R",
                         help="the poses' 1-σ, metres and radians per axis (default: taken as exact)")
-    parser.add_argument("--tool-T-left", type=_numbers(7, "TX,TY,TZ,QW,QX,QY,QZ"), metavar="TX,TY,TZ,QW,QX,QY,QZ",
-                        help="the left camera in the tool-flange frame (hand-eye calibration): the poses are "
-                             "then the flange's, world_T_tool, and world_T_left = world_T_tool · tool_T_left")
+    mount = parser.add_mutually_exclusive_group()
+    mount.add_argument("--tool-T-left", type=_numbers(7, "TX,TY,TZ,QW,QX,QY,QZ"), metavar="TX,TY,TZ,QW,QX,QY,QZ",
+                       help="the left camera in the tool-flange frame (hand-eye calibration): the poses are "
+                            "then the flange's, world_T_tool, and world_T_left = world_T_tool · tool_T_left")
+    mount.add_argument("--hand-eye", metavar="FILE",
+                       help="the same mounting read from the file citrusmap calibrate-hand-eye wrote")
     parser.add_argument("--fruit-size", type=fruit_size, metavar="A,C",
                         help="the fruit's mean semi-axes in metres, equatorial A and polar C, for the session's "
                              "'fruit' key (default: left out, the thesis's 0.0445,0.0375 assumed)")
@@ -73,6 +76,10 @@ def run(args) -> int:
             raise SessionError(f"--pose-sigma {t:g},{r:g}: must be ≥ 0")
         sigma = PoseSigma(t, r)
     tool_T_left = None
+    if args.hand_eye is not None:
+        from pipeline.hand_eye import load_hand_eye
+
+        tool_T_left = load_hand_eye(args.hand_eye)
     if args.tool_T_left is not None:
         q = np.array(args.tool_T_left[3:])
         if abs(np.linalg.norm(q) - 1.0) > QUATERNION_TOLERANCE:

@@ -13,9 +13,11 @@ DESCRIPTION = (
     "Scenarios: exp1 (block at 25 distances 0.3-1.5 m), exp2 (4 fruits, 6 views backing away), "
     "exp3 (1 fruit, 5 robot viewpoints, poses off by 3 mm / 0.1 deg), exp4 (3 fruits partly hidden "
     "by leaves), canopy (30+ fruits, lateral scan), canopy-mono (no right images). "
+    "hand-eye is not a session: a chessboard seen from 15 flange stations (--views), with "
+    "left/, flange_poses.csv, calibration.yaml and the true mounting, for citrusmap calibrate-hand-eye. "
     "The same scenario and seed always give the same files.")
 
-SCENARIO_NAMES = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono")
+SCENARIO_NAMES = ("exp1", "exp2", "exp3", "exp4", "canopy", "canopy-mono", "hand-eye")
 
 
 def add_arguments(parser) -> None:
@@ -49,6 +51,8 @@ def run(args) -> int:
         raise SimulationError(f"--fruits {args.fruits}: only the canopy scenarios take a number of fruits")
     out = Path(args.out) if args.out else Path("out") / f"sim-{args.scenario}-{args.seed}"
     t0 = time.perf_counter()
+    if args.scenario == "hand-eye":
+        return _hand_eye(args, out, t0)
     spec = build_scenario(args.scenario, args.seed, n_fruits=args.fruits, n_views=args.views,
                           image_format=args.format, scale=args.scale, semi_axes=args.fruit_size)
     print(describe(spec))
@@ -57,4 +61,25 @@ def run(args) -> int:
         print(f"warning: {shortfall}", file=sys.stderr)
     root = write_scenario(spec, out, overwrite=args.overwrite)
     print(f"wrote {root} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _hand_eye(args, out, t0) -> int:
+    """A simulated hand–eye capture (:func:`pipeline.sim.board.simulate_hand_eye_capture`)."""
+    import time
+
+    from ..rig import thesis_rig
+    from ..sim import SimulationError, scaled_rig
+    from ..sim.board import TRUTH_FILE, simulate_hand_eye_capture
+
+    for flag, given in (("--fruit-size", args.fruit_size is not None), ("--format jpg", args.format != "png")):
+        if given:
+            raise SimulationError(f"{flag}: the hand-eye scenario takes none (a chessboard, PNG images)")
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise SimulationError(f"{out}: not empty; pass --overwrite to write into it")
+    rig = thesis_rig() if args.scale is None else scaled_rig(thesis_rig(), args.scale)
+    capture = simulate_hand_eye_capture(out, rig, n_stations=args.views or 15, seed=args.seed)
+    print(f"wrote {len(capture.images)} stations, {capture.poses_csv.name}, {capture.calibration.name} and "
+          f"{TRUTH_FILE} to {out} in {time.perf_counter() - t0:.1f} s; next: citrusmap calibrate-hand-eye "
+          f"--calibration {capture.calibration} --images '{out / 'left'}' --poses {capture.poses_csv} --square 0.03")
     return 0
