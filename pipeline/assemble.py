@@ -8,7 +8,7 @@ and writes ``calibration.yaml`` and ``session.yaml`` (docs/session-format.md).
 
 The poses are the left camera's (``world_T_left``), or, with ``tool_T_left``, the tool flange's
 as a robot reports it: then ``world_T_left = world_T_tool · tool_T_left``, the camera's mounting
-on the flange from a hand–eye calibration (e.g. ``cv2.calibrateHandEye``).
+on the flange from a hand–eye calibration (``citrusmap calibrate-hand-eye``, :mod:`pipeline.hand_eye`).
 """
 from __future__ import annotations
 
