@@ -163,4 +163,5 @@ def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path):
     args = ["calibrate-hand-eye", "--calibration", str(exact.calibration), "--images", str(exact.images[0].parent),
             "--poses", str(flat), "--square", "0.03", "-o", str(out)]
     assert main(args) == 2 and not out.exists()
+    assert main(args + ["--flange-sigma", "0.5,0.05", "--force"]) == 2 and not out.exists()  # 0.5 m: mm meant
     assert main(args + ["--force"]) == 0 and out.exists()

@@ -93,6 +93,9 @@ def run(args) -> int:
         flange_t = flange_deg = float("nan")
     if not (flange_t > 0 and flange_deg > 0):
         raise HandEyeError(f"--flange-sigma {args.flange_sigma}: expected two positive numbers M,DEG")
+    if flange_t > 0.05 or flange_deg > 10:  # a robot that repeats its poses worse is no harvester's
+        raise HandEyeError(f"--flange-sigma {args.flange_sigma}: at most 0.05 m and 10 degrees "
+                           f"(metres and degrees: 0.5 mm is 0.0005)")
     if args.corner_sigma is not None and not args.corner_sigma > 0:
         raise HandEyeError(f"--corner-sigma {args.corner_sigma:g}: must be > 0 pixels")
     board = parse_board(args.board)
