@@ -33,8 +33,10 @@ DEFINITIONS = """\
   **depth error %** = |e_Z| / Z_true · 100, averaged over matched fruit.
 * **Within 3σ**: (a) Mahalanobis: eᵀ Σ⁻¹ e ≤ 14.16, the χ² (3 dof) quantile of 0.9973 (the
   probability of the 1-D ±3σ interval); (b) per axis: |e_i| ≤ 3 σ_i on every world axis.
-* **Map recall** = matched true fruit / true fruit at least half visible in some view
-  (`ground_truth_views.csv`; without it, all true fruit); **map precision** = matched map
+* **Map recall** = matched true fruit at least half visible in some view / true fruit at least
+  half visible in some view (`ground_truth_views.csv`; without it, all true fruit); a map fruit
+  matched to a fruit seen less than half counts for precision, not for recall (until
+  2026-12-25 it counted for both, and recall could pass 100 %). **Map precision** = matched map
   fruit / map fruit.  **Count error** = map fruit − true fruit.
 * **Detection recall / precision** (per-view detections, when given): a detection matches a
   true fruit of that view when its centroid is within the fruit's projected radius of the
@@ -267,13 +269,16 @@ class Evaluation:
     gate: float
     detection: dict | None = None
     extra: dict = field(default_factory=dict)
+    visible_ids: set[str] | None = None  # the fruit recall is over (None: every true fruit)
 
     def summary(self) -> dict:
         """Scalar figures (mm, %, shares) of the evaluation."""
         n = len(self.errors)
+        # recall's numerator and denominator are the same set of fruit
+        n_visible_matched = n if self.visible_ids is None else sum(e.truth_id in self.visible_ids for e in self.errors)
         s = {"n_map": self.n_map, "n_truth": self.n_truth, "n_truth_visible": self.n_truth_visible,
-             "n_matched": n, "count_error": self.n_map - self.n_truth,
-             "map_recall": n / self.n_truth_visible if self.n_truth_visible else float("nan"),
+             "n_matched": n, "n_matched_visible": n_visible_matched, "count_error": self.n_map - self.n_truth,
+             "map_recall": n_visible_matched / self.n_truth_visible if self.n_truth_visible else float("nan"),
              "map_precision": n / self.n_map if self.n_map else float("nan")}
         if n:
             ec = np.array([e.error_cam for e in self.errors]) * 1000
@@ -310,12 +315,12 @@ def evaluate_map(fruits, truth, views, rig=None, truth_views: list[dict] | None 
     ids = [t.id for t in truth]
     centers = np.array([t.center for t in truth], float).reshape(-1, 3)
     errors = fruit_errors(mapped, ids, centers, views, rig, gate)
-    n_visible = len(truth)
+    n_visible, visible = len(truth), None
     if truth_views:
         visible = half_visible_ids(truth_views) & set(ids)
         n_visible = len(visible)
     det = detection_scores(detections_by_view, truth_views) if (detections_by_view and truth_views) else None
-    return Evaluation(errors, len(mapped), len(truth), n_visible, counts, gate, det)
+    return Evaluation(errors, len(mapped), len(truth), n_visible, counts, gate, det, visible_ids=visible)
 
 
 # --------------------------------------------------------------------------- report
@@ -333,7 +338,8 @@ def report_markdown(ev: Evaluation, title: str = "Map evaluation", plots: dict |
               f"| true fruit | {s['n_truth']} |",
               f"| true fruit at least half visible in some view | {s['n_truth_visible']} |",
               f"| map fruit evaluated (statuses: {', '.join(f'{k} {v}' for k, v in sorted(ev.status_counts.items())) or 'none'}) | {s['n_map']} |",
-              f"| matched (gate {ev.gate * 1000:.0f} mm) | {s['n_matched']} |",
+              f"| matched (gate {ev.gate * 1000:.0f} mm) | {s['n_matched']} "
+              f"({s['n_matched_visible']} of them at least half visible in some view) |",
               f"| map count error (map − truth) | {s['count_error']:+d} |",
               f"| map recall | {_fmt(100 * s['map_recall'], 1)} % |",
               f"| map precision | {_fmt(100 * s['map_precision'], 1)} % |"]

@@ -55,6 +55,13 @@ def test_depth_is_z_of_reference_camera_and_metrics():
     assert s["within_3sigma_mahalanobis"] == 1.0 and s["within_3sigma_axes"] == 1.0
     md = report_markdown(ev)
     assert "mean depth error" in md and "1.500 %" in md and "Definitions" in md
+    # recall is over the fruit at least half visible in some view, on both sides of the fraction:
+    # t1, matched but never more than a third visible, counts for precision only
+    rows = [{"view": "near", "id": "t0", "visible": 0.9}, {"view": "near", "id": "t1", "visible": 0.3},
+            {"view": "near", "id": "t2", "visible": 0.6}]
+    s = evaluate_map(fruits, truth, views, truth_views=rows).summary()
+    assert (s["n_truth_visible"], s["n_matched"], s["n_matched_visible"]) == (2, 2, 1)
+    assert s["map_recall"] == pytest.approx(1 / 2) and s["map_precision"] == pytest.approx(2 / 3)
 
 
 def test_reference_view_falls_back_to_views_that_see_the_fruit():
