@@ -66,6 +66,9 @@ class DemoConfig:
 
     scenario : simulator scenario of the scan.
     n_fruits, n_views : scenario size (None: the scenario's default).
+    fruit_size : (A, C) the simulated fruit's mean equatorial and polar semi-axes, metres (None: the
+        thesis's 44.5 / 37.5 mm); written to the session's ``fruit`` key, which perception and
+        fusion follow.
     scale : image scale of the simulated rig (1 = 640×480).
     method : perception method (see ``pipeline.perceive.METHODS``).
     dense : dense-stereo estimates for left detections without a stereo match
@@ -104,6 +107,7 @@ class DemoConfig:
     n_fruits: int | None = None
     n_views: int | None = None
     scale: float = 1.0
+    fruit_size: tuple[float, float] | None = None
     method: str = "best"  # stereo where a fruit is matched in both images, else statistical (as `citrusmap map`)
     dense: bool = True  # … or first the dense stereo depth of its pixels (pipeline.dense)
     neighbour_radius_m: float = 0.15
@@ -130,6 +134,10 @@ class DemoConfig:
         d = dataclasses.asdict(self)
         d["displacement_m"] = list(self.displacement_m)
         d["plan_statuses"] = list(self.plan_statuses)
+        if self.fruit_size is None:
+            del d["fruit_size"]  # so that a run made before the option continues as it was
+        else:
+            d["fruit_size"] = [float(x) for x in self.fruit_size]
         return d
 
 
@@ -262,7 +270,9 @@ def _check_same_run(out: Path, have: dict, wanted: dict) -> None:
         return
     detail = "; ".join(f"{k}: folder has {have.get(k)!r}, asked for {wanted[k]!r}" for k in differs if k != "config")
     if "config" in differs:
-        keys = sorted(k for k in wanted["config"] if (have.get("config") or {}).get(k) != wanted["config"][k])
+        have_config = have.get("config") or {}
+        keys = sorted(k for k in set(wanted["config"]) | set(have_config)
+                      if have_config.get(k) != wanted["config"].get(k))
         detail = (detail + "; " if detail else "") + f"configuration differs in {', '.join(keys)}"
     raise DemoError(f"{out}: holds another demo run ({detail}); pass --fresh to replace it, or choose another --out")
 

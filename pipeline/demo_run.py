@@ -218,7 +218,8 @@ class DemoRun:
             if self.session_dir.exists():
                 shutil.rmtree(self.session_dir)  # a half-written scan of this run: render it again
             overrides = {k: v for k, v in (("n_fruits", config.n_fruits), ("n_views", config.n_views),
-                                           ("scale", config.scale if config.scale != 1 else None)) if v is not None}
+                                           ("scale", config.scale if config.scale != 1 else None),
+                                           ("semi_axes", config.fruit_size)) if v is not None}
             self.echo(f"simulating the {config.scenario} scan (seed {self.seed}) into {self.session_dir}")
             with self.phases("simulate scan"):
                 simulate_session(config.scenario, self.seed, self.session_dir, **overrides)

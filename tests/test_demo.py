@@ -390,3 +390,22 @@ def test_reappeared_is_judged_on_the_final_map():
     assert got == ["phantom", "found_empty"]
     # with no pick before their first sighting nothing counts
     assert reappeared_at_empty_places(fruits, scene, [("s02", place + 1)], view_index) == []
+
+
+def test_the_demos_fruit_size_reaches_the_scan_and_the_manifest(tmp_path):
+    """``demo --fruit-size``: the scan holds fruit of that size and says so in its ``fruit`` key
+    (which perception and fusion follow); a run without the option keeps the manifest it had."""
+    from pipeline.demo_run import DemoRun
+    from pipeline.session import load_session
+
+    assert "fruit_size" not in DemoConfig().as_dict()  # runs made before the option continue
+    out = tmp_path / "out"
+    small = DemoConfig(**SMALL, fruit_size=(0.030, 0.027))
+    manifest = prepare_output(out, 1, small)
+    assert manifest["config"]["fruit_size"] == [0.030, 0.027]
+    with pytest.raises(DemoError, match="configuration differs in fruit_size"):
+        prepare_output(out, 1, DemoConfig(**SMALL))
+    run = DemoRun(out, 1, small, manifest, echo=lambda line: None)
+    run.simulate_scan()
+    assert load_session(out / "session").fruit.semi_axes == (0.030, 0.030, 0.027)
+    assert np.mean([f.semi_axes[0] for f in run.scene.fruits]) == pytest.approx(0.030, abs=0.002)

@@ -1,6 +1,8 @@
 """``citrusmap demo``: the whole loop in simulation, logged to Rerun, with an evaluation report."""
 from __future__ import annotations
 
+from . import fruit_size
+
 HELP = "simulate a canopy, map it, plan, pick fruit by fruit and re-map; writes a Rerun log and a report"
 DESCRIPTION = (
     "On embedded defaults: simulate a stereo scan of a canopy (OUT/session), fuse the map "
@@ -25,6 +27,9 @@ def add_arguments(parser) -> None:
                         help=f"number of scan views, 1-{MAX_VIEWS} (default: the scenario's)")
     parser.add_argument("--scale", type=float, default=1.0,
                         help=f"image scale of the simulated rig, {SCALE_RANGE[0]:g}-{SCALE_RANGE[1]:g} (1 = 640x480)")
+    parser.add_argument("--fruit-size", type=fruit_size, default=None, metavar="A,C",
+                        help="the simulated fruit's mean semi-axes in metres, equatorial A and polar C, e.g. "
+                             "0.030,0.027 for mandarins (default: the thesis's 0.0445,0.0375)")
     parser.add_argument("--spawn", action="store_true", help="also open the Rerun viewer and stream to it")
     parser.add_argument("--serve-web", action="store_true", help="also serve the Rerun web viewer")
     group = parser.add_mutually_exclusive_group()
@@ -40,7 +45,7 @@ def run(args) -> int:
 
     # before anything is written: a rejected run must leave no manifest to block the next one
     check_numbers(args.seed, args.fruits, args.views, args.scale, DemoError)
-    config = DemoConfig(n_fruits=args.fruits, n_views=args.views, scale=args.scale)
+    config = DemoConfig(n_fruits=args.fruits, n_views=args.views, scale=args.scale, fruit_size=args.fruit_size)
     mode = "fresh" if args.fresh else "continue" if args.cont else "auto"
     result = run_demo(args.out, args.seed, config, mode=mode, spawn=args.spawn, serve_web=args.serve_web)
     return 0 if result.status in ("done", "already complete") else 1
