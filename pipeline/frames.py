@@ -40,6 +40,11 @@ def transform_points(a_T_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     return p @ a_T_b[:3, :3].T + a_T_b[:3, 3]
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """Angle of a 3×3 rotation, radians in [0, π] (of ``a_R_b.T @ a_R_c``: how far two frames are turned)."""
+    return float(np.arccos(np.clip((np.trace(np.asarray(R, float)[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def rotate_covariance(a_T_b: np.ndarray, cov_b: np.ndarray) -> np.ndarray:
     """Express a 3×3 position covariance given in frame b in frame a."""
     R = a_T_b[:3, :3]

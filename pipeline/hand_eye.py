@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from .calibrate import CalibrationError, board_points, find_corners
-from .frames import invert_transform, make_transform
+from .frames import invert_transform, make_transform, rotation_angle, transform_points
 from .rig import Camera
 
 #: OpenCV's closed-form methods, by the names the command line takes
@@ -114,10 +114,6 @@ class HandEyeResult:
     corner_sigma_px: float = float("nan")
 
 
-def _rotation_angle(R: np.ndarray) -> float:
-    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
-
-
 def _mean_rotation(rotations) -> np.ndarray:
     """Chordal L2 mean of rotation matrices (the nearest rotation to their sum)."""
     u, _, vt = np.linalg.svd(np.sum(rotations, axis=0))
@@ -138,7 +134,7 @@ def motion_issues(world_T_tool: list[np.ndarray]) -> list[str]:
     axes, largest = [], 0.0
     for a, b in itertools.combinations(world_T_tool, 2):
         R = a[:3, :3].T @ b[:3, :3]
-        angle = _rotation_angle(R)
+        angle = rotation_angle(R)
         largest = max(largest, angle)
         if angle >= np.radians(MIN_ROTATION_DEG / 2):
             axes.append(cv2.Rodrigues(R)[0].ravel() / angle)
@@ -167,9 +163,14 @@ def board_pose(camera: Camera, corners: np.ndarray, object_points: np.ndarray) -
 
 
 def _project(camera, object_points, left_T_board) -> np.ndarray:
-    uv, _ = cv2.projectPoints(object_points, cv2.Rodrigues(left_T_board[:3, :3])[0], left_T_board[:3, 3],
-                              camera.K, camera.D)
-    return uv.reshape(-1, 2)
+    """(N, 2) raw pixels of the board's corners (N, 3) seen from ``left_T_board``."""
+    return camera.project(transform_points(left_T_board, object_points))
+
+
+def _sigma_scale(flange_sigma) -> np.ndarray:
+    """(6,) σ of a flange pose in the order of :func:`_log`: rotation (rad) ×3, then translation (m) ×3."""
+    t, r = (float(x) for x in flange_sigma)
+    return np.array([r, r, r, t, t, t])
 
 
 def _log(T: np.ndarray) -> np.ndarray:
@@ -189,7 +190,7 @@ def _board_from_stations(world_T_tool, left_T_board, X) -> np.ndarray:
 def _flange_residuals(world_T_tool, left_T_board, X, B, flange_sigma) -> np.ndarray:
     """(n, 6) the flange poses ``X`` and ``B`` imply against the reported ones, in units of σ."""
     X_inv = invert_transform(X)
-    scale = np.repeat(np.asarray(flange_sigma, float)[::-1], 3)  # rotation first, as _log
+    scale = _sigma_scale(flange_sigma)
     return np.array([_log(invert_transform(T) @ B @ invert_transform(L) @ X_inv) / scale
                      for T, L in zip(world_T_tool, left_T_board)])
 
@@ -206,7 +207,7 @@ def _refine(camera, object_points, observed, world_T_tool, X0, B0, flange_sigma,
     from scipy.optimize import least_squares
 
     n, m = len(world_T_tool), len(object_points)
-    scale = np.repeat(np.asarray(flange_sigma, float)[::-1], 3)
+    scale = _sigma_scale(flange_sigma)
     per_station = 2 * m + 6
     tools = [np.asarray(T, float) for T in world_T_tool]
 
@@ -228,13 +229,12 @@ def _refine(camera, object_points, observed, world_T_tool, X0, B0, flange_sigma,
         X, B, deltas = unpack(p)
         base = station_residuals(X, B, deltas)
         J = np.zeros((n, per_station, 12 + 6 * n))
+        h = 1e-7  # metres and radians: far below any σ, far above round-off
         for k in range(12):
-            h = 1e-7
             q = p.copy()
             q[k] += h
             J[:, :, k] = (station_residuals(*unpack(q)) - base) / h
         for k in range(6):
-            h = 1e-7
             stepped = deltas.copy()
             stepped[:, k] += h
             column = (station_residuals(X, B, stepped) - base) / h

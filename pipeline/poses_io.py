@@ -41,6 +41,13 @@ def pose_row(view_id: str, T: np.ndarray) -> list[str]:
     return [view_id] + [f"{x:.9f}" for x in np.asarray(T, float)[:3, 3]] + [f"{x:.12f}" for x in q]
 
 
+def write_poses_csv(path: str | Path, poses) -> Path:
+    """Write ``poses``, (view id, (4, 4) transform) pairs, as a poses CSV (header :data:`POSES_HEADER`)."""
+    path = Path(path)
+    path.write_text(",".join(POSES_HEADER) + "\n" + "".join(",".join(pose_row(v, T)) + "\n" for v, T in poses))
+    return path
+
+
 def read_poses_csv(path: str | Path) -> list[PoseRow]:
     """The rows of a poses CSV, in file order.
 

@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fusion.mapper import Mapper, MapperConfig, for_fruit_size  # noqa: E402
 from fusion.store import MapStore  # noqa: E402
 from fusion.synthetic import score_map  # noqa: E402
-from pipeline.frames import invert_transform, transform_points  # noqa: E402
+from pipeline.frames import invert_transform, rotation_angle, transform_points  # noqa: E402
 from pipeline.session import load_session  # noqa: E402
 
 
@@ -159,8 +159,7 @@ def mapper_config() -> MapperConfig:
 
 
 def rotation_deg(A, B):
-    R = A[:3, :3].T @ B[:3, :3]
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return float(np.degrees(rotation_angle(A[:3, :3].T @ B[:3, :3])))
 
 
 def same_fruit_comparison(per_view_errors: list[dict], fused_errors: dict, view_sigmas=None) -> dict:

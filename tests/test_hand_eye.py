@@ -9,7 +9,7 @@ from pipeline.cli import main
 from pipeline.frames import invert_transform, make_transform
 from pipeline.hand_eye import (HandEyeError, calibrate_hand_eye, load_hand_eye, motion_issues, save_hand_eye,
                                solve_hand_eye)
-from pipeline.poses_io import pose_row, read_poses_csv
+from pipeline.poses_io import read_poses_csv, write_poses_csv
 from pipeline.rig import load_calibration, thesis_rig
 from pipeline.sim.board import simulate_hand_eye_capture
 
@@ -139,9 +139,7 @@ def test_the_chain_simulate_calibrate_make_session(tmp_path, capsys):
     # a half-scale exp3 session taken by the same camera: its true poses as flange poses
     sim = simulate_session("exp3", 2, tmp_path / "exp3", scale=0.5)
     true = read_poses_csv(sim / "ground_truth_poses.csv")
-    flange = tmp_path / "flange.csv"
-    flange.write_text("view,tx,ty,tz,qw,qx,qy,qz\n" + "".join(
-        ",".join(pose_row(r.view, r.world_T_left @ invert_transform(truth))) + "\n" for r in true))
+    flange = write_poses_csv(tmp_path / "flange.csv", [(r.view, r.world_T_left @ invert_transform(truth)) for r in true])
     session_dir = tmp_path / "S"
     assert main(["make-session", str(session_dir), "--calibration", str(sim / "calibration.yaml"),
                  "--left", str(sim / "left"), "--poses", str(flange), "--hand-eye", str(out)]) == 0
@@ -155,10 +153,8 @@ def test_the_chain_simulate_calibrate_make_session(tmp_path, capsys):
 def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path):
     poses = read_poses_csv(exact.poses_csv)
     # the same flange orientation at every station: only translations
-    flat = tmp_path / "flat.csv"
     R = poses[0].world_T_left[:3, :3]
-    flat.write_text("view,tx,ty,tz,qw,qx,qy,qz\n" + "".join(
-        ",".join(pose_row(p.view, make_transform(R, p.world_T_left[:3, 3]))) + "\n" for p in poses))
+    flat = write_poses_csv(tmp_path / "flat.csv", [(p.view, make_transform(R, p.world_T_left[:3, 3])) for p in poses])
     out = tmp_path / "he.yaml"
     args = ["calibrate-hand-eye", "--calibration", str(exact.calibration), "--images", str(exact.images[0].parent),
             "--poses", str(flat), "--square", "0.03", "-o", str(out)]

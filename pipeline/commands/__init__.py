@@ -45,6 +45,23 @@ def positive_integer(text: str) -> int:
     return value
 
 
+def number_list(count: int, what: str):
+    """An argparse ``type`` for ``count`` comma-separated finite numbers (``what`` names them in
+    the error, e.g. ``"T,R (metres, radians)"``)."""
+    def parse(text: str) -> list[float]:
+        import argparse
+        import math
+
+        try:
+            values = [float(x) for x in text.split(",")]
+        except ValueError:
+            values = []
+        if len(values) != count or not all(math.isfinite(v) for v in values):
+            raise argparse.ArgumentTypeError(f"'{text}': expected {count} comma-separated numbers {what}")
+        return values
+    return parse
+
+
 def open_session(args):
     """``load_session(args.session)``: its warnings (misspelt-looking keys) on standard error, and
     the fruit size and distance it gives, which perception then takes (:func:`pipeline.perceive.for_session`)."""

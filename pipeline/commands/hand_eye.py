@@ -1,6 +1,8 @@
 """``citrusmap calibrate-hand-eye``: where the left camera sits on the robot's flange."""
 from __future__ import annotations
 
+from . import number_list, positive_number
+
 HELP = "find the left camera's mounting on the tool flange (tool_T_left) from chessboard images and flange poses"
 DESCRIPTION = """\
 Hand-eye calibration of a camera on a robot arm. Hold a chessboard still, move the arm through
@@ -28,12 +30,13 @@ def add_arguments(parser) -> None:
                         help="the flange pose of each image: header view,tx,ty,tz,qw,qx,qy,qz[,stamp]")
     parser.add_argument("--board", default="9x6", metavar="COLSxROWS",
                         help="inner corners of the chessboard (squares minus one in each direction)")
-    parser.add_argument("--square", type=float, default=0.025, metavar="M", help="side of one square, metres")
+    parser.add_argument("--square", type=positive_number("metres"), default=0.025, metavar="M",
+                        help="side of one square, metres")
     parser.add_argument("--method", default="auto", choices=("auto", *METHOD_NAMES),
                         help="closed form to refine; auto: the one that reprojects the corners best")
-    parser.add_argument("--flange-sigma", default="0.0005,0.05", metavar="M,DEG",
+    parser.add_argument("--flange-sigma", type=number_list(2, "M,DEG"), default="0.0005,0.05", metavar="M,DEG",
                         help="the robot's repeatability of a flange pose, 1-sigma per axis: metres, degrees")
-    parser.add_argument("--corner-sigma", type=float, default=None, metavar="PX",
+    parser.add_argument("--corner-sigma", type=positive_number("pixels"), default=None, metavar="PX",
                         help="1-sigma of a chessboard corner, pixels (default: estimated from the corners' "
                              "scatter about each station's board pose)")
     parser.add_argument("--no-refine", action="store_true",
@@ -49,6 +52,7 @@ def report(result) -> str:
     """The printout of a :class:`pipeline.hand_eye.HandEyeResult`."""
     import numpy as np
 
+    from pipeline.frames import rotation_angle
     from pipeline.hand_eye import tool_T_left_numbers
 
     lines = [f"{len(result.stations)} stations; closed forms (RMS reprojection with the flange poses as "
@@ -61,7 +65,7 @@ def report(result) -> str:
     for name, reason in result.skipped:
         lines.append(f"  skipped {name}: {reason}")
     T = result.tool_T_left
-    angle = float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+    angle = float(np.degrees(rotation_angle(T)))
     lines.append(f"{result.method}: RMS {result.rms_px:.3f} px; camera at {np.round(T[:3, 3], 4).tolist()} m "
                  f"in the flange frame, turned {angle:.2f}°")
     if np.all(np.isfinite(result.sigma_t)):
@@ -85,19 +89,12 @@ def run(args) -> int:
     from pipeline.poses_io import read_poses_csv
     from pipeline.rig import load_calibration
 
-    if not args.square > 0:
-        raise HandEyeError(f"--square {args.square:g}: must be a positive length in metres")
-    try:
-        flange_t, flange_deg = (float(x) for x in args.flange_sigma.split(","))
-    except ValueError:
-        flange_t = flange_deg = float("nan")
+    flange_t, flange_deg = args.flange_sigma
     if not (flange_t > 0 and flange_deg > 0):
-        raise HandEyeError(f"--flange-sigma {args.flange_sigma}: expected two positive numbers M,DEG")
+        raise HandEyeError(f"--flange-sigma {flange_t:g},{flange_deg:g}: expected two positive numbers M,DEG")
     if flange_t > 0.05 or flange_deg > 10:  # a robot that repeats its poses worse is no harvester's
-        raise HandEyeError(f"--flange-sigma {args.flange_sigma}: at most 0.05 m and 10 degrees "
+        raise HandEyeError(f"--flange-sigma {flange_t:g},{flange_deg:g}: at most 0.05 m and 10 degrees "
                            f"(metres and degrees: 0.5 mm is 0.0005)")
-    if args.corner_sigma is not None and not args.corner_sigma > 0:
-        raise HandEyeError(f"--corner-sigma {args.corner_sigma:g}: must be > 0 pixels")
     board = parse_board(args.board)
     rig = load_calibration(args.calibration)
     images = expand_pattern(args.images)

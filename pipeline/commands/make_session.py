@@ -1,7 +1,7 @@
 """``citrusmap make-session``: a session folder from a rig's images, its calibration and a poses CSV."""
 from __future__ import annotations
 
-from . import fruit_size
+from . import fruit_size, number_list
 
 HELP = "make a session folder from a rig's images, its calibration file and a CSV of poses"
 DESCRIPTION = (
@@ -14,21 +14,6 @@ DESCRIPTION = (
     "pose as the robot reports it. Nothing is written when an input is wrong.")
 
 
-def _numbers(count: int, what: str):
-    def parse(text: str):
-        import argparse
-        import math
-
-        try:
-            values = [float(x) for x in text.split(",")]
-        except ValueError:
-            values = []
-        if len(values) != count or not all(math.isfinite(v) for v in values):
-            raise argparse.ArgumentTypeError(f"'{text}': expected {count} comma-separated numbers {what}")
-        return values
-    return parse
-
-
 def add_arguments(parser) -> None:
     parser.add_argument("session", metavar="SESSION", help="session folder to write (created if absent)")
     parser.add_argument("--calibration", required=True, metavar="FILE",
@@ -38,10 +23,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--right", metavar="GLOB", help="right camera images (omit for a monocular session)")
     parser.add_argument("--poses", required=True, metavar="CSV",
                         help="one pose a view: header view,tx,ty,tz,qw,qx,qy,qz[,stamp], metres, unit quaternion")
-    parser.add_argument("--pose-sigma", type=_numbers(2, "T,R (metres, radians)"), metavar="T,R",
+    parser.add_argument("--pose-sigma", type=number_list(2, "T,R (metres, radians)"), metavar="T,R",
                         help="the poses' 1-σ, metres and radians per axis (default: taken as exact)")
     mount = parser.add_mutually_exclusive_group()
-    mount.add_argument("--tool-T-left", type=_numbers(7, "TX,TY,TZ,QW,QX,QY,QZ"), metavar="TX,TY,TZ,QW,QX,QY,QZ",
+    mount.add_argument("--tool-T-left", type=number_list(7, "TX,TY,TZ,QW,QX,QY,QZ"), metavar="TX,TY,TZ,QW,QX,QY,QZ",
                        help="the left camera in the tool-flange frame (hand-eye calibration): the poses are "
                             "then the flange's, world_T_tool, and world_T_left = world_T_tool · tool_T_left")
     mount.add_argument("--hand-eye", metavar="FILE",
@@ -49,7 +34,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fruit-size", type=fruit_size, metavar="A,C",
                         help="the fruit's mean semi-axes in metres, equatorial A and polar C, for the session's "
                              "'fruit' key (default: left out, the thesis's 0.0445,0.0375 assumed)")
-    parser.add_argument("--working-distance", type=_numbers(2, "NEAR,FAR (metres)"), metavar="NEAR,FAR",
+    parser.add_argument("--working-distance", type=number_list(2, "NEAR,FAR (metres)"), metavar="NEAR,FAR",
                         help="the camera-to-fruit distances, for the session's 'working_distance' key "
                              "(default: left out, 0.25-1.6 m assumed)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing session.yaml")

@@ -140,7 +140,7 @@ def simulate_hand_eye_capture(out, rig: StereoRig, n_stations: int = 15, seed: i
     again; the flange poses get Gaussian noise of ``flange_sigma`` (metres, radians per axis),
     a robot's repeatability.
     """
-    from ..poses_io import POSES_HEADER, pose_row
+    from ..poses_io import write_poses_csv
     from ..rig import save_calibration
 
     out = Path(out)
@@ -157,7 +157,7 @@ def simulate_hand_eye_capture(out, rig: StereoRig, n_stations: int = 15, seed: i
     gx, gy = np.meshgrid(np.arange(-1, cols + 1), np.arange(-1, rows + 1))
     corners_board[:, 0], corners_board[:, 1] = gx.ravel() * square, gy.ravel() * square
     cam = rig.left
-    images, world_T_tool, rows_out = [], [], []
+    images, world_T_tool, reported_poses = [], [], []
     while len(images) < n_stations:
         world_T_left = _station(rng, world_T_board, centre, rng.uniform(*distance_m), tilt_deg, roll_deg)
         left_T_board = invert_transform(world_T_left) @ world_T_board
@@ -176,9 +176,8 @@ def simulate_hand_eye_capture(out, rig: StereoRig, n_stations: int = 15, seed: i
         reported[:3, :3] = reported[:3, :3] @ cv2.Rodrigues(rng.normal(0.0, flange_sigma[1], 3))[0]
         images.append(path)
         world_T_tool.append(w_T_tool)
-        rows_out.append(pose_row(f"station_{i:03d}", reported))
-    poses_csv = out / FLANGE_POSES_FILE
-    poses_csv.write_text(",".join(POSES_HEADER) + "\n" + "".join(",".join(r) + "\n" for r in rows_out))
+        reported_poses.append((f"station_{i:03d}", reported))
+    poses_csv = write_poses_csv(out / FLANGE_POSES_FILE, reported_poses)
     calibration = out / "calibration.yaml"
     save_calibration(rig, calibration)
     fs = cv2.FileStorage(str(out / TRUTH_FILE), cv2.FILE_STORAGE_WRITE)
