@@ -161,3 +161,17 @@ def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path):
     assert main(args) == 2 and not out.exists()
     assert main(args + ["--flange-sigma", "0.5,0.05", "--force"]) == 2 and not out.exists()  # 0.5 m: mm meant
     assert main(args + ["--force"]) == 0 and out.exists()
+
+
+def test_a_capture_written_over_another_holds_only_its_own_stations(tmp_path, capsys):
+    """``simulate --scenario hand-eye --overwrite`` with fewer stations: the earlier capture's
+    images go (they would pair with no flange pose), what the user put there stays."""
+    out = tmp_path / "he"
+    assert main(["simulate", "--scenario", "hand-eye", "--views", "5", "--scale", "0.5", "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("mine")
+    assert main(["simulate", "--scenario", "hand-eye", "--views", "4", "--scale", "0.5", "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err and len(list((out / "left").iterdir())) == 5
+    assert main(["simulate", "--scenario", "hand-eye", "--views", "3", "--scale", "0.5", "--out", str(out),
+                 "--overwrite"]) == 0
+    assert len(list((out / "left").iterdir())) == 3 == len(read_poses_csv(out / "flange_poses.csv"))
+    assert (out / "notes.txt").read_text() == "mine"

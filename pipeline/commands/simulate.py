@@ -75,10 +75,9 @@ def _hand_eye(args, out, t0) -> int:
     for flag, given in (("--fruit-size", args.fruit_size is not None), ("--format jpg", args.format != "png")):
         if given:
             raise SimulationError(f"{flag}: the hand-eye scenario takes none (a chessboard, PNG images)")
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
-        raise SimulationError(f"{out}: not empty; pass --overwrite to write into it")
     rig = thesis_rig() if args.scale is None else scaled_rig(thesis_rig(), args.scale)
-    capture = simulate_hand_eye_capture(out, rig, n_stations=args.views or 15, seed=args.seed)
+    capture = simulate_hand_eye_capture(out, rig, n_stations=args.views or 15, seed=args.seed,
+                                        overwrite=args.overwrite)
     print(f"wrote {len(capture.images)} stations, {capture.poses_csv.name}, {capture.calibration.name} and "
           f"{TRUTH_FILE} to {out} in {time.perf_counter() - t0:.1f} s; next: citrusmap calibrate-hand-eye "
           f"--calibration {capture.calibration} --images '{out / 'left'}' --poses {capture.poses_csv} --square 0.03")

@@ -131,20 +131,22 @@ def simulate_hand_eye_capture(out, rig: StereoRig, n_stations: int = 15, seed: i
                               tool_T_left: np.ndarray | None = None, board: tuple[int, int] = (9, 6),
                               square: float = 0.03, distance_m: tuple[float, float] = (0.45, 0.75),
                               tilt_deg: float = 30.0, roll_deg: float = 40.0,
-                              flange_sigma: tuple[float, float] = (0.0005, np.radians(0.05))) -> HandEyeCapture:
+                              flange_sigma: tuple[float, float] = (0.0005, np.radians(0.05)),
+                              overwrite: bool = False) -> HandEyeCapture:
     """Write a simulated hand–eye capture into ``out`` and return what it holds.
 
     ``out`` gets ``left/station_NNN.png``, ``flange_poses.csv`` (:mod:`pipeline.poses_io`),
     ``calibration.yaml`` and ``ground_truth_hand_eye.yaml`` (the true ``tool_T_left`` and
     ``world_T_board``).  Stations whose board would not lie wholly inside the image are drawn
     again; the flange poses get Gaussian noise of ``flange_sigma`` (metres, radians per axis),
-    a robot's repeatability.
+    a robot's repeatability.  A folder that holds anything is refused unless ``overwrite``, which
+    replaces an earlier capture's files there (its images included) and keeps everything else.
     """
     from ..poses_io import write_poses_csv
     from ..rig import save_calibration
+    from .writer import prepare_output
 
-    out = Path(out)
-    (out / "left").mkdir(parents=True, exist_ok=True)
+    out = prepare_output(Path(out), overwrite, outputs=(FLANGE_POSES_FILE, "calibration.yaml", TRUTH_FILE))
     rng = np.random.default_rng(seed)
     tool_T_left = DEFAULT_TOOL_T_LEFT if tool_T_left is None else np.asarray(tool_T_left, float)
     cols, rows = board

@@ -45,7 +45,10 @@ def view_seed(seed: int, index: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), 2, int(index)])
 
 
-def _prepare_output(out_dir: Path, overwrite: bool) -> Path:
+def prepare_output(out_dir: Path, overwrite: bool, outputs=OUTPUTS) -> Path:
+    """``out_dir`` made ready for a simulation: created, or refused when it holds anything unless
+    ``overwrite``, which removes ``left/``, ``right/`` and the files ``outputs`` of an earlier
+    simulation there (so none of its images is left beside the new ones) and nothing else."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise SimulationError(f"{out_dir}: exists and is not a folder")
@@ -56,7 +59,7 @@ def _prepare_output(out_dir: Path, overwrite: bool) -> Path:
         for name in ("left", "right"):
             if (out_dir / name).is_dir():
                 shutil.rmtree(out_dir / name)
-        for name in OUTPUTS:
+        for name in outputs:
             (out_dir / name).unlink(missing_ok=True)
     (out_dir / "left").mkdir(parents=True, exist_ok=True)
     return out_dir
@@ -101,7 +104,7 @@ def _append_csv(path: Path, header, rows) -> None:
 
 def write_scenario(spec: ScenarioSpec, out_dir, overwrite: bool = False) -> Path:
     """Render every view of ``spec`` and write the session folder ``out_dir``; returns it."""
-    root = _prepare_output(Path(out_dir), overwrite)
+    root = prepare_output(Path(out_dir), overwrite)
     views, pose_rows, vis_rows = [], [], []
     for i, vid in enumerate(progress(spec.view_ids, desc=f"simulate {spec.name}")):
         _, left_rel, right_rel, rows = _render_and_write(root, spec.scene, spec.rig, vid, spec.true_poses[i],
