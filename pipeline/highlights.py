@@ -13,7 +13,7 @@ the same place on every fruit of an image, relative to its centre and in units o
 3. **Spots no detection explains** (no detection's centre lies within half its radius of where
    the spot puts a fruit of that radius) seed a fruit: over the radius range, the circle
    centred at ``spot − offset · r`` that the blob's outline supports best, grown into an
-   ellipse as every arc is (``pipeline.detect._contour_detections``).  Fruit that touch hang at
+   ellipse as every arc is (``pipeline.outlines._contour_detections``).  Fruit that touch hang at
    about one distance, so the circle is at most ``max_size_ratio`` × the largest fruit detected
    in that blob, and the grown fruit may not hold the centre of a fruit whose own highlight is
    explained (else a clump's hull, the outline's best-supported circle, comes back).
@@ -44,7 +44,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class HighlightConfig:
-    """Settings of the detector's highlight pass (``pipeline.detect._highlight_pass``; see the
+    """Settings of the detector's highlight pass (``pipeline.outlines._highlight_pass``; see the
     module docstring)."""
 
     min_value: int = 235

@@ -166,7 +166,7 @@ def detection_features(image_bgr: np.ndarray, mask: np.ndarray, detections, px_s
 
     A detection lying off the image gets NaN features (the verifier rejects it).
     """
-    from .detect import _ellipse_roi, _processing_ellipse
+    from .outlines import _ellipse_roi, _processing_ellipse
 
     out = np.full((len(detections), len(FEATURES)), np.nan)
     for i, det in enumerate(detections):

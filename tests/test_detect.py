@@ -306,7 +306,7 @@ def test_region_green_red_bound_drops_a_yellow_leaf(synthetic_model):
 
 def test_dilation_at_points_matches_whole_image_dilation():
     # the residual pass samples the dilated outline at contour points only (pipeline.detect)
-    from pipeline.detect import _dilated_at, _disc
+    from pipeline.outlines import _dilated_at, _disc
     rng = np.random.default_rng(5)
     img = (rng.random((60, 80)) > 0.97).astype(np.uint8) * 255
     for r in (1, 3, 7):

@@ -5,7 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detect import DetectorConfig, _highlight_pass, detect_fruits
+from pipeline.detect import DetectorConfig, detect_fruits
+from pipeline.outlines import _highlight_pass
 from pipeline.highlights import HighlightConfig, explained, highlight_offset, highlight_spots, seed_circle
 from pipeline.segment import pixels_from_mask, train_lda
 
