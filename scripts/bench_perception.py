@@ -166,6 +166,8 @@ def main(argv=None) -> int:
                     help="error of the tracked fruit's predicted position per axis, metres")
     ap.add_argument("--no-track", action="store_true", help="skip the tracking benchmark")
     ap.add_argument("--write-docs", action="store_true", help="write the figures into docs/benchmarks.md")
+    ap.add_argument("--profile", action="store_true",
+                    help="after the timed passes, one pass under cProfile: where a pair's time goes, by step")
     args = ap.parse_args(argv)
 
     cv2.setNumThreads(1)
@@ -229,12 +231,50 @@ def main(argv=None) -> int:
         f"machine: {machine}",
         f"goal ≤ 10 ms per pair: {'met' if med <= 10 else 'NOT met'} (median {med:.1f} ms)",
     ]
+    if args.profile:
+        lines += profile_steps(pairs, rig, model, config)
     if not args.no_track:
         lines += bench_tracking(rig, pairs, root, model, results, args.track_sigma)
     print("\n".join(lines))
     if args.write_docs:
         write_docs(lines)
     return 0
+
+
+#: the steps of a pair that :func:`profile_steps` reports: (module file, function, what it is)
+PROFILED_STEPS = (
+    ("pipeline/segment.py", "segment", "Fisher-LDA segmentation (LUT)"),
+    ("pipeline/detect.py", "clean_mask", "clean-up (opening, closing, holes)"),
+    ("pipeline/arcs.py", "extract_arcs", "circular arcs of the outlines"),
+    ("pipeline/outlines.py", "_contour_detections", "arcs and the ellipses grown from them"),
+    ("pipeline/outlines.py", "_residual_detections", "the left-over pass"),
+    ("pipeline/outlines.py", "_highlight_pass", "the highlight pass"),
+    ("pipeline/detect.py", "region_colour", "region colour tests"),
+    ("pipeline/perceive.py", "estimate_view", "match, triangulate, statistical, covariances"),
+)
+
+
+def profile_steps(pairs, rig, model, config) -> list[str]:
+    """One pass over ``pairs`` under cProfile; the cumulative time of each of
+    :data:`PROFILED_STEPS` per pair.  The profiler slows Python code more than the OpenCV and
+    NumPy calls inside it, so the shares are rough, and a step's time includes the steps it calls
+    (the arcs are inside the ellipse growth, which the left-over and highlight passes call too)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for vid, left, right, pose in pairs:
+        perceive_images(vid, left, right, rig, pose, model, config)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(tt for (_, _, _), (_, _, tt, _, _) in stats.items())
+    out = [f"profile (one pass under cProfile, {len(pairs)} pairs; cumulative, nested steps included): "
+           f"{1e3 * total / len(pairs):.1f} ms a pair under the profiler"]
+    for path, func, what in PROFILED_STEPS:
+        ct = sum(v[3] for (f, _, name), v in stats.items() if name == func and f.replace(os.sep, "/").endswith(path))
+        out.append(f"  {what} ({func}): {1e3 * ct / len(pairs):.1f} ms a pair, {100 * ct / total:.0f} %")
+    return out
 
 
 def write_docs(lines: list[str]) -> None:
