@@ -272,7 +272,11 @@ def profile_steps(pairs, rig, model, config) -> list[str]:
     out = [f"profile (one pass under cProfile, {len(pairs)} pairs; cumulative, nested steps included): "
            f"{1e3 * total / len(pairs):.1f} ms a pair under the profiler"]
     for path, func, what in PROFILED_STEPS:
-        ct = sum(v[3] for (f, _, name), v in stats.items() if name == func and f.replace(os.sep, "/").endswith(path))
+        hits = [v[3] for (f, _, name), v in stats.items() if name == func and f.replace(os.sep, "/").endswith(path)]
+        if not hits:  # a step renamed or moved: say so rather than report 0 ms
+            out.append(f"  {what} ({path}:{func}): not in the profile (renamed or moved? see PROFILED_STEPS)")
+            continue
+        ct = sum(hits)
         out.append(f"  {what} ({func}): {1e3 * ct / len(pairs):.1f} ms a pair, {100 * ct / total:.0f} %")
     return out
 
