@@ -95,6 +95,7 @@ class HandEyeResult:
         :data:`OUTLIER_SIGMAS` × its σ (in translation or rotation): a bad reading, which the Huber
         loss kept from dragging the answer, but worth taking again.
     corner_sigma_px : the corner σ the refinement used, pixels (given, or estimated).
+    refined : whether the closed form was refined (False: ``--no-refine``, or degenerate stations).
     """
 
     tool_T_left: np.ndarray
@@ -112,6 +113,7 @@ class HandEyeResult:
     issues: list[str] = field(default_factory=list)
     outliers: list[str] = field(default_factory=list)
     corner_sigma_px: float = float("nan")
+    refined: bool = False
 
 
 def _mean_rotation(rotations) -> np.ndarray:
@@ -305,7 +307,7 @@ def solve_hand_eye(camera: Camera, object_points: np.ndarray, image_points: list
         raise HandEyeError("no closed-form method gave a finite answer: check the flange poses' units (metres)")
     best = min(flange_rms, key=flange_rms.get)
     X, B = candidates[best]
-    label, tools = f"{best} (not refined)", world_T_tool
+    label, tools, refined = f"{best} (not refined)", world_T_tool, False
     deltas = np.zeros((n, 6))
     sigma_t = sigma_r = np.full(3, np.nan)
     issues = motion_issues(world_T_tool)
@@ -314,7 +316,7 @@ def solve_hand_eye(camera: Camera, object_points: np.ndarray, image_points: list
         label = f"{best} (not refined: the stations are degenerate)"
     elif refine:
         X, B, deltas = _refine(camera, object_points, observed, world_T_tool, X, B, flange_sigma, corner_sigma_px)
-        label, tools = best, [_increment(T, d) for T, d in zip(world_T_tool, deltas)]
+        label, tools, refined = best, [_increment(T, d) for T, d in zip(world_T_tool, deltas)], True
         if n > MIN_STATIONS:
             # jackknife: X with each station left out, as increments in X's own frame
             X_inv, d = invert_transform(X), []
@@ -334,7 +336,8 @@ def solve_hand_eye(camera: Camera, object_points: np.ndarray, image_points: list
                 for name, (dt, dr) in zip(stations, correction) if dt > limit[0] or dr > limit[1]]
     return HandEyeResult(X, B, label, float(np.sqrt(np.mean(per_station ** 2))), pixel_rms, flange_rms, per_station,
                          correction, stations, np.asarray(sigma_t), np.asarray(sigma_r),
-                         issues=issues, outliers=outliers, corner_sigma_px=float(corner_sigma_px))
+                         issues=issues, outliers=outliers, corner_sigma_px=float(corner_sigma_px),
+                         refined=refined)
 
 
 def calibrate_hand_eye(images: list[Path], poses, camera: Camera, board: tuple[int, int], square: float,

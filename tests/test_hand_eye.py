@@ -71,6 +71,7 @@ def test_one_bad_flange_reading_is_named_and_does_not_drag_the_mounting(noisy):
     dt, _, _ = _errors(noisy.tool_T_left, res.tool_T_left)
     dt_closed, _, _ = _errors(noisy.tool_T_left, closed.tool_T_left)
     assert dt < 0.0015 < dt_closed
+    assert res.refined and not closed.refined and closed.method == "daniilidis (not refined)"
     assert len(res.outliers) == 1 and res.outliers[0].startswith(res.stations[4])
     assert res.flange_correction[4, 0] > 0.015
 
@@ -130,6 +131,7 @@ def test_the_chain_simulate_calibrate_make_session(tmp_path, capsys):
                  "--poses", str(he / "flange_poses.csv"), "--square", "0.03", "-o", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "8 stations" in printed and "--tool-T-left " in printed and f"wrote {out}" in printed
+    assert "corner σ" in printed  # refined: the corner σ it used
     fs = cv2.FileStorage(str(he / "ground_truth_hand_eye.yaml"), cv2.FILE_STORAGE_READ)
     truth = fs.getNode("tool_T_left").mat()
     fs.release()
@@ -150,7 +152,7 @@ def test_the_chain_simulate_calibrate_make_session(tmp_path, capsys):
         assert np.linalg.norm(view.world_T_left[:3, 3] - row.world_T_left[:3, 3]) < 0.015
 
 
-def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path):
+def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path, capsys):
     poses = read_poses_csv(exact.poses_csv)
     # the same flange orientation at every station: only translations
     R = poses[0].world_T_left[:3, :3]
@@ -160,7 +162,10 @@ def test_degenerate_capture_writes_nothing_unless_forced(exact, tmp_path):
             "--poses", str(flat), "--square", "0.03", "-o", str(out)]
     assert main(args) == 2 and not out.exists()
     assert main(args + ["--flange-sigma", "0.5,0.05", "--force"]) == 2 and not out.exists()  # 0.5 m: mm meant
+    capsys.readouterr()
     assert main(args + ["--force"]) == 0 and out.exists()
+    printed = capsys.readouterr().out
+    assert "(not refined: the stations are degenerate)" in printed and "corner σ" not in printed
 
 
 def test_a_capture_written_over_another_holds_only_its_own_stations(tmp_path, capsys):

@@ -72,7 +72,7 @@ def report(result) -> str:
         lines.append("  1-σ: translation " + " ".join(f"{1e3 * s:.2f}" for s in result.sigma_t) + " mm, rotation " +
                      " ".join(f"{np.degrees(s):.3f}" for s in result.sigma_r) + "° (camera x y z)")
     lines.append(f"  --tool-T-left {tool_T_left_numbers(T)}")
-    if "not refined" not in result.method:
+    if result.refined:
         lines.append(f"  corner σ {result.corner_sigma_px:.3f} px")
     for outlier in result.outliers:
         lines.append(f"WARNING: {outlier}")
