@@ -29,12 +29,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("--session-name", default=None, metavar="NAME",
                         help="name of the session inside the map (default: the folder name)")
     parser.add_argument("--model", default=None, metavar="PATH", help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
+    parser.add_argument("--jobs", type=_jobs, default=1, metavar="N",
+                        help="perceive views in N worker processes while the map takes them in order (the map "
+                             "is the same for any N; 0: one per core)")
     parser.add_argument("--no-cloud", action="store_true",
                         help="skip the dense-stereo canopy cloud (the planner's foliage obstacles) for stereo sessions")
     from .recording import add_recording_arguments
 
     add_recording_arguments(parser, "each view this run ingests (its images, fruit masks, fitted ellipses, "
                                     "matched pairs and estimates), the map after each view, and the canopy cloud")
+
+
+def _jobs(text: str) -> int:
+    """``--jobs``: a whole number ≥ 0 (0: one per core)."""
+    import argparse
+    import os
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number of worker processes (0: one per core)")
+    return n or os.cpu_count() or 1
 
 
 def parse_view_range(text: str | None, n: int) -> range:
@@ -111,7 +128,7 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
 
     from fusion.mapper import Mapper, MapperConfig, RigMismatchError, for_fruit_size
     from fusion.store import MapStore, MapStoreError
-    from pipeline.perceive import perceive_view
+    from pipeline.perceive import perceive_views
     from pipeline.progress import progress
 
     totals = {"ingested": 0, "skipped": 0, "observations": 0, "new": 0, "matched": 0, "moved": 0,
@@ -136,36 +153,41 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                                 f"or into a new map file") from None
         cloud_covers = _cloud_coverage(store)
         stored_poses = {v.view_id: v.reported_pose for v in store.views(name)}
-        for view in progress(views, desc="map"):
+        todo = []
+        for view in views:
             if store.has_view(name, view.id):
                 totals["skipped"] += 1
                 _warn_if_pose_changed(view, stored_poses.get(view.id), args.db)
-                continue
-            try:
-                vr = perceive_view(view, session.rig, model, config)
+            else:
+                todo.append(view)
+        perceived = perceive_views(todo, session.rig, model, config, jobs=min(args.jobs, len(todo)))
+        try:
+            for view, vr in progress(perceived, desc="map", total=len(todo)):
                 observations = vr.observations
                 r = mapper.ingest(view, observations)
-            except BaseException:
-                if ingested_ids:  # they stay: each view was its own transaction
-                    print(f"{args.db}: view(s) {', '.join(ingested_ids)} were ingested before this and stay "
-                          f"in the map; their canopy cloud is added by the next `citrusmap map` of this session",
-                          file=sys.stderr)
-                raise
-            if r.skipped:  # another process ingested it meanwhile
-                totals["skipped"] += 1
-                continue
-            for o in observations:
-                methods[o.method] = methods.get(o.method, 0) + 1
-            ingested_ids.append(view.id)
-            totals["ingested"] += 1
-            totals["observations"] += r.n_observations
-            for key in ("new", "matched", "moved", "absorbed", "merged", "ignored", "rejected"):
-                totals[key] += getattr(r, key)
-            for code, n in r.reasons.items():
-                reasons[code] = reasons.get(code, 0) + n
-            update_s.append(r.update_seconds)
-            if log is not None:
-                _log_view(log, view_index[view.id], view, session.rig, config.method != "statistical", vr, store)
+                if r.skipped:  # another process ingested it meanwhile
+                    totals["skipped"] += 1
+                    continue
+                for o in observations:
+                    methods[o.method] = methods.get(o.method, 0) + 1
+                ingested_ids.append(view.id)
+                totals["ingested"] += 1
+                totals["observations"] += r.n_observations
+                for key in ("new", "matched", "moved", "absorbed", "merged", "ignored", "rejected"):
+                    totals[key] += getattr(r, key)
+                for code, n in r.reasons.items():
+                    reasons[code] = reasons.get(code, 0) + n
+                update_s.append(r.update_seconds)
+                if log is not None:
+                    _log_view(log, view_index[view.id], view, session.rig, config.method != "statistical", vr, store)
+        except BaseException:
+            if ingested_ids:  # they stay: each view was its own transaction
+                print(f"{args.db}: view(s) {', '.join(ingested_ids)} were ingested before this and stay "
+                      f"in the map; their canopy cloud is added by the next `citrusmap map` of this session",
+                      file=sys.stderr)
+            raise
+        finally:
+            perceived.close()  # views perceived ahead of a failure are not fused: their workers stop
         if args.batch:
             mapper.optimize_batch()
         cloud_note = _update_canopy_cloud(store, session, name, cloud_covers, args)
