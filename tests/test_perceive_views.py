@@ -42,6 +42,16 @@ def test_map_with_jobs_is_the_map_of_one_process(canopy_root, tmp_path):
         main(["map", str(canopy_root), "--db", str(tmp_path / "x.sqlite"), "--jobs", "-1"])
 
 
+def test_detect_with_jobs_writes_the_rows_and_overlays_of_one_process(canopy_root, tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert main(["detect", str(canopy_root), "--out", str(one), "--overlays"]) == 0
+    assert main(["detect", str(canopy_root), "--out", str(two), "--overlays", "--jobs", "2"]) == 0
+    assert (one / "observations.csv").read_bytes() == (two / "observations.csv").read_bytes()
+    pngs = sorted(p.name for p in (one / "overlays").glob("*.png"))
+    assert pngs == ["v000.png", "v001.png"] == sorted(p.name for p in (two / "overlays").glob("*.png"))
+    assert all((one / "overlays" / n).read_bytes() == (two / "overlays" / n).read_bytes() for n in pngs)
+
+
 def test_a_view_that_fails_in_a_worker_stops_the_map_after_the_views_before_it(canopy_root, tmp_path, capsys):
     root = tmp_path / "canopy"
     shutil.copytree(canopy_root, root)

@@ -32,6 +32,27 @@ def non_negative_number(unit: str = ""):
     return _finite_number(unit, allow_zero=True)
 
 
+def worker_count(text: str) -> int:
+    """An argparse ``type`` for ``--jobs``: a whole number ≥ 0 of worker processes, 0 meaning one
+    per core."""
+    import argparse
+    import os
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number of worker processes (0: one per core)")
+    return n or os.cpu_count() or 1
+
+
+def add_jobs_argument(parser, what: str) -> None:
+    """``--jobs N``: perceive the views in N worker processes (:func:`pipeline.perceive.perceive_views`)."""
+    parser.add_argument("--jobs", type=worker_count, default=1, metavar="N",
+                        help=f"perceive the views in N worker processes, {what}; 0: one per core")
+
+
 def positive_integer(text: str) -> int:
     """An argparse ``type`` for a whole number > 0."""
     import argparse

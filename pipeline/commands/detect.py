@@ -32,6 +32,9 @@ def add_arguments(parser) -> None:
                         help="ignore the detector model's verifier (pipeline/verify.py) and use the detector's own gates")
     parser.add_argument("--overlays", action="store_true",
                         help="also write DIR/overlays/<view>.png (mask and fitted ellipses on the left image)")
+    from . import add_jobs_argument
+
+    add_jobs_argument(parser, "in session order (the same rows for any N)")
     from .recording import add_recording_arguments
 
     add_recording_arguments(parser, "every view: its images, fruit masks, fitted ellipses, matched pairs and "
@@ -43,7 +46,7 @@ def run(args) -> int:
 
     from pipeline.detect import DetectorConfig
     from pipeline.observations_io import write_observations
-    from pipeline.perceive import PerceptionConfig, for_session, perceive_images
+    from pipeline.perceive import PerceptionConfig, for_session, perceive_images, perceive_views
     from pipeline.progress import progress
     from pipeline.segment import model_for_session
 
@@ -69,10 +72,20 @@ def run(args) -> int:
     observations = []
     n_det = 0
     with open_recording(args, "detect") as log:
-        for k, view in enumerate(progress(session.views, desc="detect")):
-            left = view.load_left()  # decoded once, for perception, the overlay and the recording
-            right = view.load_right() if config.method != "statistical" else None
-            result = perceive_images(view.id, left, right, session.rig, view.world_T_left, model, config)
+        def perceived():
+            """(view, its images or None, its ViewResult) in session order"""
+            wants_images = args.overlays or log is not None
+            if args.jobs > 1:  # the workers decode the images; they are read again only if drawn
+                for view, result in perceive_views(session.views, session.rig, model, config, args.jobs):
+                    yield view, _images(view, config) if wants_images else (None, None), result
+                return
+            for view in session.views:
+                left, right = _images(view, config)  # decoded once, for perception, the overlay and the recording
+                yield view, (left, right), perceive_images(view.id, left, right, session.rig, view.world_T_left,
+                                                           model, config)
+
+        for k, (view, (left, right), result) in enumerate(progress(perceived(), desc="detect",
+                                                                   total=len(session.views))):
             observations.extend(result.observations)
             n_det += len(result.left_detections)
             if args.overlays:
@@ -85,3 +98,8 @@ def run(args) -> int:
     if args.rrd is not None:
         print(f"recording: {args.rrd} ({len(session.views)} views, {size_text(args.rrd)})")
     return 0
+
+
+def _images(view, config):
+    """(left, right) images of ``view``, right None when the statistical method needs none."""
+    return view.load_left(), view.load_right() if config.method != "statistical" else None

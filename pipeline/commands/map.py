@@ -14,6 +14,8 @@ DESCRIPTION = (
 def add_arguments(parser) -> None:
     import argparse
 
+    from . import add_jobs_argument
+
     parser.add_argument("session", metavar="SESSION", help="session folder (with session.yaml)")
     parser.add_argument("--db", required=True, metavar="FILE", help="map file (SQLite), created if absent")
     parser.add_argument("--method", default="both", choices=["stereo", "statistical", "both"],
@@ -29,29 +31,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--session-name", default=None, metavar="NAME",
                         help="name of the session inside the map (default: the folder name)")
     parser.add_argument("--model", default=None, metavar="PATH", help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
-    parser.add_argument("--jobs", type=_jobs, default=1, metavar="N",
-                        help="perceive views in N worker processes while the map takes them in order (the map "
-                             "is the same for any N; 0: one per core)")
+    add_jobs_argument(parser, "while the map takes them in order (the map is the same for any N)")
     parser.add_argument("--no-cloud", action="store_true",
                         help="skip the dense-stereo canopy cloud (the planner's foliage obstacles) for stereo sessions")
     from .recording import add_recording_arguments
 
     add_recording_arguments(parser, "each view this run ingests (its images, fruit masks, fitted ellipses, "
                                     "matched pairs and estimates), the map after each view, and the canopy cloud")
-
-
-def _jobs(text: str) -> int:
-    """``--jobs``: a whole number ≥ 0 (0: one per core)."""
-    import argparse
-    import os
-
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number of worker processes (0: one per core)")
-    return n or os.cpu_count() or 1
 
 
 def parse_view_range(text: str | None, n: int) -> range:
