@@ -1,6 +1,7 @@
 """One view → fruit observations: detect in both images, match, estimate, express in the world.
 
 :func:`perceive_view` is the whole per-view pipeline (images are loaded from the view);
+:func:`perceive_views` runs it over many views, in worker processes if asked;
 :func:`perceive_images` does the same on arrays already in memory; :func:`estimate_view`
 is the detection-to-observation part alone (pure math, no images), which tests drive with
 analytic detections.
