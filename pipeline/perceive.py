@@ -355,52 +355,32 @@ def perceive_views(views, rig: StereoRig, model=None, config: PerceptionConfig =
                    jobs: int = 1):
     """:func:`perceive_view` of each of ``views``, yielded as ``(view, ViewResult)`` in their order.
 
-    With ``jobs`` > 1 the views are perceived in that many worker processes, at most ``2 · jobs``
-    views ahead of the caller (each held result is a few hundred kB), so that a caller fusing the
-    views one by one, in order, waits less.  The results are the same as with ``jobs`` = 1:
-    perception of a view depends on that view alone.  The workers start from a fork server, not
-    from a fork of the caller, which may hold an open SQLite map and GTSAM's threads; each runs
-    OpenCV on one thread.  An error in a worker is raised here, in order, as the caller reaches
-    that view; views not yet reached are cancelled.
+    With ``jobs`` > 1 the views are perceived in that many worker processes
+    (:func:`pipeline.workers.ordered_map`: at most ``2 · jobs`` views ahead of the caller, each
+    held result a few hundred kB), so that a caller fusing the views one by one, in order, waits
+    less.  The results are the same as with ``jobs`` = 1: perception of a view depends on that
+    view alone.  An error in a worker is raised here, in order, as the caller reaches that view.
     """
     if jobs <= 1:
         for view in views:
             yield view, perceive_view(view, rig, model, config)
         return
-    import collections
-    import concurrent.futures
-    import multiprocessing
+    from .workers import ordered_map
 
-    queued = iter(views)
-    pending: collections.deque = collections.deque()
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["pipeline.perceive"])  # imported once, in the server the workers fork from
-    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context,
-                                                initializer=_start_worker, initargs=(rig, model, config)) as pool:
-        try:
-            def submit_next() -> None:
-                view = next(queued, None)
-                if view is not None:
-                    pending.append((view, pool.submit(_perceive_in_worker, view)))
-
-            for _ in range(2 * jobs):
-                submit_next()
-            while pending:
-                view, future = pending.popleft()
-                result = future.result()
-                submit_next()
-                yield view, result
-        finally:
-            for _, future in pending:
-                future.cancel()
+    views = list(views)
+    results = ordered_map(_perceive_in_worker, views, jobs, _hold_for_worker, (rig, model, config),
+                          preload=("pipeline.perceive",))
+    try:
+        yield from zip(views, results)
+    finally:
+        results.close()
 
 
 #: a worker process's rig, model and config (:func:`perceive_views`), sent once at its start
 _WORKER: dict = {}
 
 
-def _start_worker(rig, model, config) -> None:
-    cv2.setNumThreads(1)  # the workers share the cores: one OpenCV thread each
+def _hold_for_worker(rig, model, config) -> None:
     _WORKER.update(rig=rig, model=model, config=config)
 
 
