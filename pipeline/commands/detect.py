@@ -75,8 +75,9 @@ def run(args) -> int:
         def perceived():
             """(view, its images or None, its ViewResult) in session order"""
             wants_images = args.overlays or log is not None
-            if args.jobs > 1:  # the workers decode the images; they are read again only if drawn
-                for view, result in perceive_views(session.views, session.rig, model, config, args.jobs):
+            jobs = min(args.jobs, len(session.views))
+            if jobs > 1:  # the workers decode the images; they are read again only if drawn
+                for view, result in perceive_views(session.views, session.rig, model, config, jobs):
                     yield view, _images(view, config) if wants_images else (None, None), result
                 return
             for view in session.views:
