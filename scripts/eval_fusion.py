@@ -43,6 +43,7 @@ NOISE_OVERRIDES: dict = {}  # NoiseModel fields from --noise (to compare noise m
 MAPPER_OVERRIDES: dict = {}  # MapperConfig fields, from --mapper
 PERCEPTION_OVERRIDES: dict = {}  # PerceptionConfig fields, e.g. {"dense": True} from --dense
 FRUIT_RADII = True  # fusion's distances follow the session's fruit size, as in `citrusmap map` (--no-fruit-radii)
+JOBS = 1  # worker processes for perception (--jobs; the observations are the same for any number)
 
 
 def perceive_all(session, root: Path):
@@ -50,7 +51,7 @@ def perceive_all(session, root: Path):
     import json
 
     from pipeline.estimate import NoiseModel
-    from pipeline.perceive import PerceptionConfig, for_session, perceive_view
+    from pipeline.perceive import PerceptionConfig, for_session, perceive_views
 
     import dataclasses
 
@@ -78,7 +79,7 @@ def perceive_all(session, root: Path):
     cache = root / f".fusion_obs-{key}.pkl"
     if cache.exists():
         return pickle.loads(cache.read_bytes())
-    out = {v.id: perceive_view(v, session.rig, model, config).observations for v in session.views}
+    out = {v.id: res.observations for v, res in perceive_views(session.views, session.rig, model, config, jobs=JOBS)}
     cache.write_bytes(pickle.dumps(out))
     return out
 
@@ -320,12 +321,14 @@ def main(argv=None) -> int:
                     "(fusion.mapper.for_fruit_size; default) or keep the thesis fruit's")
     ap.add_argument("--exact-measurements", action="store_true",
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes for perception (the same observations)")
     args = ap.parse_args(argv)
     import json
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
     apply_overrides(ap, args.noise, args.mapper)
-    global FRUIT_RADII
+    global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
+    JOBS = max(1, args.jobs)
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []
