@@ -346,9 +346,14 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
 
 def perceive_view(view, rig: StereoRig, model=None, config: PerceptionConfig = PerceptionConfig()) -> ViewResult:
     """The whole per-view pipeline for a :class:`~pipeline.session.View` (images loaded here)."""
-    left = view.load_left()
-    right = view.load_right() if config.method != "statistical" else None
+    left, right = view_images(view, config)
     return perceive_images(view.id, left, right, rig, view.world_T_left, model, config)
+
+
+def view_images(view, config: PerceptionConfig = PerceptionConfig()):
+    """(left, right) images of ``view`` as ``config`` needs them: right None for the statistical
+    method, which uses none."""
+    return view.load_left(), view.load_right() if config.method != "statistical" else None
 
 
 def perceive_views(views, rig: StereoRig, model=None, config: PerceptionConfig = PerceptionConfig(),
@@ -359,15 +364,17 @@ def perceive_views(views, rig: StereoRig, model=None, config: PerceptionConfig =
     (:func:`pipeline.workers.ordered_map`: at most ``2 · jobs`` views ahead of the caller, each
     held result a few hundred kB), so that a caller fusing the views one by one, in order, waits
     less.  The results are the same as with ``jobs`` = 1: perception of a view depends on that
-    view alone.  An error in a worker is raised here, in order, as the caller reaches that view.
+    view alone.  No more workers start than there are views.  An error in a worker is raised here,
+    in order, as the caller reaches that view.
     """
-    if jobs <= 1:
+    views = list(views)
+    if min(jobs, len(views)) <= 1:
         for view in views:
             yield view, perceive_view(view, rig, model, config)
         return
     from .workers import ordered_map
 
-    views = list(views)
+    jobs = min(jobs, len(views))
     results = ordered_map(_perceive_in_worker, views, jobs, _hold_for_worker, (rig, model, config),
                           preload=("pipeline.perceive",))
     try:

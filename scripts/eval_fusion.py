@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from fusion.mapper import Mapper, MapperConfig, for_fruit_size  # noqa: E402
 from fusion.store import MapStore  # noqa: E402
 from fusion.synthetic import score_map  # noqa: E402
+from pipeline.commands import worker_count  # noqa: E402
 from pipeline.frames import invert_transform, rotation_angle, transform_points  # noqa: E402
 from pipeline.session import load_session  # noqa: E402
 
@@ -321,14 +322,15 @@ def main(argv=None) -> int:
                     "(fusion.mapper.for_fruit_size; default) or keep the thesis fruit's")
     ap.add_argument("--exact-measurements", action="store_true",
                     help="snap every observation to its true fruit (pose error only; see exact_observations)")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes for perception (the same observations)")
+    ap.add_argument("--jobs", type=worker_count, default=1,
+                    help="worker processes for perception (the same observations; 0: one per core)")
     args = ap.parse_args(argv)
     import json
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
     apply_overrides(ap, args.noise, args.mapper)
     global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
-    JOBS = max(1, args.jobs)
+    JOBS = args.jobs
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
     results = []

@@ -46,7 +46,7 @@ def run(args) -> int:
 
     from pipeline.detect import DetectorConfig
     from pipeline.observations_io import write_observations
-    from pipeline.perceive import PerceptionConfig, for_session, perceive_images, perceive_views
+    from pipeline.perceive import PerceptionConfig, for_session, perceive_images, perceive_views, view_images
     from pipeline.progress import progress
     from pipeline.segment import model_for_session
 
@@ -75,13 +75,12 @@ def run(args) -> int:
         def perceived():
             """(view, its images or None, its ViewResult) in session order"""
             wants_images = args.overlays or log is not None
-            jobs = min(args.jobs, len(session.views))
-            if jobs > 1:  # the workers decode the images; they are read again only if drawn
-                for view, result in perceive_views(session.views, session.rig, model, config, jobs):
-                    yield view, _images(view, config) if wants_images else (None, None), result
+            if args.jobs > 1:  # the workers decode the images; they are read again only if drawn
+                for view, result in perceive_views(session.views, session.rig, model, config, args.jobs):
+                    yield view, view_images(view, config) if wants_images else (None, None), result
                 return
             for view in session.views:
-                left, right = _images(view, config)  # decoded once, for perception, the overlay and the recording
+                left, right = view_images(view, config)  # decoded once, for perception, the overlay and the recording
                 yield view, (left, right), perceive_images(view.id, left, right, session.rig, view.world_T_left,
                                                            model, config)
 
@@ -99,8 +98,3 @@ def run(args) -> int:
     if args.rrd is not None:
         print(f"recording: {args.rrd} ({len(session.views)} views, {size_text(args.rrd)})")
     return 0
-
-
-def _images(view, config):
-    """(left, right) images of ``view``, right None when the statistical method needs none."""
-    return view.load_left(), view.load_right() if config.method != "statistical" else None

@@ -146,7 +146,7 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                 _warn_if_pose_changed(view, stored_poses.get(view.id), args.db)
             else:
                 todo.append(view)
-        perceived = perceive_views(todo, session.rig, model, config, jobs=min(args.jobs, len(todo)))
+        perceived = perceive_views(todo, session.rig, model, config, jobs=args.jobs)
         try:
             for view, vr in progress(perceived, desc="map", total=len(todo)):
                 observations = vr.observations
@@ -165,7 +165,7 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                     reasons[code] = reasons.get(code, 0) + n
                 update_s.append(r.update_seconds)
                 if log is not None:
-                    _log_view(log, view_index[view.id], view, session.rig, config.method != "statistical", vr, store)
+                    _log_view(log, view_index[view.id], view, session.rig, config, vr, store)
         except BaseException:
             if ingested_ids:  # they stay: each view was its own transaction
                 print(f"{args.db}: view(s) {', '.join(ingested_ids)} were ingested before this and stay "
@@ -210,12 +210,14 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
     return 0
 
 
-def _log_view(log, index: int, view, rig, with_right: bool, vr, store) -> None:
+def _log_view(log, index: int, view, rig, config, vr, store) -> None:
     """One ingested view in the recording (its images read again: a decode costs a few ms, against
     perception's tens), and the map as it stands after it."""
+    from pipeline.perceive import view_images
+
     from .recording import log_perceived_view
 
-    log_perceived_view(log, index, view, rig, view.load_left(), view.load_right() if with_right else None, vr)
+    log_perceived_view(log, index, view, rig, *view_images(view, config), vr)
     log.log_map(store.fruits(include_lost=True))
 
 
