@@ -24,10 +24,11 @@ Everything is in pixels; the caller maps contour points to ideal pixels for the 
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from . import kernels
 
 # Mean spacing of 8-connected contour points along a smooth curve (steps of 1 and √2 px).
 CONTOUR_SPACING_PX = 1.12
@@ -54,7 +55,7 @@ class Arc:
 
 
 def circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray):
-    """Circles through point triples, vectorised.
+    """Circles through point triples.
 
     Parameters
     ----------
@@ -64,21 +65,9 @@ def circles_through(p1: np.ndarray, p2: np.ndarray, p3: np.ndarray):
     -------
     centres (H, 2), radii (H,); NaN where the points are collinear.
     """
-    ax, ay = p1.T
-    bx, by = p2.T
-    cx, cy = p3.T
-    d = 2.0 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
-    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
-        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
-    centres = np.empty((len(ux), 2))  # cheaper than np.column_stack on short arrays
-    centres[:, 0], centres[:, 1] = ux, uy
-    radii = np.hypot(ax - ux, ay - uy)
-    bad = np.abs(d) < 1e-9
-    centres[bad] = np.nan
-    radii[bad] = np.nan
-    return centres, radii
+    p1, p2, p3 = (np.asarray(p, float) for p in (p1, p2, p3))
+    return kernels.circles_through(p1[:, 0].copy(), p1[:, 1].copy(), p2[:, 0].copy(), p2[:, 1].copy(),
+                                   p3[:, 0].copy(), p3[:, 1].copy())
 
 
 def circle_features(points: np.ndarray):
@@ -114,50 +103,10 @@ def refine_circles(points: np.ndarray, weights: np.ndarray, features=None):
     centres (H, 2), radii (H,); NaN where fewer than 3 points or degenerate.
     """
     mean, feats = circle_features(points) if features is None else features
-    s = weights @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
-    if len(s) == 1 and (one := _solve_one(s[0].tolist(), float(mean[0]), float(mean[1]))) is not None:
-        return np.array([one[:2]]), np.array([one[2]])
-    a, b, c, d, e, n = s[:, 0], s[:, 1], s[:, 2], s[:, 3], s[:, 4], s[:, 5]
-    r0, r1, r2 = -s[:, 6], -s[:, 7], -s[:, 8]
-    # the symmetric 3 × 3 normal equations [[a b c] [b d e] [c e n]] solved by cofactors: one
-    # pass of elementwise arithmetic over all hypotheses, cheaper than batched LAPACK calls
-    c00, c01, c02 = d * n - e * e, c * e - b * n, b * e - c * d
-    c11, c12, c22 = a * n - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    ok = (n >= 3) & (np.abs(det) > 1e-9)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-        D = (c00 * r0 + c01 * r1 + c02 * r2) * inv
-        E = (c01 * r0 + c11 * r1 + c12 * r2) * inv
-        F = (c02 * r0 + c12 * r1 + c22 * r2) * inv
-        cx, cy = -D / 2, -E / 2
-        radii = np.sqrt(cx ** 2 + cy ** 2 - F)
-    centres = np.empty((len(cx), 2))
-    centres[:, 0], centres[:, 1] = cx + mean[0], cy + mean[1]
-    return centres, radii
-
-
-def _solve_one(s, mx: float, my: float):
-    """:func:`refine_circles`' solve for one hypothesis (``s`` its 9 sums) on Python floats:
-    the same IEEE operations in the same order as the array code (bitwise the same result),
-    without the cost of some 40 NumPy calls on length-1 arrays.  Returns (x, y, radius), or
-    None when the circle is degenerate or not finite (the array code handles those)."""
-    a, b, c, d, e, n, s6, s7, s8 = s
-    r0, r1, r2 = -s6, -s7, -s8
-    c00, c01, c02 = d * n - e * e, c * e - b * n, b * e - c * d
-    c11, c12, c22 = a * n - c * c, b * c - a * e, a * d - b * b
-    det = a * c00 + b * c01 + c * c02
-    if not (n >= 3 and abs(det) > 1e-9):
-        return None
-    inv = 1.0 / det
-    D = (c00 * r0 + c01 * r1 + c02 * r2) * inv
-    E = (c01 * r0 + c11 * r1 + c12 * r2) * inv
-    F = (c02 * r0 + c12 * r1 + c22 * r2) * inv
-    cx, cy = -D / 2, -E / 2
-    q = cx * cx + cy * cy - F
-    if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(q) and q >= 0):
-        return None
-    return cx + mx, cy + my, math.sqrt(q)
+    # the sums by NumPy's matrix product (BLAS), the solve compiled: the solve's loop keeps the
+    # array code's operation order, the product's summation order is BLAS's own
+    s = np.asarray(weights, float) @ feats  # (H, 9): Σx², Σxy, Σx, Σy², Σy, n, Σxz, Σyz, Σz
+    return kernels.solve_circles(s, float(mean[0]), float(mean[1]))
 
 
 def _ring_samples(n_angles: int = 12, rings=(0.35, 0.65, 0.88)) -> np.ndarray:
@@ -171,18 +120,10 @@ _RING_X, _RING_Y = _RING[:, 0].copy(), _RING[:, 1].copy()
 
 
 def disc_fill(mask: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Share of sample points inside each disc that fall on non-zero ``mask`` pixels (H,)."""
-    # x and y of the (H, S) samples apart: fewer strided passes than one (H, S, 2) array
-    px = centres[:, :1] + radii[:, None] * _RING_X
-    py = centres[:, 1:] + radii[:, None] * _RING_Y
-    h, w = mask.shape
-    xi = np.minimum(np.maximum(np.rint(px).astype(int), 0), w - 1)
-    yi = np.minimum(np.maximum(np.rint(py).astype(int), 0), h - 1)
-    inside_image = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-    hit = mask[yi, xi] > 0
-    # samples off the image are unknown, not background: leave them out of the share
-    n = np.maximum(inside_image.sum(1), 1)
-    return (hit & inside_image).sum(1) / n
+    """Share of sample points inside each disc that fall on non-zero ``mask`` pixels (H,).
+
+    Samples off the image are unknown, not background: they are left out of the share."""
+    return kernels.disc_fill(mask, np.ascontiguousarray(centres, float), np.asarray(radii, float), _RING_X, _RING_Y)
 
 
 def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
@@ -243,31 +184,17 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
         return p32[:, 0].copy(), p32[:, 1].copy()
 
     def inlier_matrix(xy32, use, c, r, loose):
-        # this (hypotheses × points) matrix is the detector's main cost: float32, and squared
-        # distances against the ring's squared bounds (no square root per entry); the
-        # operations run in place to spare temporaries
-        c32 = c.astype(np.float32)
-        dx = xy32[0][None, :] - c32[:, 0, None]
-        dy = xy32[1][None, :] - c32[:, 1, None]
-        dx *= dx
-        dy *= dy
-        d2 = dx
-        d2 += dy
-        tol = np.maximum(tol_min_px, tol_frac * r) * loose
-        lo = np.maximum(r - tol, 0.0) ** 2
-        hi = (r + tol) ** 2
-        inl = d2 >= lo[:, None].astype(np.float32)
-        inl &= d2 <= hi[:, None].astype(np.float32)
-        inl &= use[None, :]
-        return inl
+        # the (hypotheses × points) matrix: squared float32 distances against the ring's squared
+        # bounds (no square root per entry)
+        return kernels.inlier_matrix(xy32[0], xy32[1], use, c, r, tol_min_px, tol_frac, loose)
 
     xy32 = as_float32_columns(contour)
+    usable = np.ascontiguousarray(usable)
     feats = circle_features(contour)  # the same points in both rounds
 
     # two rounds of refinement: loose inliers, then normal ones
     for loose in (2.0, 1.0):
-        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose).astype(float),
-                                        feats)
+        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose), feats)
         ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
         centres, radii = centres[ok], radii[ok]
         if len(radii) == 0:
@@ -278,33 +205,17 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     if len(radii) == 0:
         return []
     inl = inlier_matrix(xy32, usable, centres, radii, 1.0)
+    # ranked by the share of each circle's outline still unexplained: a cluster's outer hull is
+    # a big circle with many inliers but little coverage, a true fruit the reverse
     expected = 2 * np.pi * radii / spacing
-    explained = np.zeros(M, bool)
-    alive = np.ones(len(radii), bool)
-    chosen: list[int] = []
-    while alive.any() and len(chosen) < max_fruits:
-        # rank by the share of each circle's outline still unexplained: a cluster's outer hull
-        # is a big circle with many inliers but little coverage, a true fruit the reverse
-        score = np.where(alive, np.count_nonzero(inl & ~explained, axis=1) / expected, -1.0)
-        best = int(np.argmax(score))
-        if score[best] < min_coverage:
-            break
-        chosen.append(best)
-        explained |= inl[best]
-        # hypotheses centred inside the accepted fruit describe the same fruit
-        dist = np.hypot(*(centres - centres[best]).T)
-        near = dist < 0.6 * np.maximum(radii, radii[best])
-        # smaller circles centred inside it are highlights, shadow edges or notches of it
-        inside = (dist < 0.9 * radii[best]) & (radii < radii[best])
-        alive &= ~(near | inside)
-        alive[best] = False
+    chosen = [int(h) for h in kernels.select_circles(inl, centres, radii, expected, min_coverage, max_fruits)]
     # a circle accepted early may turn out to sit inside a bigger one accepted later
     chosen = [h for h in chosen if not any(
         radii[g] > radii[h] and np.hypot(*(centres[h] - centres[g])) < 0.9 * radii[g] for g in chosen)]
     arcs: list[Arc] = []
     if chosen:
         c, r = centres[chosen], radii[chosen]
-        full_inl = inlier_matrix(as_float32_columns(full), full_usable, c, r, 1.0)
+        full_inl = inlier_matrix(as_float32_columns(full), np.ascontiguousarray(full_usable), c, r, 1.0)
         full_expected = 2 * np.pi * r / CONTOUR_SPACING_PX
         for j, h in enumerate(chosen):
             members = np.flatnonzero(full_inl[j])

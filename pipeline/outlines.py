@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from .ellipse import (ellipse_distance, fit_ellipse_direct, frame_coverage, frame_distance, frame_of_columns,
+from . import kernels
+from .ellipse import (ANGLE_BINS, ellipse_distance, fit_ellipse_direct, frame_coverage, frame_distance, frame_of_columns,
                       inside_ellipse, ramanujan_perimeter)
 from .highlights import HighlightConfig
 from .observation import Detection
@@ -175,9 +176,10 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
 
         def refit(tol_frac, centre, axes, angle):
             """Fitzgibbon on the owned points near the current shape, or None."""
-            u, v = frame_of_columns(own_x, own_y, centre, angle)  # rotated once for both tests
-            sel = np.abs(frame_distance(u, v, axes)) <= max(1.2 * k, tol_frac * axes[0])
-            if np.count_nonzero(sel) < 8 or frame_coverage(u[sel], v[sel], axes) < 0.4:
+            sel, n_sel, coverage = kernels.near_ellipse(
+                own_x, own_y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0], axes[1],
+                max(1.2 * k, tol_frac * axes[0]), ANGLE_BINS)
+            if n_sel < 8 or coverage < 0.4:
                 return None, sel
             fit = fit_ellipse_direct(own32[sel])
             if fit is None:
