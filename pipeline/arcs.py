@@ -159,63 +159,20 @@ def extract_arcs(contour: np.ndarray, usable: np.ndarray, mask: np.ndarray,
     thin = max(1, len(contour) // 160)
     contour, usable = contour[::thin], usable[::thin]
     spacing = CONTOUR_SPACING_PX * thin
-    M = len(contour)
-    # shoelace area; the shifted columns are np.roll(·, 1), built directly (np.roll is slow on
-    # short arrays)
-    x, y = contour[:, 0], contour[:, 1]
-    area = 0.5 * abs(np.dot(x, np.concatenate((y[-1:], y[:-1]))) - np.dot(y, np.concatenate((x[-1:], x[:-1]))))
-    size = max(np.sqrt(area / np.pi), 3.0)
-    idx = np.arange(0, M, max(1, step // thin))
-    p1s, p2s, p3s = [], [], []
-    for frac in spans:
-        k = min(max(round(frac * size / spacing), 2), M // 3)
-        p1s.append(contour[(idx - k) % M])
-        p2s.append(contour[idx])
-        p3s.append(contour[(idx + k) % M])
-    centres, radii = circles_through(np.concatenate(p1s), np.concatenate(p2s), np.concatenate(p3s))
-    ok = np.isfinite(radii) & (radii >= 0.7 * r_lo) & (radii <= 1.3 * r_hi)
-    centres, radii = centres[ok], radii[ok]
-    if len(radii) == 0:
-        return []
-
-    def as_float32_columns(pts):
-        # the points' x and y as contiguous float32 arrays, made once per contour
-        p32 = pts.astype(np.float32)
-        return p32[:, 0].copy(), p32[:, 1].copy()
-
-    def inlier_matrix(xy32, use, c, r, loose):
-        # the (hypotheses × points) matrix: squared float32 distances against the ring's squared
-        # bounds (no square root per entry)
-        return kernels.inlier_matrix(xy32[0], xy32[1], use, c, r, tol_min_px, tol_frac, loose)
-
-    xy32 = as_float32_columns(contour)
-    usable = np.ascontiguousarray(usable)
-    feats = circle_features(contour)  # the same points in both rounds
-
-    # two rounds of refinement: loose inliers, then normal ones
-    for loose in (2.0, 1.0):
-        centres, radii = refine_circles(contour, inlier_matrix(xy32, usable, centres, radii, loose), feats)
-        ok = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
-        centres, radii = centres[ok], radii[ok]
-        if len(radii) == 0:
-            return []
-    fill = disc_fill(mask, centres, radii)
-    ok = fill >= min_fill
-    centres, radii, fill = centres[ok], radii[ok], fill[ok]
-    if len(radii) == 0:
-        return []
-    inl = inlier_matrix(xy32, usable, centres, radii, 1.0)
-    # ranked by the share of each circle's outline still unexplained: a cluster's outer hull is
-    # a big circle with many inliers but little coverage, a true fruit the reverse
-    expected = 2 * np.pi * radii / spacing
-    chosen = [int(h) for h in kernels.select_circles(inl, centres, radii, expected, min_coverage, max_fruits)]
+    centres, radii, fill, chosen = kernels.arc_circles(
+        np.ascontiguousarray(contour, float), np.ascontiguousarray(usable), mask, float(r_lo), float(r_hi),
+        spacing, np.asarray(spans, float), max(1, step // thin), tol_min_px, tol_frac, min_fill, min_coverage,
+        max_fruits, _RING_X, _RING_Y)
+    chosen = [int(h) for h in chosen]
     # a circle accepted early may turn out to sit inside a bigger one accepted later
     chosen = [h for h in chosen if not any(
         radii[g] > radii[h] and np.hypot(*(centres[h] - centres[g])) < 0.9 * radii[g] for g in chosen)]
     arcs: list[Arc] = []
     if chosen:
         c, r = centres[chosen], radii[chosen]
-        full_inl = inlier_matrix(as_float32_columns(full), np.ascontiguousarray(full_usable), c, r, 1.0)
+        full32 = full.astype(np.float32)
+        full_inl = kernels.inlier_matrix(full32[:, 0].copy(), full32[:, 1].copy(), np.ascontiguousarray(full_usable),
+                                         c, r, tol_min_px, tol_frac, 1.0)
         full_expected = 2 * np.pi * r / CONTOUR_SPACING_PX
         for j, h in enumerate(chosen):
             members = np.flatnonzero(full_inl[j])

@@ -8,10 +8,18 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import re
 import sys
 
 from .errors import CitrusmapError
+
+# NumPy's and SciPy's OpenBLAS start a thread per core and keep them spinning between calls.
+# The pipeline's matrix products are small (circle hypotheses × contour points), so those threads
+# only take cores from OpenCV, GTSAM and the --jobs workers: a 16-view canopy map took 3.9–4.4 s
+# with them and 3.2–3.8 s without (docs/benchmarks.md).  Set before anything imports NumPy, and
+# inherited by the worker processes; a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # (subcommand, module) in the order a user meets them.
 COMMANDS = [

@@ -172,3 +172,87 @@ def near_ellipse(x, y, cx, cy, cos_a, sin_a, a0, a1, tol_px, n_bins):
             t = np.arctan2(v / a1, u / a0)
             hit[int(np.floor((t + np.pi) / (2 * np.pi) * n_bins)) % n_bins] = True
     return sel, count, np.count_nonzero(hit) / n_bins
+
+
+@_jit
+def arc_circles(contour, usable, mask, r_lo, r_hi, spacing, spans, stride, tol_min_px, tol_frac, min_fill,
+                min_coverage, max_fruits, ring_x, ring_y):
+    """The circles of a (thinned) blob outline, steps 1–3 of :func:`pipeline.arcs.extract_arcs`.
+
+    Hypotheses through contour points ``stride`` apart and their neighbours at each arc span (a
+    share of the blob's size), kept within 0.7–1.3 of the radius range; two Kåsa refinements on
+    their loose, then normal inlier rings, kept within the radius range; kept if their disc is
+    at least ``min_fill`` fruit pixels; then the sequential selection (:func:`select_circles`).
+
+    Returns (centres (H, 2), radii (H,), fill (H,), indices of the accepted circles among them).
+    """
+    n_m = len(contour)
+    x, y = contour[:, 0].copy(), contour[:, 1].copy()
+    # shoelace area with the columns shifted by one (np.roll(·, 1))
+    y_prev, x_prev = np.empty(n_m), np.empty(n_m)
+    y_prev[0], x_prev[0] = y[n_m - 1], x[n_m - 1]
+    y_prev[1:], x_prev[1:] = y[:n_m - 1], x[:n_m - 1]
+    area = 0.5 * abs(np.dot(x, y_prev) - np.dot(y, x_prev))
+    size = max(np.sqrt(area / np.pi), 3.0)
+    starts = np.arange(0, n_m, stride)
+    n_s = len(starts)
+    p1 = np.empty((len(spans) * n_s, 2))
+    p2 = np.empty((len(spans) * n_s, 2))
+    p3 = np.empty((len(spans) * n_s, 2))
+    for j in range(len(spans)):
+        k = min(max(int(np.rint(spans[j] * size / spacing)), 2), n_m // 3)  # round half to even
+        for i in range(n_s):
+            p1[j * n_s + i] = contour[(starts[i] - k) % n_m]
+            p2[j * n_s + i] = contour[starts[i]]
+            p3[j * n_s + i] = contour[(starts[i] + k) % n_m]
+    centres, radii = circles_through(p1[:, 0].copy(), p1[:, 1].copy(), p2[:, 0].copy(), p2[:, 1].copy(),
+                                     p3[:, 0].copy(), p3[:, 1].copy())
+    keep = np.isfinite(radii) & (radii >= 0.7 * r_lo) & (radii <= 1.3 * r_hi)
+    centres, radii = centres[keep], radii[keep]
+    empty = (np.empty((0, 2)), np.empty(0), np.empty(0), np.empty(0, np.int64))
+    if len(radii) == 0:
+        return empty
+    x32, y32 = x.astype(np.float32), y.astype(np.float32)
+    # the circle features of :func:`pipeline.arcs.circle_features`, on coordinates centred on
+    # the mean (the mean summed in order, as NumPy's reduction over the first axis)
+    mx, my = 0.0, 0.0
+    for i in range(n_m):
+        mx += x[i]
+        my += y[i]
+    mx, my = mx / n_m, my / n_m
+    feats = np.empty((n_m, 9))
+    for i in range(n_m):
+        u, v = x[i] - mx, y[i] - my
+        z = u * u + v * v
+        feats[i, 0], feats[i, 1], feats[i, 2] = u * u, u * v, u
+        feats[i, 3], feats[i, 4], feats[i, 5] = v * v, v, 1.0
+        feats[i, 6], feats[i, 7], feats[i, 8] = u * z, v * z, z
+    for loose in (2.0, 1.0):
+        weights = inlier_matrix(x32, y32, usable, centres, radii, tol_min_px, tol_frac, loose).astype(np.float64)
+        centres, radii = solve_circles(weights @ feats, mx, my)  # BLAS, as NumPy's matrix product
+        keep = np.isfinite(radii) & (radii >= r_lo) & (radii <= r_hi)
+        centres, radii = centres[keep], radii[keep]
+        if len(radii) == 0:
+            return empty
+    fill = disc_fill(mask, centres, radii, ring_x, ring_y)
+    keep = fill >= min_fill
+    centres, radii, fill = centres[keep], radii[keep], fill[keep]
+    if len(radii) == 0:
+        return empty
+    inl = inlier_matrix(x32, y32, usable, centres, radii, tol_min_px, tol_frac, 1.0)
+    expected = 2 * np.pi * radii / spacing
+    return centres, radii, fill, select_circles(inl, centres, radii, expected, min_coverage, max_fruits)
+
+
+@_jit
+def nearest_circle(x, y, centres, radii):
+    """(N,) index of the circle each point (x, y) lies closest to, relative to its radius
+    (|distance to the centre − r| / r; the first of equals)."""
+    owner = np.zeros(len(x), np.int64)
+    for i in range(len(x)):
+        best = np.inf
+        for j in range(len(radii)):
+            rel = abs(np.hypot(x[i] - centres[j, 0], y[i] - centres[j, 1]) - radii[j]) / radii[j]
+            if rel < best:
+                best, owner[i] = rel, j
+    return owner

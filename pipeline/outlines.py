@@ -150,8 +150,8 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     # every contour point belongs to the arc whose circle it lies closest to (relative);
     # an arc then grows over its points with a tolerance loose enough for ellipses
     px, py = pts[:, 0].copy(), pts[:, 1].copy()  # contiguous columns, once for all arcs
-    rel = np.stack([np.abs(np.hypot(px - a.centre[0], py - a.centre[1]) - a.radius) / a.radius for a in arcs])
-    owner = np.argmin(rel, axis=0)
+    owner = kernels.nearest_circle(px, py, np.array([a.centre for a in arcs], float),
+                                   np.array([a.radius for a in arcs], float))
     raw_all = _to_input(pts, px_scale)
     ideal_all = camera.undistort_pixels(raw_all) if undistort else raw_all
     for j, arc in enumerate(arcs):
@@ -219,11 +219,14 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
             continue
         quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))
-        raw_c = camera.project(camera.rays(centre[None]), distort=True)[0] if undistort else centre.copy()
         detections.append(Detection(
             centroid=centre, semi_axes=axes, angle=float(angle), perimeter=ramanujan_perimeter(*axes),
             area=float(arc.fill * np.pi * axes[0] * axes[1]), quality=quality, visible_fraction=visible,
-            fit_residual=residual, raw_centroid=raw_c, boundary=ideal, camera=camera_name))
+            fit_residual=residual, raw_centroid=centre.copy(), boundary=ideal, camera=camera_name))
+    if undistort and detections:  # the raw centroids, all of the contour's at once (point by point the same)
+        raw = camera.project(camera.rays(np.array([d.centroid for d in detections])), distort=True)
+        for det, raw_c in zip(detections, raw):
+            det.raw_centroid = raw_c.copy()
     return detections
 
 

@@ -27,8 +27,12 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+# one core means one BLAS thread too: NumPy's OpenBLAS would otherwise keep a thread spinning on
+# the other core between its small matrix products (the citrusmap command sets the same)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -46,6 +50,11 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
+
+
+def numba_version() -> str:
+    import numba
+    return numba.__version__
 
 
 def python_loop_seconds(n: int = 3_000_000) -> float:
@@ -212,7 +221,7 @@ def main(argv=None) -> int:
     med = statistics.median(times)
     p90 = times[int(0.9 * (len(times) - 1))]
     remap_med = statistics.median(remap_times)
-    machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, NumPy {np.__version__}, 1 thread"
+    machine = f"{platform.platform()}, Python {platform.python_version()}, CPU: {cpu_model()}, OpenCV {cv2.__version__}, NumPy {np.__version__}, Numba {numba_version()}, 1 thread (OpenCV), OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}"
     lines = [
         f"scenario {args.scenario} (seed {args.seed}), {len(pairs)} pairs × {args.repeat} passes, "
         f"{np.mean(n_dets):.1f} detections (both images) and {np.mean(n_obs):.1f} observations per pair, "
