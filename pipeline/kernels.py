@@ -149,15 +149,17 @@ def select_circles(inl, centres, radii, expected, min_coverage, max_fruits):
 
 
 @_jit
-def near_ellipse(x, y, cx, cy, cos_a, sin_a, a0, a1, tol_px, n_bins):
+def near_ellipse(x, y, cx, cy, cos_a, sin_a, a0, a1, tol_px, n_bins, cover_a0, cover_a1):
     """The points (x, y) (N,) within ``tol_px`` of the ellipse (centre (cx, cy), major axis at
     the angle whose cosine and sine are given, semi-axes a0 ≥ a1), by the radial distance of
     :func:`pipeline.ellipse.frame_distance`, and the share of the ``n_bins`` bins of the ellipse
-    parameter that they reach (:func:`pipeline.ellipse.frame_coverage`).
+    parameter that they reach (:func:`pipeline.ellipse.frame_coverage`), that parameter taken on
+    the semi-axes (cover_a0, cover_a1).
 
-    Returns (selected (N,) bool, how many, their coverage in [0, 1])."""
+    Returns (selected (N,) bool, how many, their coverage in [0, 1], their distances (n,))."""
     n = len(x)
     sel = np.zeros(n, np.bool_)
+    dist = np.empty(n)
     hit = np.zeros(n_bins, np.bool_)
     count = 0
     for i in range(n):
@@ -166,12 +168,36 @@ def near_ellipse(x, y, cx, cy, cos_a, sin_a, a0, a1, tol_px, n_bins):
         v = -px * sin_a + py * cos_a
         rho = np.sqrt((u / a0) ** 2 + (v / a1) ** 2)
         r_on = np.hypot(u, v) / rho if rho > 1e-9 else a1
-        if abs((rho - 1.0) * r_on) <= tol_px:
+        d = (rho - 1.0) * r_on
+        if abs(d) <= tol_px:
             sel[i] = True
+            dist[count] = d
             count += 1
-            t = np.arctan2(v / a1, u / a0)
+            t = np.arctan2(v / cover_a1, u / cover_a0)
             hit[int(np.floor((t + np.pi) / (2 * np.pi) * n_bins)) % n_bins] = True
-    return sel, count, np.count_nonzero(hit) / n_bins
+    return sel, count, np.count_nonzero(hit) / n_bins, dist[:count]
+
+
+@_jit
+def kasa_circle(points):
+    """:func:`pipeline.arcs.refine_circles` of all of ``points`` (N, 2): (centre (2,), radius),
+    NaN when degenerate.  The mean summed in order, as NumPy's reduction over the first axis; the
+    sums by BLAS, as NumPy's matrix product."""
+    n = len(points)
+    mx, my = 0.0, 0.0
+    for i in range(n):
+        mx += points[i, 0]
+        my += points[i, 1]
+    mx, my = mx / n, my / n
+    feats = np.empty((n, 9))
+    for i in range(n):
+        u, v = points[i, 0] - mx, points[i, 1] - my
+        z = u * u + v * v
+        feats[i, 0], feats[i, 1], feats[i, 2] = u * u, u * v, u
+        feats[i, 3], feats[i, 4], feats[i, 5] = v * v, v, 1.0
+        feats[i, 6], feats[i, 7], feats[i, 8] = u * z, v * z, z
+    centres, radii = solve_circles(np.ones((1, n)) @ feats, mx, my)
+    return centres[0], radii[0]
 
 
 @_jit

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from . import kernels
-from .ellipse import (ANGLE_BINS, ellipse_distance, fit_ellipse_direct, frame_coverage, frame_distance, frame_of_columns,
+from .ellipse import (ANGLE_BINS, ellipse_distance, fit_ellipse_direct,
                       inside_ellipse, ramanujan_perimeter)
 from .highlights import HighlightConfig
 from .observation import Detection
@@ -132,7 +132,7 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
     """Detections from one ordered contour (M, 2) (processing pixels) whose ``usable`` points
     may be fruit silhouette: arcs, then one ellipse grown from each arc (with ``near_px``
     (u, v, r), only the arcs whose circle centre lies within r of (u, v), plus half their radius)."""
-    from .arcs import extract_arcs, refine_circles
+    from .arcs import extract_arcs
 
     sx, sy = px_scale
     k = 0.5 * (sx + sy)
@@ -158,12 +158,11 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         if near_px is not None and np.hypot(arc.centre[0] - near_px[0], arc.centre[1] - near_px[1]) > (
                 near_px[2] + 0.5 * arc.radius):
             continue  # not the fruit looked for (its points still belong to it, above)
-        ideal = ideal_all[arc.inliers]
-        circle_c, circle_r = refine_circles(ideal, np.ones((1, len(ideal))))
-        if not np.isfinite(circle_r[0]):
+        circle_c, circle_r = kernels.kasa_circle(ideal_all[arc.inliers])
+        if not np.isfinite(circle_r):
             continue
-        rc = float(circle_r[0])
-        centre, axes, angle = circle_c[0], np.array([rc, rc]), 0.0
+        rc = float(circle_r)
+        centre, axes, angle = circle_c, np.array([rc, rc]), 0.0
         # grow from the arc's circle to the ellipse of the fruit: refit on the points of
         # this arc's share of the outline within 0.1 a of the current shape until the set
         # stops changing (elongated fruit need a few rounds to reach their ends), then
@@ -176,16 +175,16 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
 
         def refit(tol_frac, centre, axes, angle):
             """Fitzgibbon on the owned points near the current shape, or None."""
-            sel, n_sel, coverage = kernels.near_ellipse(
+            sel, n_sel, coverage, _ = kernels.near_ellipse(
                 own_x, own_y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0], axes[1],
-                max(1.2 * k, tol_frac * axes[0]), ANGLE_BINS)
+                max(1.2 * k, tol_frac * axes[0]), ANGLE_BINS, axes[0], axes[1])
             if n_sel < 8 or coverage < 0.4:
                 return None, sel
             fit = fit_ellipse_direct(own32[sel])
             if fit is None:
                 return None, sel
             c_e, a_e, _ = fit
-            ok = (np.hypot(*(c_e - circle_c[0])) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
+            ok = (np.hypot(*(c_e - circle_c)) < 0.6 * rc and 0.6 * rc <= a_e[1] <= a_e[0] <= 2.0 * rc
                   and a_e[0] / a_e[1] <= config.max_aspect)
             return (fit if ok else None), sel
 
@@ -204,18 +203,17 @@ def _contour_detections(pts, usable, mask, px_scale, radius_range, camera, undis
         fit, _ = refit(0.04, centre, axes, angle)
         if fit is not None:
             centre, axes, angle = fit
-        # the final shape's distances and rotated points serve the selection, the residual and
-        # the coverage alike
-        u, v = frame_of_columns(own_x, own_y, centre, angle)
-        d = frame_distance(u, v, axes)
-        keep = np.abs(d) <= max(1.2 * k, 0.04 * axes[0])
-        ideal = own[keep]
-        if len(ideal) < 5:
+        # the final shape's points: the residual on their distances, the visible share on the
+        # outline moved out by the boundary offset
+        grown = axes + BOUNDARY_OFFSET_PX * k
+        keep, n_keep, visible, d = kernels.near_ellipse(
+            own_x, own_y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0], axes[1],
+            max(1.2 * k, 0.04 * axes[0]), ANGLE_BINS, grown[0], grown[1])
+        if n_keep < 5:
             continue
-        d = d[keep]
+        ideal = own[keep]
         residual = float(np.sqrt(np.mean(d ** 2)))
-        axes = axes + BOUNDARY_OFFSET_PX * k
-        visible = frame_coverage(u[keep], v[keep], axes)
+        axes = grown
         if axes[0] / axes[1] > config.max_aspect or axes[0] < config.min_major_frac * r_min * k:
             continue
         quality = float(np.clip(visible * np.exp(-max(0.0, residual - 0.5 * k) / max(k, 0.05 * axes[1])), 0, 1))

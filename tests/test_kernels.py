@@ -132,9 +132,25 @@ def test_near_ellipse_equals_the_frame_functions():
     x[:40], y[:40] = 200 + rng.normal(0, 5, 40), 150 + rng.normal(0, 5, 40)  # interior points
     centre, axes, angle = np.array([200.5, 149.0]), np.array([40.0, 30.0]), 0.4
     u, v = frame_of_columns(x, y, centre, angle)
-    want = np.abs(frame_distance(u, v, axes)) <= 2.5
-    sel, n, cov = kernels.near_ellipse(x, y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0], axes[1],
-                                       2.5, ANGLE_BINS)
+    d = frame_distance(u, v, axes)
+    want = np.abs(d) <= 2.5
+    sel, n, cov, dist = kernels.near_ellipse(x, y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0],
+                                             axes[1], 2.5, ANGLE_BINS, axes[0], axes[1])
     np.testing.assert_array_equal(sel, want)
+    np.testing.assert_array_equal(dist, d[want])
     assert n == np.count_nonzero(want) and 0 < n < 300
     assert cov == frame_coverage(u[want], v[want], axes)
+    # the coverage on other semi-axes (the detection's outline moved out by the boundary offset)
+    _, _, cov_out, _ = kernels.near_ellipse(x, y, centre[0], centre[1], np.cos(angle), np.sin(angle), axes[0],
+                                            axes[1], 2.5, ANGLE_BINS, axes[0] + 0.5, axes[1] + 0.5)
+    assert cov_out == frame_coverage(u[want], v[want], axes + 0.5)
+
+
+def test_kasa_circle_equals_refine_circles(outline):
+    from pipeline.arcs import refine_circles
+
+    pts = outline[0]
+    c, r = kernels.kasa_circle(pts)
+    want_c, want_r = refine_circles(pts, np.ones((1, len(pts))))
+    assert r == want_r[0] and np.array_equal(c, want_c[0])
+    assert abs(r - 28) < 3
