@@ -73,6 +73,8 @@ class DemoConfig:
     method : perception method (see ``pipeline.perceive.METHODS``).
     dense : dense-stereo estimates for left detections without a stereo match
         (``PerceptionConfig.dense``, :mod:`pipeline.dense`), as ``citrusmap map`` makes them.
+    mask_edges : stereo estimates for left detections without a right match from the right
+        image's fruit mask (``PerceptionConfig.mask_edges``), as ``citrusmap map`` makes them.
     neighbour_radius_m : fruit within this distance of a picked one move when it is picked …
     displacement_m : … by a random offset of this length range (metres).
     view_distance_m : distance of the verification viewpoint from the picked fruit (None: that of
@@ -109,6 +111,7 @@ class DemoConfig:
     scale: float = 1.0
     fruit_size: tuple[float, float] | None = None
     method: str = "best"  # stereo where a fruit is matched in both images, else statistical (as `citrusmap map`)
+    mask_edges: bool = True  # a left detection without a right match: its outline against the right mask first
     dense: bool = True  # … or first the dense stereo depth of its pixels (pipeline.dense)
     neighbour_radius_m: float = 0.15
     displacement_m: tuple[float, float] = (0.01, 0.03)

@@ -252,7 +252,8 @@ class DemoRun:
         self.model = model_for_session(self.session_dir, self.config.detector)
         self.session = load_session(self.session_dir)
         self.pconf = for_session(PerceptionConfig(method=self.config.method, keep_masks=True,
-                                                  dense=self.config.dense), self.session)
+                                                  dense=self.config.dense, mask_edges=self.config.mask_edges),
+                                 self.session)
         # fusion's radii follow the session's fruit size, as in `citrusmap map`
         self.mapper_config = for_fruit_size(MapperConfig(), self.session.fruit_mean_semi_axis_m)
         self.mapper = Mapper(store, self.session.rig, session="demo", config=self.mapper_config)

@@ -202,3 +202,144 @@ def silhouette_edge_disparity(det_left: Detection, det_right: Detection, rect: R
     """
     edges = shared_edges(det_left, det_right, rect, min_points)
     return None if edges is None else edge_disparity(edges, rect, near, radius_m, min_points)
+
+
+# --- a left detection against the right image's fruit mask (no right detection needed) --------
+
+@dataclass(frozen=True)
+class MaskLimbs:
+    """The fruit mask of the right image, rectified, cut into its two kinds of silhouette edge.
+
+    Attributes
+    ----------
+    left_limb, right_limb : (H, W) bool, rectified right pixels: the first fruit pixel of a run
+        along a row (background on its left) and the last (background on its right).
+    """
+
+    left_limb: np.ndarray
+    right_limb: np.ndarray
+
+
+def mask_limbs(mask_right: np.ndarray, rect: Rectification) -> MaskLimbs:
+    """:class:`MaskLimbs` of the right image's fruit mask (H, W) uint8, raw pixels at the
+    calibration's size (nearest-neighbour rectification, so the runs keep whole pixels)."""
+    import cv2
+
+    mx, my = rect.maps("right")
+    m = cv2.remap(np.ascontiguousarray(mask_right), mx, my, cv2.INTER_NEAREST) > 0
+    left_limb, right_limb = m.copy(), m.copy()
+    left_limb[:, 1:] &= ~m[:, :-1]
+    left_limb[:, 0] = False  # the image's edge is no silhouette
+    right_limb[:, :-1] &= ~m[:, 1:]
+    right_limb[:, -1] = False
+    return MaskLimbs(left_limb, right_limb)
+
+
+def mask_edge_pairs(det_left: Detection, limbs: MaskLimbs, rect: Rectification, disparity_range: tuple[float, float],
+                    radius_m: float = 0.0, *, step_px: float = 0.5, reach_px: float = 1.0, separation_px: float = 3.0):
+    """The left detection's silhouette points paired with the right mask's limbs at the disparity
+    where most of them find one, searched over ``disparity_range`` (rectified pixels, the
+    principal points' offset excluded).
+
+    Each side's outline points (left limb, right limb; away from the top and bottom as in
+    :func:`shared_edges`) are shifted by each candidate disparity, and by what a sphere of
+    ``radius_m`` on the left centre's ray at that disparity gives on their row and side
+    (:func:`sphere_row_offsets`: an off-axis fruit's two silhouettes differ in width, so at one
+    shift only one side would pair), and counted where a right limb of the same side lies within
+    ``reach_px`` on the same row.  The best candidate must win clearly: ``runner_up`` is the best
+    count more than ``separation_px`` away from it.
+
+    Returns (:class:`SharedEdges` of the pairs at the best disparity, uncorrected as those of
+    :func:`shared_edges`; the share of the outline points paired there; runner_up / best count),
+    or None when nothing pairs.
+    """
+    lo, hi = disparity_range
+    if not hi > lo or len(det_left.boundary) < 8:
+        return None
+    pts, centre = _rectified(det_left, rect, "left")
+    sides = _sides(pts, centre, float(det_left.semi_axes[1]))
+    n_pts = sum(len(s) for s in sides)
+    if n_pts < 8:
+        return None
+    offset = float(rect.P1[0, 2] - rect.P2[0, 2])
+    h, w = limbs.left_limb.shape
+    candidates = np.arange(lo, hi + step_px, step_px)
+    shift = _sphere_shifts(sides, centre, candidates, rect, offset, radius_m)
+    reach = int(np.ceil(reach_px))
+    counts = np.zeros(len(candidates), int)
+    found = []
+    for side, side_shift, limb in zip(sides, shift, (limbs.left_limb, limbs.right_limb)):
+        rows = np.round(side[:, 1]).astype(int)
+        ok_rows = (rows >= 0) & (rows < h)
+        side, rows, side_shift = side[ok_rows], rows[ok_rows], side_shift[:, ok_rows]
+        # (candidates, points): the right column each point would have; a limb within reach
+        cols = side[None, :, 0] - offset - candidates[:, None] - side_shift
+        hit = np.zeros(cols.shape, bool)
+        for dc in range(-reach, reach + 1):
+            c = np.round(cols).astype(int) + dc
+            inside = (c >= 0) & (c < w)
+            hit[inside] |= limb[np.broadcast_to(rows, c.shape)[inside], c[inside]]
+        counts += hit.sum(1)
+        found.append((side, rows, cols, limb))
+    best = int(np.argmax(counts))
+    if counts[best] == 0:
+        return None
+    far = np.abs(candidates - candidates[best]) > separation_px
+    runner_up = float(counts[far].max() / counts[best]) if far.any() else 0.0
+    # the pairs at the best candidate: each point's nearest limb pixel of its side within reach
+    diffs, rows_out, sides_out = [], [], []
+    for sign, (side, rows, cols, limb) in zip((-1.0, 1.0), found):
+        base = cols[best]
+        best_off = np.full(len(side), np.inf)
+        for dc in range(-reach - 1, reach + 2):
+            c = np.round(base).astype(int) + dc
+            inside = (c >= 0) & (c < w)
+            on = np.zeros(len(side), bool)
+            on[inside] = limb[rows[inside], c[inside]]
+            gap = np.where(on, c - base, np.inf)
+            closer = np.abs(gap) < np.abs(best_off)
+            best_off[closer] = gap[closer]
+        ok = np.abs(best_off) <= reach_px + 0.5
+        # u_left − u_right − offset of the pairs, the right column that of the limb pixel
+        diffs.append(side[ok, 0] - offset - (base[ok] + best_off[ok]))
+        rows_out.append(side[ok, 1])
+        sides_out.append(np.full(int(ok.sum()), sign))
+    edges = SharedEdges(np.concatenate(diffs), np.concatenate(rows_out), np.concatenate(sides_out))
+    return edges, float(len(edges.differences) / n_pts), runner_up
+
+
+def _sphere_shifts(sides, centre, candidates, rect: Rectification, offset: float, radius_m: float,
+                   nodes: int = 6) -> list[np.ndarray]:
+    """Per side, (candidates, points) of :func:`sphere_row_offsets` for a sphere on the left
+    centre's ray at each candidate disparity; computed at ``nodes`` disparities across the range
+    (they change slowly with it), all at once, and taken from the nearest.  Zeros without a
+    radius."""
+    if radius_m <= 0.0:
+        return [np.zeros((len(candidates), len(s))) for s in sides]
+    at = np.linspace(candidates[0], candidates[-1], nodes)
+    nearest = np.abs(candidates[:, None] - at[None]).argmin(1)
+    X = rect.Q @ np.vstack([np.full(nodes, centre[0]), np.full(nodes, centre[1]), at + offset, np.ones(nodes)])
+    near = (X[:3] / X[3]).T  # (nodes, 3) sphere centres, rectified left frame
+    valid = near[:, 2] > radius_m
+    # each node's dual quadric, as pipeline.silhouette.ellipsoid_dual_quadric gives it for a sphere
+    Q = np.zeros((nodes, 4, 4))
+    Q[:, :3, :3] = radius_m ** 2 * np.eye(3) - near[:, :, None] * near[:, None, :]
+    Q[:, :3, 3] = Q[:, 3, :3] = -near
+    Q[:, 3, 3] = -1.0
+    P = np.stack([rect.P1, rect.P2])  # (2, 3, 4)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        C = np.linalg.inv(np.einsum("cij,kjl,cml->kcim", P, Q, P))  # (nodes, 2, 3, 3) silhouette conics
+        x = np.einsum("cij,kj->kci", P, np.hstack([near, np.ones((nodes, 1))]))
+        u = x[..., 0] / x[..., 2]  # (nodes, 2) the centre's column in each image
+    out = []
+    for side, sign in zip(sides, (-1.0, 1.0)):
+        rows = side[:, 1]
+        a = C[:, :, 0, 0][..., None]
+        b = C[:, :, 0, 1][..., None] * rows + C[:, :, 0, 2][..., None]
+        c = C[:, :, 1, 1][..., None] * rows ** 2 + 2.0 * C[:, :, 1, 2][..., None] * rows + C[:, :, 2, 2][..., None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cols = (-b + sign * np.sign(a) * np.sqrt(b * b - a * c)) / a  # (nodes, 2, points)
+            shift = (cols[:, 0] - cols[:, 1]) - (u[:, 0] - u[:, 1])[:, None]
+        shift[~valid] = 0.0
+        out.append(np.nan_to_num(shift, nan=0.0, posinf=0.0, neginf=0.0)[nearest])
+    return out

@@ -722,6 +722,86 @@ def _edge_estimate(det_left, det_right, rect: Rectification, p_guess, uv_left_re
                          stereo_px=stereo_px, stereo_sigma_px=stereo_sigma, stereo_rho=rho)
 
 
+@dataclass(frozen=True)
+class MaskEdgeConfig:
+    """When a left detection with no right match may take its disparity from the right image's
+    fruit mask (:func:`mask_edge_estimate`).
+
+    window : the disparities searched, as multiples of the detection's statistical disparity
+        (a partly hidden fruit's known-size range is long, so its disparity short: on simulated
+        canopy views the true one was 1.0–1.4 times it).
+    min_share : least share of the outline points that pair with a limb of the right mask.
+    max_runner_up : the best count more than 3 px from the winner, at most this share of it (0.5
+        let in wrong pairs with a neighbour's limbs on 13 simulated canopy sessions: 4 more false
+        map fruit; 0.3 none; docs/fusion.md).
+    size_gain : a σ term from the size disagreement Δ (pixels): the left fit's semi-major axis
+        minus the one the fruit's equatorial radius would have at the estimate's range.  These
+        left detections are those the matcher left alone, often because their fit is off, and a
+        fit Δ too large or too small has its centre off by about Δ: σ_u gets ``size_gain`` · Δ.
+    disparity_floor_px : the least disparity σ (the mask's limbs are whole pixels).
+        Without these two, 66–68 % of these estimates' errors were within 3σ on 27 simulated
+        canopy sessions; with 1.0 and 0.5 px, 89 % on the 19 they were chosen on and 86 % on the
+        other 8, the rest mostly pairs with another fruit's limbs (docs/fusion.md).
+    """
+
+    window: tuple[float, float] = (0.85, 1.6)
+    min_share: float = 0.3
+    max_runner_up: float = 0.3
+    size_gain: float = 1.0
+    disparity_floor_px: float = 0.5
+
+
+def mask_edge_estimate(det_left: Detection, limbs, rig: StereoRig, statistical_range_m: float,
+                       noise: NoiseModel = DEFAULT_NOISE, fruit: FruitModel = DEFAULT_FRUIT,
+                       config: MaskEdgeConfig = MaskEdgeConfig()) -> PointEstimate | None:
+    """A stereo estimate of a left detection that no right detection matched, from the right
+    image's fruit mask: its silhouette points are paired with the mask's limbs on the same rows
+    (:func:`pipeline.edge_disparity.mask_edge_pairs`), searched about the disparity its
+    ``statistical_range_m`` gives, and the median of those pairs, corrected for a sphere's
+    silhouettes, is the disparity (as :func:`_edge_estimate` does for a matched pair).
+
+    A leaf may hide a fruit from the right camera while the left one sees it half: the right
+    detector then finds no fruit there, but the part both cameras see is still fruit-coloured
+    on the right mask.  None when too few points pair, another disparity pairs nearly as many,
+    or the pairs disagree (``noise.edge_max_spread_px``)."""
+    from .edge_disparity import edge_disparity, mask_edge_pairs
+
+    rect = rectified_rig(rig)
+    d_stat = rect.fx * rect.baseline / statistical_range_m if statistical_range_m > 0 else 0.0
+    found = mask_edge_pairs(det_left, limbs, rect, (config.window[0] * d_stat, config.window[1] * d_stat),
+                            fruit.equatorial_radius)
+    if found is None:
+        return None
+    edges, share, runner_up = found
+    if share < config.min_share or runner_up > config.max_runner_up:
+        return None
+    ray_l = detection_cone(det_left, rig.left).axis
+    uvL = rays_to_rectified(ray_l, rect.R1, rect.P1)[0]
+    offset = float(rect.P1[0, 2] - rect.P2[0, 2])
+    disparity = float(np.median(edges.differences))
+    edge = None
+    for _ in range(2):  # the sphere correction from the point of the uncorrected, then the corrected disparity
+        near = rectified_point(np.array([uvL[0], uvL[0] - offset - disparity, uvL[1]]), rect)
+        edge = edge_disparity(edges, rect, near, fruit.equatorial_radius)
+        if edge is None or not edge.spread_px <= noise.edge_max_spread_px or edge.disparity_px <= 0.0:
+            return None
+        disparity = edge.disparity_px
+    stereo_px = np.array([uvL[0], uvL[0] - offset - edge.disparity_px, uvL[1]])
+    p = rect.R1.T @ rectified_point(stereo_px, rect)
+    # the left fit against the size the fruit would have at this range (MaskEdgeConfig)
+    major = float(det_left.semi_axes[0])
+    delta = abs(major - 0.5 * (rig.left.K[0, 0] + rig.left.K[1, 1]) * fruit.equatorial_radius / float(np.linalg.norm(p)))
+    sl = math.hypot(noise.centroid_sigma(det_left), config.size_gain * delta)
+    sv = math.hypot(noise.centroid_sigma(det_left), noise.row_base_px)
+    sigma_d = max(math.hypot(noise.edge_base_px, noise.edge_spread_gain * edge.spread_px), config.disparity_floor_px)
+    sigma_right = math.hypot(sl, sigma_d)
+    stereo_sigma = np.array([sl, sigma_right, sv])
+    rho = sl / sigma_right
+    cov = rect.R1.T @ rectified_covariance(stereo_px, stereo_sigma, rect, rho) @ rect.R1
+    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=float(sl),
+                         stereo_px=stereo_px, stereo_sigma_px=stereo_sigma, stereo_rho=rho)
+
+
 def size_disagreement_px(det_left: Detection, det_right: Detection, rig: StereoRig, p_left: np.ndarray) -> float:
     """How far apart, in pixels, the two silhouettes' sizes are once the different distances of
     the two cameras to the fruit at ``p_left`` (left frame, m) are allowed for.

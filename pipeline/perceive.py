@@ -57,6 +57,14 @@ class PerceptionConfig:
         ``--no-dense`` / ``DemoConfig.dense`` turn it off), ``citrusmap detect --dense`` writes
         such rows. Costs ≈ 80 ms a pair (half-scale SGBM; docs/benchmarks.md).
     dense_config : :class:`pipeline.dense.DenseConfig`.
+    mask_edges : on a stereo rig, a left detection that no right detection matched may still get
+        a stereo observation: its silhouette points paired with the right image's fruit mask on
+        the same rows (:func:`pipeline.estimate.mask_edge_estimate`), for the fruit a leaf hides
+        from the right camera more than from the left.  With ``method='best'`` it takes the
+        statistical one's place.  Off in the library and ``citrusmap detect`` (``--mask-edges``),
+        on in ``citrusmap map`` and the demo (``--no-mask-edges``), as ``dense`` is: docs/fusion.md,
+        "Left-only fruit against the right mask", has what it gains.
+    mask_edge_config : :class:`pipeline.estimate.MaskEdgeConfig`.
     max_size_ratio : a detection with a measured range (stereo, or dense) whose silhouette is
         more than this many times wider than the largest fruit of the size prior at that range
         loses all its observations: it is a clump of fruit under one ellipse, not one fruit
@@ -78,6 +86,8 @@ class PerceptionConfig:
     dense: bool = False
     dense_config: Any = None
     max_size_ratio: float | None = None
+    mask_edges: bool = False
+    mask_edge_config: Any = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -247,13 +257,55 @@ def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | 
     left, lmask = _detect(left_bgr, rig.left, model, config, "left", config.keep_masks or want_dense)
     right, rmask = [], None
     if stereo_pair:
-        right, rmask = _detect(right_bgr, rig.right, model, config, "right", config.keep_masks)
+        right, rmask = _detect(right_bgr, rig.right, model, config, "right", config.keep_masks or config.mask_edges)
     obs, matches = estimate_view(view_id, left, right, rig, world_T_left, config)
+    if config.mask_edges and rmask is not None and config.method in ("stereo", "both", "best"):
+        obs = _with_mask_edges(view_id, obs, left, rmask, rig, world_T_left, config)
     if want_dense and lmask is not None:
         obs = _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_left, config)
     if config.max_size_ratio is not None:
         obs = _without_oversized(obs, rig, config.fruit, config.max_size_ratio)
-    return ViewResult(view_id, obs, left, right, lmask if config.keep_masks else None, rmask, matches)
+    return ViewResult(view_id, obs, left, right, lmask if config.keep_masks else None,
+                      rmask if config.keep_masks else None, matches)
+
+
+def _with_mask_edges(view_id, obs, left, rmask, rig, world_T_left, config) -> list[Observation]:
+    """``obs`` with a stereo observation from the right image's fruit mask for each left
+    detection that has no stereo one (:func:`pipeline.estimate.mask_edge_estimate`); with method
+    'best' it replaces that detection's statistical one."""
+    from .edge_disparity import mask_limbs
+    from .estimate import MaskEdgeConfig, mask_edge_estimate
+
+    stereo = {o.det_id for o in obs if o.method == "stereo"}
+    # a fruit only its highlight shows has no outline of its own to pair (see estimate_view)
+    todo = [i for i, d in enumerate(left) if i not in stereo and d.visible_fraction > 0]
+    rect = rectified_rig(rig)
+    if not todo or rmask.shape[::-1] != tuple(rect.image_size):  # a scaled detector's mask: not paired
+        return obs
+    limbs = mask_limbs(rmask, rect)
+    mconf = config.mask_edge_config or MaskEdgeConfig()
+    # the known-size range the search starts from: the view's statistical estimate where it has one
+    known = {o.det_id: float(np.linalg.norm(o.p_left)) for o in obs if o.method == "statistical"}
+    new: dict[int, Observation] = {}
+    for i in todo:
+        try:
+            if i not in known:
+                stat = statistical_estimate(left[i], rig.left, config.fruit, config.statistical_mode, config.noise)
+                known[i] = float(np.linalg.norm(stat.p))
+            est = mask_edge_estimate(left[i], limbs, rig, known[i], config.noise, config.fruit, mconf)
+        except (ValueError, ZeroDivisionError, np.linalg.LinAlgError) as exc:
+            log.debug("view %s: mask-edge estimate of detection %d failed: %s", view_id, i, exc)
+            continue
+        if est is not None and _valid(est):
+            new[i] = _observation(view_id, i, "stereo", left[i], None, est, world_T_left)
+    out = []
+    for o in obs:
+        if o.det_id in new and o.method == "statistical":
+            out.append(new.pop(o.det_id))
+            if config.method == "best":
+                continue
+        out.append(o)
+    return out + [new[i] for i in sorted(new)]
 
 
 def _without_oversized(obs: list[Observation], rig: StereoRig, fruit: FruitModel, max_ratio: float

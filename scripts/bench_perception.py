@@ -208,9 +208,10 @@ def main(argv=None) -> int:
             est_times.append(1e3 * (t3 - t2))
             n_dets.append(len(res.left_detections) + len(res.right_detections))
             n_obs.append(len(res.observations))
-    # what `citrusmap map` runs per view: stereo where matched, else the dense stereo depth of
-    # the detection's pixels (half-scale SGBM of the pair), else the statistical estimate
-    map_config = PerceptionConfig(method="best", dense=True)
+    # what `citrusmap map` runs per view: stereo where matched (or paired with the right mask),
+    # else the dense stereo depth of the detection's pixels (half-scale SGBM of the pair), else
+    # the statistical estimate
+    map_config = PerceptionConfig(method="best", dense=True, mask_edges=True)
     map_times = []
     for _ in range(args.repeat):
         for vid, left, right, pose in pairs:
@@ -230,7 +231,7 @@ def main(argv=None) -> int:
         f"median {med:.2f} ms, p90 {p90:.2f} ms, max {times[-1]:.2f} ms  (goal ≤ 10 ms)",
         f"of which match + triangulate + statistical + covariances (estimate_view, detections given): "
         f"median {statistics.median(est_times):.2f} ms; the rest is detection in both images (pipeline.detect)",
-        f"as `citrusmap map` perceives (method best with dense estimates: + half-scale SGBM of the pair): "
+        f"as `citrusmap map` perceives (method best with right-mask and dense estimates: + half-scale SGBM of the pair): "
         f"median {statistics.median(map_times):.2f} ms per pair",
         f"load average (1 min) at the end of the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} logical cores (shared machine); "
         f"this machine's speed: a Python loop of 3 million additions took {loop_before:.2f} s before the run "

@@ -28,7 +28,8 @@ placed from the bearings of several views would need.
 
 Usage::
 
-    python scripts/diagnose_map.py SESSION [SESSION …] [--method best|stereo|statistical] [--dense]
+    python scripts/diagnose_map.py SESSION [SESSION …] [--method best|stereo|statistical] [--no-dense]
+        [--no-mask-edges]
         [--mapper JSON] [--noise JSON] [-v]
 
 Perception runs as in ``scripts/eval_fusion.py`` (same cache); the map is built in a temporary
@@ -165,6 +166,8 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="best", choices=("best", "stereo", "statistical"))
     ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
                     help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
+    ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the right-mask stereo estimates, as `citrusmap map` (default) or without")
     ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, as in eval_fusion.py")
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, as in eval_fusion.py")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per missed fruit and phantom")
@@ -175,6 +178,8 @@ def main(argv=None) -> int:
     eval_fusion.apply_overrides(ap, args.noise, args.mapper)
     if args.dense:
         eval_fusion.PERCEPTION_OVERRIDES["dense"] = True
+    if args.mask_edges:
+        eval_fusion.PERCEPTION_OVERRIDES["mask_edges"] = True
     missed, phantoms, on_rays = Counter(), Counter(), Counter()
     for root in args.sessions:
         d = diagnose_session(root, args.method)

@@ -313,6 +313,9 @@ def main(argv=None) -> int:
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
     ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
                     help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
+    ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the right-mask stereo estimates of left-only detections, as `citrusmap map` "
+                         "(default) or without")
     ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
                     "'{\"stereo_disparity\": \"centres\"}'")
     ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, e.g. "
@@ -327,12 +330,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import json
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
+    if isinstance(PERCEPTION_OVERRIDES.get("mask_edge_config"), dict):  # nested: '{"mask_edge_config": {...}}'
+        from pipeline.estimate import MaskEdgeConfig
+
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in PERCEPTION_OVERRIDES["mask_edge_config"].items()}
+        PERCEPTION_OVERRIDES["mask_edge_config"] = MaskEdgeConfig(**fields)
     apply_overrides(ap, args.noise, args.mapper)
     global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
     JOBS = args.jobs
     if args.dense:
         PERCEPTION_OVERRIDES["dense"] = True
+    if args.mask_edges:
+        PERCEPTION_OVERRIDES["mask_edges"] = True
     results = []
     for root in args.sessions:
         for method in args.methods.split(","):

@@ -2,7 +2,7 @@
 """Per-view covariance honesty: the share of true errors within 3 reported σ, per estimate kind.
 
 For each simulated session given, every view is perceived as ``citrusmap map`` perceives it
-(``method='both'`` with dense estimates, so each left detection brings its stereo, dense and
+(``method='both'`` with right-mask and dense estimates, so each left detection brings its stereo, dense and
 statistical estimates where it has them) and scored with the shared helpers of
 ``scripts/perception_eval.py`` that ``reproduce_thesis.py``'s honesty table uses
 (:func:`perception_eval.score_session`: each left detection paired, Hungarian, with the true fruit
@@ -39,16 +39,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from perception_eval import score_session, sessions_arg, within_3sigma  # noqa: E402
 
-METHODS = ("stereo", "dense", "statistical")
+METHODS = ("stereo", "stereo-mask", "dense", "statistical")
 
 
 def session_scores(root: Path) -> list:
     """:class:`perception_eval.Scored` estimates of every view of a session, as ``citrusmap map``
-    perceives them (``source_method``: 'stereo', 'dense' or 'statistical')."""
+    perceives them (``source_method``: 'stereo', 'stereo-mask' (a left outline against the right
+    fruit mask), 'dense' or 'statistical')."""
     from pipeline.perceive import PerceptionConfig
     from pipeline.segment import model_for_session
 
-    scored, _, _ = score_session(root, PerceptionConfig(method="both", dense=True), model_for_session(root))
+    scored, _, _ = score_session(root, PerceptionConfig(method="both", dense=True, mask_edges=True), model_for_session(root))
     return scored
 
 

@@ -103,7 +103,7 @@ class Scored:
     cov: np.ndarray | None
     truth_cam: np.ndarray
     visible: float = 1.0
-    source_method: str = ""  # the observation's own method ('stereo' / 'statistical')
+    source_method: str = ""  # the observation's own method ('stereo', 'stereo-mask': paired with the right mask, 'dense', 'statistical')
 
 
 def assign_to_truth(observations, truth_cam: dict[str, np.ndarray], rig, gate_frac: float = 0.8):
@@ -152,7 +152,8 @@ def score_session(root: Path, config, model, method_label: str | None = None, vi
             out.append(Scored(view.id, t, label,
                               err_cam=transform_points(left_T_world_rep, o.p_world) - transform_points(left_T_world_rep, truth[t]),
                               err_true_cam=o.p_left - truth_cam[t], cov=o.cov_left, truth_cam=truth_cam[t],
-                              visible=vis.get((view.id, "left", t), 1.0), source_method=o.method))
+                              visible=vis.get((view.id, "left", t), 1.0),
+                              source_method="stereo-mask" if o.method == "stereo" and o.right is None else o.method))
     return out, results, session
 
 

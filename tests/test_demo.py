@@ -166,10 +166,10 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
     from fusion.mapper import Mapper
 
     out = tmp_path / "out"
-    # without dense estimates: with them no fruit of this small scan stays tentative, and this
-    # run must exercise the close verification views (the run below, stopped mid-pick, keeps
-    # the defaults)
-    config = DemoConfig(**SMALL_RUN, detector=detector, dense=False)
+    # without dense or right-mask estimates: with either no fruit of this small scan stays
+    # tentative, and this run must exercise the close verification views (the run below, stopped
+    # mid-pick, keeps the defaults)
+    config = DemoConfig(**SMALL_RUN, detector=detector, dense=False, mask_edges=False)
     lines = []
     # fusion failing on a view must not end the run: the view is logged and skipped
     ingest = Mapper.ingest

@@ -110,7 +110,8 @@ def test_map_command_stores_canopy_cloud(small_canopy, tmp_path, monkeypatch):
 
     def run(db, views, no_cloud=False):
         args = argparse.Namespace(session=str(session.root), db=str(db), method="both", views=views, batch=False,
-                                  session_name=None, model=None, no_cloud=no_cloud, dense=False, rrd=None, jobs=1)
+                                  session_name=None, model=None, no_cloud=no_cloud, dense=False, mask_edges=False,
+                                  rrd=None, jobs=1)
         assert map_cmd.run(args) == 0
         with MapStore(db) as store:
             return store.get_cloud("canopy")
@@ -130,7 +131,8 @@ def _run_map(session_root, db, views=None, session_name=None):
     import pipeline.commands.map as map_cmd
 
     args = argparse.Namespace(session=str(session_root), db=str(db), method="both", views=views, batch=False,
-                              session_name=session_name, model=None, no_cloud=False, dense=False, rrd=None, jobs=1)
+                              session_name=session_name, model=None, no_cloud=False, dense=False, mask_edges=False,
+                              rrd=None, jobs=1)
     return map_cmd.run(args)
 
 

@@ -28,6 +28,9 @@ def add_arguments(parser) -> None:
                         help="detector model file or name (default: the simulator model for simulated sessions, else the shipped default)")
     parser.add_argument("--dense", action="store_true",
                         help="also write a 'dense' row (dense stereo depth of its pixels) for each detection without a stereo match")
+    parser.add_argument("--mask-edges", action="store_true",
+                        help="also write a 'stereo' row for each left detection without a right match whose outline "
+                             "pairs with the right image's fruit mask (pipeline.estimate.mask_edge_estimate)")
     parser.add_argument("--no-verify", action="store_true",
                         help="ignore the detector model's verifier (pipeline/verify.py) and use the detector's own gates")
     parser.add_argument("--overlays", action="store_true",
@@ -60,7 +63,8 @@ def run(args) -> int:
                               matching=args.matching, triangulation=args.triangulation,
                               stereo_disparity=args.stereo_disparity,
                               keep_masks=bool(args.overlays) or args.rrd is not None,
-                              detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense)
+                              detect_config=DetectorConfig(verify=not args.no_verify), dense=args.dense,
+                              mask_edges=args.mask_edges)
     config = for_session(config, session)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

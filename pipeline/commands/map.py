@@ -23,6 +23,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
                         help="dense-stereo estimates for detections without a stereo match, before the statistical "
                              "ones (pipeline.dense; --no-dense: the statistical estimate alone)")
+    parser.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
+                        help="stereo estimates for left detections without a right match from the right image's fruit "
+                             "mask (pipeline.estimate.mask_edge_estimate; --no-mask-edges: dense or statistical alone)")
     parser.add_argument("--views", default=None, metavar="FIRST:LAST",
                         help="only views FIRST..LAST (0-based positions in session.yaml, LAST included; "
                              "either side may be empty)")
@@ -92,7 +95,7 @@ def run(args) -> int:
     # a detection without a stereo match gets the dense stereo depth of its own pixels where the
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
     # the recording shows each view's fruit masks; keeping them changes no estimate
-    config = for_session(PerceptionConfig(method=perception_method, dense=args.dense,
+    config = for_session(PerceptionConfig(method=perception_method, dense=args.dense, mask_edges=args.mask_edges,
                                           keep_masks=args.rrd is not None), session)
     model = model_for_session(session.root, args.model)
     ingested_ids: list[str] = []
