@@ -9,30 +9,17 @@ import numpy as np
 import pytest
 
 from pipeline.edge_disparity import mask_edge_pairs, mask_limbs
-from pipeline.estimate import FruitModel, MaskEdgeConfig, mask_edge_estimate, rectified_rig, statistical_estimate
+from pipeline.estimate import MaskEdgeConfig, mask_edge_estimate, rectified_rig, statistical_estimate
 from pipeline.perceive import PerceptionConfig, _observation, _with_mask_edges
 from pipeline.rig import thesis_rig
 from pipeline.silhouette import ellipsoid_detection
 
-RADIUS = 0.0445
-SPHERE = FruitModel(semi_axes=(RADIUS, RADIUS, RADIUS))
+from test_edge_disparity import RADIUS, SPHERE, outline  # the matched pairs' edge tests' exact outlines
 
 
 @pytest.fixture(scope="module")
 def rig():
     return thesis_rig()
-
-
-def outline(det, start_deg=0.0, end_deg=360.0, n=2000):
-    """Points of a detection's ellipse between two directions from its centre (degrees, image
-    x right, y down)."""
-    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    a, b = det.semi_axes
-    c, s = np.cos(det.angle), np.sin(det.angle)
-    x, y = a * np.cos(t), b * np.sin(t)
-    pts = np.column_stack([det.centroid[0] + c * x - s * y, det.centroid[1] + s * x + c * y])
-    phi = np.degrees(np.arctan2(pts[:, 1] - det.centroid[1], pts[:, 0] - det.centroid[0])) % 360.0
-    return pts[(phi >= start_deg) & (phi < end_deg)]
 
 
 def right_mask(rig, centres_left):
