@@ -163,6 +163,8 @@ def test_bad_images_give_empty_results(rig, orange_model, kind):
         img[240, 320] = (20, 120, 230)
     res = perceive_images("v", img, img.copy(), rig, np.eye(4), orange_model, PerceptionConfig(keep_masks=True))
     assert res.observations == [] and res.matches == []
+    as_map = PerceptionConfig(method="best", dense=True, mask_edges=True)  # as `citrusmap map` perceives
+    assert perceive_images("v", img, img.copy(), rig, np.eye(4), orange_model, as_map).observations == []
     res = perceive_images("v", None, None, rig, np.eye(4), orange_model)
     assert res.observations == []
 
@@ -174,10 +176,11 @@ def test_dense_estimates_skip_a_right_image_sgbm_cannot_take(rig, orange_model, 
     left, _ = draw_pair(rig, FRUITS)
     _, right = draw_pair(rig, FRUITS[:2])  # the third fruit has no right match: a dense estimate is tried
     right = right.astype(np.float32) if kind == "float" else right[:240, :320].copy()
-    res = perceive_images("v", left, right, rig, np.eye(4), orange_model,
-                          PerceptionConfig(method="best", fruit=SPHERE, dense=True))
-    assert len(res.observations) == len(res.left_detections) == 3
-    assert all(o.method != "dense" for o in res.observations)
+    for mask_edges in (False, True):  # nor from the right mask (of another size: not paired)
+        res = perceive_images("v", left, right, rig, np.eye(4), orange_model,
+                              PerceptionConfig(method="best", fruit=SPHERE, dense=True, mask_edges=mask_edges))
+        assert len(res.observations) == len(res.left_detections) == 3
+        assert all(o.method != "dense" for o in res.observations)
 
 
 @pytest.fixture(scope="module")
