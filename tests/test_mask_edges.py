@@ -140,3 +140,30 @@ def test_search_shifts_are_the_sphere_offsets(rig):
             np.testing.assert_allclose(got[j], want, atol=1e-9)
     assert np.abs(shifts[0]).max() > 0.3  # off axis: the silhouettes' widths differ
     assert all(np.all(s == 0) for s in _sphere_shifts(sides, centre, candidates, rect, offset, 0.0))
+
+
+def test_detect_command_with_mask_edges(tmp_path):
+    """`citrusmap detect --mask-edges` on a simulated canopy pair (real chain): every stereo row
+    of the plain run is there unchanged, and the left detections without a right match add rows
+    (no right detection) close to a true fruit, each within its own 3σ."""
+    from pipeline import sim
+    from pipeline.cli import main
+    from pipeline.observations_io import read_observations
+    from pipeline.session import load_session
+
+    root = tmp_path / "canopy"
+    sim.simulate_session("canopy", 3, root, n_fruits=20, n_views=2)
+    rows = {}
+    for flags in ((), ("--mask-edges",)):
+        out = tmp_path / ("with" if flags else "without")
+        assert main(["detect", str(root), "--out", str(out), "--method", "stereo", "--model", "sim", *flags]) == 0
+        rows[bool(flags)] = {(r.view, r.det): r for r in read_observations(out / "observations.csv")}
+    plain, more = rows[False], rows[True]
+    assert plain.keys() < more.keys()
+    for k, r in plain.items():
+        np.testing.assert_array_equal(more[k].xyz, r.xyz)
+    centres = np.array([g.center for g in load_session(root).ground_truth()])
+    extra = [more[k] for k in more.keys() - plain.keys()]
+    assert len(extra) >= 2
+    for r in extra:
+        assert np.min(np.linalg.norm(centres - r.xyz, axis=1)) < 3 * np.linalg.norm(r.sigma)
