@@ -59,6 +59,9 @@ MASK_CLASS_FRUIT = 1
 PAIR_PALETTE = [(230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48),
                 (145, 30, 180), (70, 240, 240), (240, 50, 230), (210, 245, 60), (250, 190, 212)]
 UNMATCHED_COLOR = (255, 255, 255)
+#: a left detection no right one matched whose outline paired with the right fruit mask
+#: (``PerceptionConfig.mask_edges``: a stereo estimate without a right detection)
+MASK_PAIRED_COLOR = (0, 0, 0)
 CHI2_3DOF_3SIGMA = 14.156  # χ²₃ quantile of 0.9973 (the 1-D 3σ probability)
 
 
@@ -217,7 +220,8 @@ class RerunLog:
         self.stream.log(base, rr.Transform3D(translation=world_T_left[:3, 3], mat3x3=world_T_left[:3, :3]))
         pair_of_left = {int(i): k for k, (i, _) in enumerate(matches)}
         pair_of_right = {int(j): k for k, (_, j) in enumerate(matches)}
-        self._log_camera(f"{base}/left", rig.left, left_image, left_mask, left_detections, pair_of_left)
+        by_mask = {o.det_id for o in observations if o.method == "stereo" and o.right is None}
+        self._log_camera(f"{base}/left", rig.left, left_image, left_mask, left_detections, pair_of_left, by_mask)
         if right_image is not None and rig.right is not None:
             left_T_right = rig.left_T_right
             self.stream.log(f"{base}/right", rr.Transform3D(translation=left_T_right[:3, 3],
@@ -228,7 +232,7 @@ class RerunLog:
         self._views.append(base)
         self._last_view = base
 
-    def _log_camera(self, path, camera, image, mask, detections, pair_of) -> None:
+    def _log_camera(self, path, camera, image, mask, detections, pair_of, by_mask=frozenset()) -> None:
         self.stream.log(path, rr.Pinhole(image_from_camera=camera.K, resolution=[camera.width, camera.height],
                                          camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.25))
         self.stream.log(f"{path}/image", _jpeg(image, self.jpeg_quality))
@@ -240,8 +244,12 @@ class RerunLog:
             poly = ellipse_polyline(det.centroid, det.semi_axes, det.angle)
             strips.append(ideal_to_raw(camera, poly))
             k = pair_of.get(i)
-            colors.append(UNMATCHED_COLOR if k is None else PAIR_PALETTE[k % len(PAIR_PALETTE)])
-            labels.append(f"d{i}" if k is None else f"d{i}·m{k}")
+            if k is not None:
+                colors.append(PAIR_PALETTE[k % len(PAIR_PALETTE)])
+                labels.append(f"d{i}·m{k}")
+            else:
+                colors.append(MASK_PAIRED_COLOR if i in by_mask else UNMATCHED_COLOR)
+                labels.append(f"d{i}·mask" if i in by_mask else f"d{i}")
         self.stream.log(f"{path}/ellipses", rr.LineStrips2D(strips, colors=colors or None, labels=labels or None,
                                                             radii=1.0, draw_order=2.0))
 
@@ -250,7 +258,8 @@ class RerunLog:
             self.stream.log(f"{base}/observations", rr.Points3D(np.zeros((0, 3))))
             return
         pts = np.array([o.p_left for o in observations], float)
-        labels = [f"{o.method[:4]} d{o.det_id}" for o in observations]
+        labels = [f"{'mask' if o.method == 'stereo' and o.right is None else o.method[:4]} d{o.det_id}"
+                  for o in observations]
         colors = [(255, 140, 0) if o.method == "stereo" else (255, 80, 200) for o in observations]
         self.stream.log(f"{base}/observations", rr.Points3D(pts, radii=0.006, colors=colors, labels=labels))
         right_centre = rig.left_T_right[:3, 3] if rig.right is not None else None

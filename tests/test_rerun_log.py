@@ -59,7 +59,12 @@ def test_recording_round_trip(tmp_path):
         obs = [Observation(view_id=vid, det_id=0, method="stereo", left=left[0], right=right[0],
                            p_left=np.array([0.0, 0.0, 0.8]), cov_left=np.eye(3) * 1e-6,
                            p_world=np.array([0.1 * k, 0, 0.8]), cov_world=np.eye(3) * 1e-6,
-                           bearing_px=left[0].centroid, bearing_sigma_px=0.5, quality=0.9)]
+                           bearing_px=left[0].centroid, bearing_sigma_px=0.5, quality=0.9),
+               # the second left detection has no right match; its outline paired with the right mask
+               Observation(view_id=vid, det_id=1, method="stereo", left=left[1], right=None,
+                           p_left=np.array([-0.3, -0.2, 0.9]), cov_left=np.eye(3) * 1e-6,
+                           p_world=np.array([0.1 * k - 0.3, -0.2, 0.9]), cov_world=np.eye(3) * 1e-6,
+                           bearing_px=left[1].centroid, bearing_sigma_px=0.5, quality=0.8)]
         log.log_view(vid, pose, rig, _image(rng), _image(rng), left_mask=mask, right_mask=mask,
                      left_detections=left, right_detections=right, matches=[(0, 0)], observations=obs)
         fruits.append(_fruit(k, "tentative" if k == 2 else "confirmed", [0.1 * k, 0, 0.8]))
@@ -94,6 +99,11 @@ def test_recording_round_trip(tmp_path):
     assert len(last["/world/map/fruits"]["Ellipsoids3D:centers"]) == 2
     assert sorted(last["/world/map/fruits"]["Ellipsoids3D:labels"]) == ["F0000", "F0002"]
     assert last["/world/map/picked"]["Points3D:labels"] == ["F0001"]
+    # a pair shares its colour; a right-mask estimate's detection is black and says so, as does its point
+    ellipses = last["/world/rig/v002/left/ellipses"]
+    assert ellipses["LineStrips2D:labels"] == ["d0·m0", "d1·mask"]
+    assert last["/world/rig/v002/observations"]["Points3D:labels"] == ["ster d0", "mask d1"]
+    assert summary["rows"]["/world/rig/v002/matches"]["LineStrips3D:strips"] == 1  # rays of the pair only
     # images are JPEG
     assert last["/world/rig/v000/left/image"]["EncodedImage:media_type"] == ["image/jpeg"]
 
