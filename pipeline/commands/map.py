@@ -159,6 +159,8 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                     continue
                 for o in observations:
                     methods[o.method] = methods.get(o.method, 0) + 1
+                    if o.method == "stereo" and o.right is None:  # paired with the right fruit mask
+                        methods["mask"] = methods.get("mask", 0) + 1
                 ingested_ids.append(view.id)
                 totals["ingested"] += 1
                 totals["observations"] += r.n_observations
@@ -195,6 +197,8 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
               "another --method or detector, map into a new file or under another --session-name)")
     if methods:
         print("estimates: " + ", ".join(f"{methods[m]} {m}" for m in ("stereo", "dense", "statistical") if m in methods))
+        if methods.get("mask"):
+            print(f"of the stereo ones, {methods['mask']} from the right fruit mask (left detections without a right match)")
     if reasons:  # why observations stayed out of the graph (fusion.mapper.REASONS; stored per observation)
         print("left out: " + ", ".join(f"{n} {code}" for code, n in sorted(reasons.items(), key=lambda kv: -kv[1])))
     from planning.planner import ACTIVE_STATUSES, placed_fruits
