@@ -298,6 +298,16 @@ def _with_mask_edges(view_id, obs, left, rmask, rig, world_T_left, config) -> li
             continue
         if est is not None and _valid(est):
             new[i] = _observation(view_id, i, "stereo", left[i], None, est, world_T_left)
+    # one fruit cut in two by a leaf gives two left detections, and both pair with the same right
+    # limbs: an estimate within a fruit radius of a stereo one of this view (a matched pair's, or a
+    # better detection's) is a piece of that fruit, not another one
+    placed = [o.p_left for o in obs if o.method == "stereo"]
+    for i in sorted(new, key=lambda i: -left[i].quality):
+        if placed and np.min(np.linalg.norm(np.array(placed) - new[i].p_left, axis=1)) < config.fruit.equatorial_radius:
+            log.debug("view %s: mask-edge estimate of detection %d dropped: another fruit's place", view_id, i)
+            del new[i]
+        else:
+            placed.append(new[i].p_left)
     out = []
     for o in obs:
         if o.det_id in new and o.method == "statistical":

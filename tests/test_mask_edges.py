@@ -167,3 +167,22 @@ def test_detect_command_with_mask_edges(tmp_path):
     assert len(extra) >= 2
     for r in extra:
         assert np.min(np.linalg.norm(centres - r.xyz, axis=1)) < 3 * np.linalg.norm(r.sigma)
+
+
+def test_one_fruit_cut_in_two_gives_one_estimate(rig):
+    """A leaf across a fruit leaves two left detections of it; both pair with the same right limbs.
+    Only the better one keeps its right-mask estimate, and none is made beside a matched pair."""
+    centre = np.array([0.05, 0.0, 0.9])
+    mask = right_mask(rig, [centre])
+    upper = dataclasses.replace(left_detection(rig, centre), quality=0.8)
+    lower = dataclasses.replace(left_detection(rig, centre), quality=0.6)
+    world_T_left = np.eye(4)
+    stats = [_observation("v", i, "statistical", d, None, statistical_estimate(d, rig.left, SPHERE), world_T_left)
+             for i, d in enumerate((lower, upper))]
+    config = PerceptionConfig(method="best", fruit=SPHERE, mask_edges=True)
+    out = _with_mask_edges("v", stats, [lower, upper], mask, rig, world_T_left, config)
+    assert [(o.det_id, o.method) for o in out] == [(0, "statistical"), (1, "stereo")]
+    # beside a matched pair of the same fruit: no right-mask estimate at all
+    pair = dataclasses.replace(out[1], det_id=1)
+    out = _with_mask_edges("v", [stats[0], pair], [lower, upper], mask, rig, world_T_left, config)
+    assert [(o.det_id, o.method) for o in out] == [(0, "statistical"), (1, "stereo")] and out[1] is pair
