@@ -271,8 +271,9 @@ def perceive_images(view_id: str, left_bgr: np.ndarray, right_bgr: np.ndarray | 
 
 def _with_mask_edges(view_id, obs, left, rmask, rig, world_T_left, config) -> list[Observation]:
     """``obs`` with a stereo observation from the right image's fruit mask for each left
-    detection that has no stereo one (:func:`pipeline.estimate.mask_edge_estimate`); with method
-    'best' it replaces that detection's statistical one."""
+    detection that has no stereo one (:func:`pipeline.estimate.mask_edge_estimate`), unless it
+    lands within a fruit radius of another stereo estimate of the view; with method 'best' it
+    replaces that detection's statistical one."""
     from .edge_disparity import mask_limbs
     from .estimate import MaskEdgeConfig, mask_edge_estimate
 
