@@ -179,24 +179,33 @@ def near_ellipse(x, y, cx, cy, cos_a, sin_a, a0, a1, tol_px, n_bins, cover_a0, c
 
 
 @_jit
-def kasa_circle(points):
-    """:func:`pipeline.arcs.refine_circles` of all of ``points`` (N, 2): (centre (2,), radius),
-    NaN when degenerate.  The mean summed in order, as NumPy's reduction over the first axis; the
-    sums by BLAS, as NumPy's matrix product."""
-    n = len(points)
+def circle_features(x, y):
+    """(mean x, mean y, (N, 9) features) of :func:`pipeline.arcs.circle_features` for the points
+    (x, y) (N,): coordinates centred on their mean, the mean summed in order as NumPy's reduction
+    over the first axis."""
+    n = len(x)
     mx, my = 0.0, 0.0
     for i in range(n):
-        mx += points[i, 0]
-        my += points[i, 1]
+        mx += x[i]
+        my += y[i]
     mx, my = mx / n, my / n
     feats = np.empty((n, 9))
     for i in range(n):
-        u, v = points[i, 0] - mx, points[i, 1] - my
+        u, v = x[i] - mx, y[i] - my
         z = u * u + v * v
         feats[i, 0], feats[i, 1], feats[i, 2] = u * u, u * v, u
         feats[i, 3], feats[i, 4], feats[i, 5] = v * v, v, 1.0
         feats[i, 6], feats[i, 7], feats[i, 8] = u * z, v * z, z
-    centres, radii = solve_circles(np.ones((1, n)) @ feats, mx, my)
+    return mx, my, feats
+
+
+@_jit
+def kasa_circle(points):
+    """:func:`pipeline.arcs.refine_circles` of all of ``points`` (N, 2): (centre (2,), radius),
+    NaN when degenerate.  The mean summed in order, as NumPy's reduction over the first axis; the
+    sums by BLAS, as NumPy's matrix product."""
+    mx, my, feats = circle_features(points[:, 0].copy(), points[:, 1].copy())
+    centres, radii = solve_circles(np.ones((1, len(points))) @ feats, mx, my)
     return centres[0], radii[0]
 
 
@@ -239,20 +248,7 @@ def arc_circles(contour, usable, mask, r_lo, r_hi, spacing, spans, stride, tol_m
     if len(radii) == 0:
         return empty
     x32, y32 = x.astype(np.float32), y.astype(np.float32)
-    # the circle features of :func:`pipeline.arcs.circle_features`, on coordinates centred on
-    # the mean (the mean summed in order, as NumPy's reduction over the first axis)
-    mx, my = 0.0, 0.0
-    for i in range(n_m):
-        mx += x[i]
-        my += y[i]
-    mx, my = mx / n_m, my / n_m
-    feats = np.empty((n_m, 9))
-    for i in range(n_m):
-        u, v = x[i] - mx, y[i] - my
-        z = u * u + v * v
-        feats[i, 0], feats[i, 1], feats[i, 2] = u * u, u * v, u
-        feats[i, 3], feats[i, 4], feats[i, 5] = v * v, v, 1.0
-        feats[i, 6], feats[i, 7], feats[i, 8] = u * z, v * z, z
+    mx, my, feats = circle_features(x, y)
     for loose in (2.0, 1.0):
         weights = inlier_matrix(x32, y32, usable, centres, radii, tol_min_px, tol_frac, loose).astype(np.float64)
         centres, radii = solve_circles(weights @ feats, mx, my)  # BLAS, as NumPy's matrix product

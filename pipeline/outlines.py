@@ -418,13 +418,13 @@ def _one_circle(pts, usable, mask, radius_range, config: DetectorConfig):
     neighbours; no single piece is long enough to be an arc of its own, but together they pin
     its circle.
     """
-    from .arcs import CONTOUR_SPACING_PX, Arc, disc_fill, refine_circles
+    from .arcs import CONTOUR_SPACING_PX, Arc, disc_fill
 
     idx = np.flatnonzero(usable)
     if len(idx) < 12:
         return None
-    c, r = refine_circles(pts[idx], np.ones((1, len(idx))))
-    c, r = c[0], float(r[0])
+    c, r = kernels.kasa_circle(np.ascontiguousarray(pts[idx], float))
+    r = float(r)
     if not (np.isfinite(r) and radius_range[0] <= r <= radius_range[1]):
         return None
     d = np.abs(np.hypot(*(pts[idx] - c).T) - r)

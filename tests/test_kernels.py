@@ -154,3 +154,11 @@ def test_kasa_circle_equals_refine_circles(outline):
     want_c, want_r = refine_circles(pts, np.ones((1, len(pts))))
     assert r == want_r[0] and np.array_equal(c, want_c[0])
     assert abs(r - 28) < 3
+
+
+def test_circle_features_equal_the_array_code(outline):
+    pts = outline[0]
+    mx, my, feats = kernels.circle_features(pts[:, 0].copy(), pts[:, 1].copy())
+    mean, want = circle_features(pts)
+    assert (mx, my) == (mean[0], mean[1])
+    np.testing.assert_array_equal(feats, want)
