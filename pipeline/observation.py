@@ -59,7 +59,8 @@ class Observation:
     det_id : index of the left detection within the view.
     method : 'stereo', 'statistical' or 'dense' (opt-in, :mod:`pipeline.dense`).
     left : the left-image detection.
-    right : the matched right-image detection (stereo only).
+    right : the matched right-image detection (stereo only; None for a stereo estimate from the
+        right image's fruit mask, :attr:`from_right_mask`).
     p_left : (3,) fruit centre in the left-camera frame, metres.
     cov_left : (3, 3) covariance of ``p_left``, m².
     p_world : (3,) the same in the world frame via the view's reported pose.
@@ -94,3 +95,9 @@ class Observation:
     stereo_rho: float | None = None
     range_m: float | None = None
     range_sigma_m: float | None = None
+
+    @property
+    def from_right_mask(self) -> bool:
+        """A stereo estimate of a left detection no right detection matched, its disparity from
+        the right image's fruit mask (``PerceptionConfig.mask_edges``)."""
+        return self.method == "stereo" and self.right is None

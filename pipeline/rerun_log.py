@@ -220,7 +220,7 @@ class RerunLog:
         self.stream.log(base, rr.Transform3D(translation=world_T_left[:3, 3], mat3x3=world_T_left[:3, :3]))
         pair_of_left = {int(i): k for k, (i, _) in enumerate(matches)}
         pair_of_right = {int(j): k for k, (_, j) in enumerate(matches)}
-        by_mask = {o.det_id for o in observations if o.method == "stereo" and o.right is None}
+        by_mask = {o.det_id for o in observations if o.from_right_mask}
         self._log_camera(f"{base}/left", rig.left, left_image, left_mask, left_detections, pair_of_left, by_mask)
         if right_image is not None and rig.right is not None:
             left_T_right = rig.left_T_right
@@ -258,8 +258,7 @@ class RerunLog:
             self.stream.log(f"{base}/observations", rr.Points3D(np.zeros((0, 3))))
             return
         pts = np.array([o.p_left for o in observations], float)
-        labels = [f"{'mask' if o.method == 'stereo' and o.right is None else o.method[:4]} d{o.det_id}"
-                  for o in observations]
+        labels = [f"{'mask' if o.from_right_mask else o.method[:4]} d{o.det_id}" for o in observations]
         colors = [(255, 140, 0) if o.method == "stereo" else (255, 80, 200) for o in observations]
         self.stream.log(f"{base}/observations", rr.Points3D(pts, radii=0.006, colors=colors, labels=labels))
         right_centre = rig.left_T_right[:3, 3] if rig.right is not None else None

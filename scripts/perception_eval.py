@@ -153,7 +153,7 @@ def score_session(root: Path, config, model, method_label: str | None = None, vi
                               err_cam=transform_points(left_T_world_rep, o.p_world) - transform_points(left_T_world_rep, truth[t]),
                               err_true_cam=o.p_left - truth_cam[t], cov=o.cov_left, truth_cam=truth_cam[t],
                               visible=vis.get((view.id, "left", t), 1.0),
-                              source_method="stereo-mask" if o.method == "stereo" and o.right is None else o.method))
+                              source_method="stereo-mask" if o.from_right_mask else o.method))
     return out, results, session
 
 

@@ -159,7 +159,7 @@ def _map_views(args, session, name: str, views, model, config, ingested_ids: lis
                     continue
                 for o in observations:
                     methods[o.method] = methods.get(o.method, 0) + 1
-                    if o.method == "stereo" and o.right is None:  # paired with the right fruit mask
+                    if o.from_right_mask:
                         methods["mask"] = methods.get("mask", 0) + 1
                 ingested_ids.append(view.id)
                 totals["ingested"] += 1
