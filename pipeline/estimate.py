@@ -713,6 +713,14 @@ def _edge_estimate(det_left, det_right, rect: Rectification, p_guess, uv_left_re
             break
         guess_disparity = edge.disparity_px
     sigma_d = math.hypot(noise.edge_base_px, noise.edge_spread_gain * edge.spread_px)
+    return _edge_point(stereo_px, sigma_left, sigma_row, sigma_d, rect)
+
+
+def _edge_point(stereo_px, sigma_left: float, sigma_row: float, sigma_d: float, rect: Rectification) -> PointEstimate:
+    """The estimate at rectified ``stereo_px`` (u_left, u_right, v) whose disparity came from
+    silhouette edges: the left column's error σ_u (``sigma_left``) and the disparity's σ_d are
+    independent, so the right column's σ is √(σ_u² + σ_d²) and the two columns' correlation
+    σ_u / √(σ_u² + σ_d²)."""
     sigma_right = math.hypot(sigma_left, sigma_d)
     stereo_sigma = np.array([sigma_left, sigma_right, sigma_row])
     rho = sigma_left / sigma_right
@@ -794,12 +802,7 @@ def mask_edge_estimate(det_left: Detection, limbs, rig: StereoRig, statistical_r
     sl = math.hypot(noise.centroid_sigma(det_left), config.size_gain * delta)
     sv = math.hypot(noise.centroid_sigma(det_left), noise.row_base_px)
     sigma_d = max(math.hypot(noise.edge_base_px, noise.edge_spread_gain * edge.spread_px), config.disparity_floor_px)
-    sigma_right = math.hypot(sl, sigma_d)
-    stereo_sigma = np.array([sl, sigma_right, sv])
-    rho = sl / sigma_right
-    cov = rect.R1.T @ rectified_covariance(stereo_px, stereo_sigma, rect, rho) @ rect.R1
-    return PointEstimate(p=p, cov=cov, bearing_px=project_ideal(rig.left, p), bearing_sigma_px=float(sl),
-                         stereo_px=stereo_px, stereo_sigma_px=stereo_sigma, stereo_rho=rho)
+    return _edge_point(stereo_px, sl, sv, sigma_d, rect)
 
 
 def size_disagreement_px(det_left: Detection, det_right: Detection, rig: StereoRig, p_left: np.ndarray) -> float:
