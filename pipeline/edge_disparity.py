@@ -75,17 +75,18 @@ def sphere_row_offsets(conics, rows: np.ndarray, sides: np.ndarray) -> np.ndarra
     """How far the column difference of a sphere's two silhouettes on each row (on its side:
     −1 the left limb, +1 the right) exceeds that of its centre's two columns, pixels.
 
-    ``conics`` from :func:`sphere_conics`; ``rows`` (N,) rectified rows and ``sides`` (N,) ±1.
-    Returns (N,) offsets, NaN on rows the predicted silhouettes do not reach."""
+    ``conics`` from :func:`sphere_conics`, or a stack of them ((K, 2, 3, 3), (K, 2)); ``rows``
+    (N,) rectified rows and ``sides`` (N,) ±1.  Returns (N,) offsets (or (K, N)), NaN on rows the
+    predicted silhouettes do not reach."""
     C, u = conics
-    a = C[:, 0, 0][:, None]
-    b = C[:, 0, 1][:, None] * rows + C[:, 0, 2][:, None]
-    c = C[:, 1, 1][:, None] * rows ** 2 + 2.0 * C[:, 1, 2][:, None] * rows + C[:, 2, 2][:, None]
+    a = C[..., 0, 0][..., None]
+    b = C[..., 0, 1][..., None] * rows + C[..., 0, 2][..., None]
+    c = C[..., 1, 1][..., None] * rows ** 2 + 2.0 * C[..., 1, 2][..., None] * rows + C[..., 2, 2][..., None]
     with np.errstate(invalid="ignore"):
         root = np.sqrt(b * b - a * c)
     # the row's two outline columns are (−b ± root) / a; the left limb is the smaller one
     cols = (-b + sides * np.sign(a) * root) / a
-    return (cols[0] - cols[1]) - (u[0] - u[1])
+    return (cols[..., 0, :] - cols[..., 1, :]) - (u[..., 0] - u[..., 1])[..., None]
 
 
 def _sides(pts: np.ndarray, centre: np.ndarray, semi_minor: float) -> tuple[np.ndarray, np.ndarray]:
@@ -333,13 +334,8 @@ def _sphere_shifts(sides, centre, candidates, rect: Rectification, offset: float
         u = x[..., 0] / x[..., 2]  # (nodes, 2) the centre's column in each image
     out = []
     for side, sign in zip(sides, (-1.0, 1.0)):
-        rows = side[:, 1]
-        a = C[:, :, 0, 0][..., None]
-        b = C[:, :, 0, 1][..., None] * rows + C[:, :, 0, 2][..., None]
-        c = C[:, :, 1, 1][..., None] * rows ** 2 + 2.0 * C[:, :, 1, 2][..., None] * rows + C[:, :, 2, 2][..., None]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cols = (-b + sign * np.sign(a) * np.sqrt(b * b - a * c)) / a  # (nodes, 2, points)
-            shift = (cols[:, 0] - cols[:, 1]) - (u[:, 0] - u[:, 1])[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):  # nodes behind the radius: set to 0 below
+            shift = sphere_row_offsets((C, u), side[:, 1], np.full(len(side), sign))  # (nodes, points)
         shift[~valid] = 0.0
         out.append(np.nan_to_num(shift, nan=0.0, posinf=0.0, neginf=0.0)[nearest])
     return out
