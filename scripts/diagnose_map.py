@@ -161,25 +161,19 @@ def diagnose_session(root: Path, method: str) -> dict:
 
 
 def main(argv=None) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import eval_fusion
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sessions", nargs="+", type=Path)
     ap.add_argument("--method", default="best", choices=("best", "stereo", "statistical"))
-    ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
-                    help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
-    ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
-                    help="perception with the right-mask stereo estimates, as `citrusmap map` (default) or without")
+    eval_fusion.add_map_perception_arguments(ap)
     ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, as in eval_fusion.py")
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, as in eval_fusion.py")
     ap.add_argument("-v", "--verbose", action="store_true", help="one line per missed fruit and phantom")
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import eval_fusion
-
     eval_fusion.apply_overrides(ap, args.noise, args.mapper)
-    if args.dense:
-        eval_fusion.PERCEPTION_OVERRIDES["dense"] = True
-    if args.mask_edges:
-        eval_fusion.PERCEPTION_OVERRIDES["mask_edges"] = True
+    eval_fusion.apply_map_perception(args)
     missed, phantoms, on_rays = Counter(), Counter(), Counter()
     for root in args.sessions:
         d = diagnose_session(root, args.method)

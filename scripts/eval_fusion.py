@@ -311,11 +311,7 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="stereo,statistical,best")
     ap.add_argument("--noise", default="{}", help="JSON of NoiseModel fields to override, e.g. "
                     "'{\"occlusion_gain\": 0.35, \"occlusion_power\": 1}'")
-    ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
-                    help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
-    ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
-                    help="perception with the right-mask stereo estimates of left-only detections, as `citrusmap map` "
-                         "(default) or without")
+    add_map_perception_arguments(ap)
     ap.add_argument("--perception", default="{}", help="JSON of PerceptionConfig fields to override, e.g. "
                     "'{\"stereo_disparity\": \"centres\"}'")
     ap.add_argument("--mapper", default="{}", help="JSON of MapperConfig fields to override, e.g. "
@@ -339,10 +335,7 @@ def main(argv=None) -> int:
     global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
     JOBS = args.jobs
-    if args.dense:
-        PERCEPTION_OVERRIDES["dense"] = True
-    if args.mask_edges:
-        PERCEPTION_OVERRIDES["mask_edges"] = True
+    apply_map_perception(args)
     results = []
     for root in args.sessions:
         for method in args.methods.split(","):
@@ -352,6 +345,23 @@ def main(argv=None) -> int:
     print()
     print(summary_table(results))
     return 0
+
+
+def add_map_perception_arguments(ap) -> None:
+    """``--dense`` and ``--mask-edges`` (both on by default, as in ``citrusmap map``)."""
+    ap.add_argument("--dense", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the dense-stereo estimates, as `citrusmap map` (default) or without")
+    ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
+                    help="perception with the right-mask stereo estimates of left-only detections, as `citrusmap map` "
+                         "(default) or without")
+
+
+def apply_map_perception(args) -> None:
+    """The :func:`add_map_perception_arguments` of ``args`` into :data:`PERCEPTION_OVERRIDES`."""
+    if args.dense:
+        PERCEPTION_OVERRIDES["dense"] = True
+    if args.mask_edges:
+        PERCEPTION_OVERRIDES["mask_edges"] = True
 
 
 def apply_overrides(ap, noise_json: str, mapper_json: str) -> None:
