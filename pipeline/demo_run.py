@@ -244,15 +244,15 @@ class DemoRun:
         """Attach the map store and the Rerun log; load the session, the detector model and the mapper."""
         from fusion.mapper import Mapper, MapperConfig, for_fruit_size
 
-        from .perceive import PerceptionConfig, for_session
+        from .perceive import for_session, map_perception
         from .segment import model_for_session
         from .session import load_session
 
         self.store, self.log = store, log
         self.model = model_for_session(self.session_dir, self.config.detector)
         self.session = load_session(self.session_dir)
-        self.pconf = for_session(PerceptionConfig(method=self.config.method, keep_masks=True,
-                                                  dense=self.config.dense, mask_edges=self.config.mask_edges),
+        self.pconf = for_session(map_perception(self.config.method, keep_masks=True,
+                                                dense=self.config.dense, mask_edges=self.config.mask_edges),
                                  self.session)
         # fusion's radii follow the session's fruit size, as in `citrusmap map`
         self.mapper_config = for_fruit_size(MapperConfig(), self.session.fruit_mean_semi_axis_m)

@@ -141,6 +141,16 @@ def with_working_distance(config: PerceptionConfig, working_distance) -> Percept
                                dense_config=dataclasses.replace(dense, min_depth_m=near))
 
 
+def map_perception(method: str = "best", *, dense: bool = True, mask_edges: bool = True,
+                   **fields) -> PerceptionConfig:
+    """The perception of ``citrusmap map`` and the demo, in one place so that the map, the demo,
+    the benchmarks and the evaluation scripts perceive alike: ``method`` with the dense estimates
+    and the right-mask estimates on (docs/fusion.md has what each gains; ``--no-dense`` /
+    ``--no-mask-edges`` give ``dense`` / ``mask_edges`` False).  ``fields`` are further
+    :class:`PerceptionConfig` fields, e.g. ``keep_masks=True``."""
+    return PerceptionConfig(method=method, dense=dense, mask_edges=mask_edges, **fields)
+
+
 def for_session(config: PerceptionConfig, session) -> PerceptionConfig:
     """``config`` with what a session's extension keys say of its fruit: their size
     (:func:`with_fruit_prior`) and their distance from the camera (:func:`with_working_distance`)."""

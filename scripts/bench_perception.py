@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "scripts"))
 
-from pipeline.perceive import PerceptionConfig, perceive_images  # noqa: E402
+from pipeline.perceive import PerceptionConfig, map_perception, perceive_images  # noqa: E402
 from pipeline.rig import rectify, rectify_images  # noqa: E402
 
 
@@ -211,7 +211,7 @@ def main(argv=None) -> int:
     # what `citrusmap map` runs per view: stereo where matched (or paired with the right mask),
     # else the dense stereo depth of the detection's pixels (half-scale SGBM of the pair), else
     # the statistical estimate
-    map_config = PerceptionConfig(method="best", dense=True, mask_edges=True)
+    map_config = map_perception("best")
     map_times = []
     for _ in range(args.repeat):
         for vid, left, right, pose in pairs:

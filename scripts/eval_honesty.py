@@ -46,10 +46,10 @@ def session_scores(root: Path) -> list:
     """:class:`perception_eval.Scored` estimates of every view of a session, as ``citrusmap map``
     perceives them (``source_method``: 'stereo', 'stereo-mask' (a left outline against the right
     fruit mask), 'dense' or 'statistical')."""
-    from pipeline.perceive import PerceptionConfig
+    from pipeline.perceive import map_perception
     from pipeline.segment import model_for_session
 
-    scored, _, _ = score_session(root, PerceptionConfig(method="both", dense=True, mask_edges=True), model_for_session(root))
+    scored, _, _ = score_session(root, map_perception("both"), model_for_session(root))
     return scored
 
 

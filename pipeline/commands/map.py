@@ -76,7 +76,7 @@ def view_bounds(text: str | None, n: int) -> tuple[range, int]:
 def run(args) -> int:
     from pathlib import Path
 
-    from pipeline.perceive import PerceptionConfig, for_session
+    from pipeline.perceive import for_session, map_perception
     from pipeline.errors import CitrusmapError
     from pipeline.segment import model_for_session
 
@@ -95,8 +95,8 @@ def run(args) -> int:
     # a detection without a stereo match gets the dense stereo depth of its own pixels where the
     # right image has it, before the statistical estimate (pipeline.dense; off with --no-dense)
     # the recording shows each view's fruit masks; keeping them changes no estimate
-    config = for_session(PerceptionConfig(method=perception_method, dense=args.dense, mask_edges=args.mask_edges,
-                                          keep_masks=args.rrd is not None), session)
+    config = for_session(map_perception(perception_method, dense=args.dense, mask_edges=args.mask_edges,
+                                        keep_masks=args.rrd is not None), session)
     model = model_for_session(session.root, args.model)
     ingested_ids: list[str] = []
     new_file = not Path(args.db).exists()
