@@ -326,11 +326,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import json
     PERCEPTION_OVERRIDES.update(json.loads(args.perception))
-    if isinstance(PERCEPTION_OVERRIDES.get("mask_edge_config"), dict):  # nested: '{"mask_edge_config": {...}}'
-        from pipeline.estimate import MaskEdgeConfig
+    from pipeline.dense import DenseConfig
+    from pipeline.estimate import MaskEdgeConfig
 
-        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in PERCEPTION_OVERRIDES["mask_edge_config"].items()}
-        PERCEPTION_OVERRIDES["mask_edge_config"] = MaskEdgeConfig(**fields)
+    for key, cls in (("mask_edge_config", MaskEdgeConfig), ("dense_config", DenseConfig)):
+        if isinstance(PERCEPTION_OVERRIDES.get(key), dict):  # nested: '{"dense_config": {...}}'
+            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in PERCEPTION_OVERRIDES[key].items()}
+            PERCEPTION_OVERRIDES[key] = cls(**fields)
     apply_overrides(ap, args.noise, args.mapper)
     global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
