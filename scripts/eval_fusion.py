@@ -325,14 +325,10 @@ def main(argv=None) -> int:
                     help="worker processes for perception (the same observations; 0: one per core)")
     args = ap.parse_args(argv)
     import json
-    PERCEPTION_OVERRIDES.update(json.loads(args.perception))
-    from pipeline.dense import DenseConfig
-    from pipeline.estimate import MaskEdgeConfig
-
-    for key, cls in (("mask_edge_config", MaskEdgeConfig), ("dense_config", DenseConfig)):
-        if isinstance(PERCEPTION_OVERRIDES.get(key), dict):  # nested: '{"dense_config": {...}}'
-            fields = {k: tuple(v) if isinstance(v, list) else v for k, v in PERCEPTION_OVERRIDES[key].items()}
-            PERCEPTION_OVERRIDES[key] = cls(**fields)
+    try:
+        PERCEPTION_OVERRIDES.update(perception_overrides(json.loads(args.perception)))
+    except (ValueError, TypeError) as exc:
+        ap.error(f"--perception: {exc}")
     apply_overrides(ap, args.noise, args.mapper)
     global FRUIT_RADII, JOBS
     FRUIT_RADII = args.fruit_radii
@@ -356,6 +352,20 @@ def add_map_perception_arguments(ap) -> None:
     ap.add_argument("--mask-edges", action=argparse.BooleanOptionalAction, default=True,
                     help="perception with the right-mask stereo estimates of left-only detections, as `citrusmap map` "
                          "(default) or without")
+
+
+def perception_overrides(fields: dict) -> dict:
+    """``--perception``'s JSON object as PerceptionConfig fields: a nested ``mask_edge_config`` or
+    ``dense_config`` object becomes its dataclass (only the fields it names differ from the
+    defaults; JSON lists become tuples).  An unknown field of a nested config is a TypeError."""
+    from pipeline.dense import DenseConfig
+    from pipeline.estimate import MaskEdgeConfig
+
+    out = dict(fields)
+    for key, cls in (("mask_edge_config", MaskEdgeConfig), ("dense_config", DenseConfig)):
+        if isinstance(out.get(key), dict):
+            out[key] = cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in out[key].items()})
+    return out
 
 
 def apply_map_perception(args) -> None:

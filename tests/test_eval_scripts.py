@@ -14,7 +14,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 from eval_demo import table  # noqa: E402
-from eval_fusion import exact_observations, half_visible_in_both  # noqa: E402
+from eval_fusion import exact_observations, half_visible_in_both, perception_overrides  # noqa: E402
 from fusion.synthetic import synthetic_scenario  # noqa: E402
 from oracle_view_odds import odds, rms_error  # noqa: E402
 from perception_eval import seeds_arg  # noqa: E402
@@ -205,3 +205,18 @@ def test_detection_scoring_criteria_on_a_simulated_view(tmp_path):
     assert 0 < runs["centre", "3d"]["pairs"] <= centre["pairs"]
     with pytest.raises(ValueError, match="touching"):
         evaluate_session(root, model, touching="scene", verbose=False)
+
+
+def test_perception_overrides_build_the_nested_configs():
+    """``eval_fusion.py --perception``: a nested ``dense_config`` / ``mask_edge_config`` object
+    becomes its dataclass with only the named fields changed; an unknown field is an error."""
+    from pipeline.dense import DenseConfig
+    from pipeline.estimate import MaskEdgeConfig
+
+    out = perception_overrides({"dense_config": {"fallback_to_dense": True},
+                                "mask_edge_config": {"window": [0.8, 2.0]}, "stereo_disparity": "centres"})
+    assert out["dense_config"] == DenseConfig(fallback_to_dense=True)
+    assert out["mask_edge_config"] == MaskEdgeConfig(window=(0.8, 2.0))
+    assert out["stereo_disparity"] == "centres"
+    with pytest.raises(TypeError):
+        perception_overrides({"dense_config": {"no_such_field": 1}})
