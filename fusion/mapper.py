@@ -634,7 +634,10 @@ class Mapper:
         out = set()
         for k in candidates_idx:
             on = np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px
-            if obs[k].method == "stereo" and not self.config.bearing_absorb_stereo_tentative:
+            # a pair (stereo, or a dense estimate standing in for a matched pair, which keeps its
+            # right detection) measures its range: only a confirmed fruit takes it in so
+            if (obs[k].method == "stereo" or obs[k].right is not None) \
+                    and not self.config.bearing_absorb_stereo_tentative:
                 on &= confirmed
             if on.any():
                 out.add(k)

@@ -202,6 +202,31 @@ def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_p
                 assert min(np.linalg.norm(f.position - centre[0]) for f in store.fruits()) < 0.005
 
 
+def test_a_dense_estimate_standing_in_for_a_pair_is_not_absorbed_by_a_tentative_fruit(tmp_path):
+    """With ``DenseConfig.fallback_to_dense`` a centre pair gives way to its left detection's dense
+    estimate, which keeps the right detection.  On a tentative fruit's image it starts a fruit, as
+    the stereo pair would (test above); a dense estimate without a right detection (one camera)
+    is absorbed by the tentative fruit and ignored."""
+    rig = thesis_rig()
+    (v0, T0), (v1, T1) = _views(2)
+    centre = CENTRES[:1]
+    ray = (centre[0] - T1[:3, 3]) / np.linalg.norm(centre[0] - T1[:3, 3])
+    # the first fit 8 cm too far: beyond the 6 cm within which a fruit could have moved
+    first, _ = synthetic_observations(v0, T0, centre + 0.08 * ray, rig, np.random.default_rng(1),
+                                      pixel_sigma=0.1)
+    good, _ = synthetic_observations(v1, T1, centre, rig, np.random.default_rng(2), method="statistical",
+                                     pixel_sigma=0.1, range_rel_sigma=0.005)
+    for right, new in ((good[0].left, 1), (None, 0)):
+        dense = [replace(good[0], method="dense", right=right)]
+        with MapStore(tmp_path / f"{new}.sqlite") as store:
+            mapper = Mapper(store, rig)
+            mapper.ingest(v0, [replace(o, quality=0.6) for o in first])
+            assert [f.status for f in store.fruits()] == ["tentative"]
+            r = mapper.ingest(v1, dense)
+            assert (r.new, r.matched, r.ignored) == (new, 0, 1 - new)
+            assert r.reasons == ({} if new else {"on_map_fruit_image": 1})
+
+
 def test_observation_on_a_map_fruit_with_its_range_far_off_starts_no_fruit(tmp_path):
     """A fit of a half-hidden fruit gives the right bearing and a range 25 cm off: it gates with
     no fruit, but its centre sits on a map fruit's image, so it is ignored, not a duplicate.  An
