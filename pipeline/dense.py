@@ -151,8 +151,10 @@ class DenseConfig:
     # a matched pair without usable shared edges (its disparity is its two partial fits' centres':
     # 44 of the 49 stereo estimates > 5 cm off on development seeds 21–26) gives way to its left
     # detection's dense estimate, which keeps the right detection (so fusion treats it as a pair).
-    # Off by default: the development maps gained recall 0.853 -> 0.864 and RMS 8.05 -> 6.95 mm,
-    # but over 16 demo seeds it left a fruit on two, the defaults on one (docs/fusion.md)
+    # Off by default: the maps gain by it each time it is measured (2026-12-25, with the right-mask
+    # estimates: 673 -> 681 of 739 found, 60 -> 50 false over 27 canopy sessions), but the demo
+    # picks fewer fruit with it (1021 of 1024 over seeds 1-32 against 1023; docs/fusion.md,
+    # "Centre pairs give way to dense estimates, on top of the right-mask estimates")
     fallback_to_dense: bool = False
     # a detection's pixels are only those no other left detection's ellipse covers: where two
     # fruit overlap in the image the shared pixels are the front one's, and a fruit behind took
