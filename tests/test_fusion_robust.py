@@ -180,17 +180,25 @@ def test_stereo_pair_with_a_wide_range_starts_no_fruit_but_measures_one(tmp_path
         assert (r.new, r.ignored) == (3, 0)
 
 
-def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
-    """A fruit started by one poor stereo fit 6 cm too far, and then a good stereo observation of
-    the fruit on its image that gates with it not: a tentative fruit absorbs it only with
-    ``bearing_absorb_stereo_tentative``; a confirmed one always does."""
+def _fit_too_far_then_a_good_one(too_far_m: float, **good_kwargs):
+    """(rig, (v0, v1), centre, first, good): stereo observations in ``v0`` of a fruit placed
+    ``too_far_m`` too far along ``v1``'s ray to it, and ``good`` observations of the fruit in ``v1``
+    (``good_kwargs`` go to :func:`synthetic_observations`)."""
     rig = thesis_rig()
     (v0, T0), (v1, T1) = _views(2)
     centre = CENTRES[:1]
     ray = (centre[0] - T1[:3, 3]) / np.linalg.norm(centre[0] - T1[:3, 3])
-    first, _ = synthetic_observations(v0, T0, centre + 0.06 * ray, rig, np.random.default_rng(1),
+    first, _ = synthetic_observations(v0, T0, centre + too_far_m * ray, rig, np.random.default_rng(1),
                                       pixel_sigma=0.1)
-    good, _ = synthetic_observations(v1, T1, centre, rig, np.random.default_rng(2), pixel_sigma=0.1)
+    good, _ = synthetic_observations(v1, T1, centre, rig, np.random.default_rng(2), pixel_sigma=0.1, **good_kwargs)
+    return rig, (v0, v1), centre, first, good
+
+
+def test_tentative_fruit_does_not_absorb_a_stereo_observation_unless_asked(tmp_path):
+    """A fruit started by one poor stereo fit 6 cm too far, and then a good stereo observation of
+    the fruit on its image that gates with it not: a tentative fruit absorbs it only with
+    ``bearing_absorb_stereo_tentative``; a confirmed one always does."""
+    rig, (v0, v1), centre, first, good = _fit_too_far_then_a_good_one(0.06)
     for quality, absorb_tentative, new in ((0.6, False, 1), (0.6, True, 0), (0.9, False, 0)):
         with MapStore(tmp_path / f"{quality}-{absorb_tentative}.sqlite") as store:
             mapper = Mapper(store, rig, MapperConfig(bearing_absorb_stereo_tentative=absorb_tentative))
@@ -207,15 +215,9 @@ def test_a_dense_estimate_standing_in_for_a_pair_is_not_absorbed_by_a_tentative_
     estimate, which keeps the right detection.  On a tentative fruit's image it starts a fruit, as
     the stereo pair would (test above); a dense estimate without a right detection (one camera)
     is absorbed by the tentative fruit and ignored."""
-    rig = thesis_rig()
-    (v0, T0), (v1, T1) = _views(2)
-    centre = CENTRES[:1]
-    ray = (centre[0] - T1[:3, 3]) / np.linalg.norm(centre[0] - T1[:3, 3])
     # the first fit 8 cm too far: beyond the 6 cm within which a fruit could have moved
-    first, _ = synthetic_observations(v0, T0, centre + 0.08 * ray, rig, np.random.default_rng(1),
-                                      pixel_sigma=0.1)
-    good, _ = synthetic_observations(v1, T1, centre, rig, np.random.default_rng(2), method="statistical",
-                                     pixel_sigma=0.1, range_rel_sigma=0.005)
+    rig, (v0, v1), _, first, good = _fit_too_far_then_a_good_one(0.08, method="statistical",
+                                                                 range_rel_sigma=0.005)
     for right, new in ((good[0].left, 1), (None, 0)):
         dense = [replace(good[0], method="dense", right=right)]
         with MapStore(tmp_path / f"{new}.sqlite") as store:
