@@ -506,7 +506,7 @@ class Mapper:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit
             # (a dense estimate standing in for a matched pair keeps its right detection: a pair)
-            single = stereo_rig and obs[k].method != "stereo" and obs[k].right is None
+            single = stereo_rig and not obs[k].both_cameras
             if k in on_fruit:
                 why[k] = "on_map_fruit_image"
             elif single and obs[k].quality < cfg.new_statistical_min_quality:
@@ -634,10 +634,8 @@ class Mapper:
         out = set()
         for k in candidates_idx:
             on = np.hypot(*(uv - np.asarray(obs[k].bearing_px, float)).T) < frac * r_px
-            # a pair (stereo, or a dense estimate standing in for a matched pair, which keeps its
-            # right detection) measures its range: only a confirmed fruit takes it in so
-            if (obs[k].method == "stereo" or obs[k].right is not None) \
-                    and not self.config.bearing_absorb_stereo_tentative:
+            # a pair measures its range: only a confirmed fruit takes it in so
+            if obs[k].both_cameras and not self.config.bearing_absorb_stereo_tentative:
                 on &= confirmed
             if on.any():
                 out.add(k)

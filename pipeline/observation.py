@@ -97,6 +97,13 @@ class Observation:
     range_sigma_m: float | None = None
 
     @property
+    def both_cameras(self) -> bool:
+        """Measured with both cameras of a matched or paired fruit: a stereo estimate, or a dense
+        one standing in for a matched pair (``DenseConfig.fallback_to_dense``), which keeps its
+        right detection.  Fusion takes such an observation's range as measured."""
+        return self.method == "stereo" or self.right is not None
+
+    @property
     def from_right_mask(self) -> bool:
         """A stereo estimate of a left detection no right detection matched, its disparity from
         the right image's fruit mask (``PerceptionConfig.mask_edges``)."""
