@@ -499,9 +499,10 @@ class Mapper:
             why[k] = "at_picked_fruit"
         stereo_rig = self.rig.right is not None
         on_fruit = self._on_map_fruit(obs, assoc.new, fruit_list, world_T_left)
-        # a view with stereo observations: the stereo method is in use, so a fruit seen only by a
-        # wide single-camera range now will be measured better from another view
-        stereo_view = any(o.method == "stereo" for o in obs)
+        # a view with stereo observations (or dense ones standing in for matched pairs): the
+        # stereo method is in use, so a fruit seen only by a wide single-camera range now will be
+        # measured better from another view
+        stereo_view = any(o.both_cameras for o in obs)
         for k in assoc.new:
             # a detection on a map fruit's image is that fruit with its range far off; a poor
             # single-camera one is most likely a phantom, and so is one beside a picked fruit

@@ -123,6 +123,13 @@ def test_wide_single_camera_range_starts_no_fruit_on_a_stereo_rig(tmp_path):
     with MapStore(tmp_path / "statistical.sqlite") as store:
         r = Mapper(store, rig, config=config).ingest(views[0][0], [narrow, wide])
         assert (r.new, r.ignored) == (2, 0)
+    # a dense estimate standing in for a matched pair (DenseConfig.fallback_to_dense keeps its
+    # right detection) makes the view a stereo one, as the pair it replaced would have
+    pair_as_dense = replace(stat[0], method="dense", right=stat[0].left)
+    with MapStore(tmp_path / "dense.sqlite") as store:
+        r = Mapper(store, rig, config=config).ingest(views[0][0], [pair_as_dense, narrow, wide])
+        assert (r.new, r.ignored) == (2, 1)
+        assert r.reasons == {"single_wide_range": 1}
 
 
 def _measures_a_map_fruit(mapper, rig, views, observation) -> bool:
