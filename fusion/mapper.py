@@ -123,7 +123,7 @@ class MapperConfig:
         were started by one.  At 0.6 the development maps found 287 of 333 half-visible fruit
         against 293 and held 17 false fruit against 35.  Off by default: over the 16 demo seeds
         the arm found 81 places empty against 99, but seed 7 left a fruit and on seed 1 a picked
-        fruit came back (docs/fusion.md, "Centre pairs start no fruit").
+        fruit came back (docs/fusion-log.md, "Centre pairs start no fruit").
     new_single_max_rel_sigma : in a view with stereo observations, a single-camera observation
         (statistical or dense, no right match) whose range σ exceeds this fraction of its range
         starts no new fruit; it may still match one the map has (None: no such limit).  Such a
@@ -141,7 +141,7 @@ class MapperConfig:
         it happened to land within 4 cm of a fruit. With ``fallback_gain`` 1.0 and 0.1 here the
         canopy maps' false fruit fall from 71 to 34 (found 612 → 598 of 691), but the demo then
         picked 1019 of 1024 fruit on seeds 1–32, against 1022 with ``fallback_gain`` alone (the
-        default since) and 1021 with neither, so this rule stays opt-in (docs/fusion.md, "Honest
+        default since) and 1021 with neither, so this rule stays opt-in (docs/fusion-log.md, "Honest
         σ for stereo pairs, and no fruit from a range it does not know").
     picked_clear_radius_m : on a stereo rig, an observation without a right-image match
         (statistical or dense) does not start a new fruit within this distance of a picked fruit.

@@ -34,7 +34,7 @@ silhouette looks like.  So, for such a detection:
 off; ``PerceptionConfig(dense=True)`` in the library, ``citrusmap detect --dense`` for the CSV);
 exclusive pixels and the 0.7 R size floor since 2026-12-14 (per-view dense estimates within 3σ
 83 → 93 % on the development canopy seeds; docs/perception.md).
-Measured (docs/fusion.md, "Dense estimates on by default"): the fused canopy map (`best`) gains
+Measured (docs/fusion-log.md, "Dense estimates on by default"): the fused canopy map (`best`) gains
 recall and precision (reported seeds 1–4: 0.87 / 0.84 → 0.90 / 0.88; development seeds 21–26,
 31–36: 0.831 / 0.844 → 0.853 / 0.860); exp4's map, three leaf-covered fruit, loses accuracy
 (RMS 4.3 → 6.3 mm, depth 0.23 → 0.41 %); the demo picked every fruit on five seeds with it. It
@@ -139,21 +139,21 @@ class DenseConfig:
     # (simulated canopy seeds 21–26, 31–36: 176 dense estimates, median lateral error
     # ≈ 0.5 × hidden × R; 0.6 puts 92 % within 3σ, the floor alone 85 %). Off (0.0) by default:
     # it left the fused maps as they were and with it the demo left a fruit on seed 2
-    # (docs/fusion.md, "Dense estimates on by default")
+    # (docs/fusion-log.md, "Dense estimates on by default")
     across_hidden_gain: float = 0.0
     # a left detection whose stereo range and dense range differ by more than this (metres) loses
     # its observations (a wrong left–right match, or a wrong depth); None: not checked. On
     # development canopy seeds 21–26, all 28 stereo estimates > 5 cm off that had a dense one
     # differed by > 4 cm, against 9 of the 279 within 2 cm of their fruit (25 and 7 at > 6 cm).
     # Off by default: 0.06 raised the maps' precision 1–3 points, but over 16 demo seeds it left a
-    # fruit on the tree on three, the default on one (docs/fusion.md, "Dense estimates on by default")
+    # fruit on the tree on three, the default on one (docs/fusion-log.md, "Dense estimates on by default")
     stereo_check_m: float | None = None
     # a matched pair without usable shared edges (its disparity is its two partial fits' centres':
     # 44 of the 49 stereo estimates > 5 cm off on development seeds 21–26) gives way to its left
     # detection's dense estimate, which keeps the right detection (so fusion treats it as a pair).
     # Off by default: the maps gain by it each time it is measured (2026-12-25, with the right-mask
     # estimates: 673 -> 681 of 739 found, 60 -> 50 false over 27 canopy sessions), but the demo
-    # picks fewer fruit with it (1021 of 1024 over seeds 1-32 against 1023; docs/fusion.md,
+    # picks fewer fruit with it (1021 of 1024 over seeds 1-32 against 1023; docs/fusion-log.md,
     # "Centre pairs give way to dense estimates, on top of the right-mask estimates")
     fallback_to_dense: bool = False
     # a detection's pixels are only those no other left detection's ellipse covers: where two

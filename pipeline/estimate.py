@@ -113,7 +113,7 @@ class NoiseModel:
     # 1σ / 3σ). fallback_gain > 0 adds (in quadrature) fallback_gain × the mean semi-major axis ×
     # the hidden share of the less visible outline; 1.0 gives 72 % / 95 % there (dev seeds 21–26:
     # 84 % / 99 %). On by default since 2026-12-25: the demo picked 1022 of 1024 fruit on seeds
-    # 1–32 with it against 1021 without, and found 160 places empty against 201 (docs/fusion.md,
+    # 1–32 with it against 1021 without, and found 160 places empty against 201 (docs/fusion-log.md,
     # "Honest σ for centre pairs on by default"); 0.0 is the behaviour before
     fallback_gain: float = 1.0
     # a stereo pair's disparity from its shared silhouette edges (pipeline.edge_disparity) is

@@ -62,7 +62,7 @@ class PerceptionConfig:
         the same rows (:func:`pipeline.estimate.mask_edge_estimate`), for the fruit a leaf hides
         from the right camera more than from the left.  With ``method='best'`` it takes the
         statistical one's place.  Off in the library and ``citrusmap detect`` (``--mask-edges``),
-        on in ``citrusmap map`` and the demo (``--no-mask-edges``), as ``dense`` is: docs/fusion.md,
+        on in ``citrusmap map`` and the demo (``--no-mask-edges``), as ``dense`` is: docs/fusion-log.md,
         "Left-only fruit against the right mask", has what it gains.
     mask_edge_config : :class:`pipeline.estimate.MaskEdgeConfig`.
     max_size_ratio : a detection with a measured range (stereo, or dense) whose silhouette is
@@ -363,7 +363,7 @@ def _with_dense(view_id, obs, left, lmask, left_bgr, right_bgr, rig, world_T_lef
 
     With ``DenseConfig.stereo_check_m``, a detection whose stereo range and dense range differ by
     more than that loses all its observations: one of the two is a wrong left–right match or a
-    wrong depth, and the detection cannot tell which (docs/fusion.md, "Dense estimates on by
+    wrong depth, and the detection cannot tell which (docs/fusion-log.md, "Dense estimates on by
     default").
     """
     from .dense import DenseConfig, dense_estimate, depth_for_pair, exclusive_fruit_mask

@@ -43,7 +43,7 @@ def placed_fruits(fruits, max_sigma_m: float) -> tuple[list, list]:
 
     A fruit the map places only to 10–30 cm (a single-camera range of a half-seen fruit) cannot
     be reached for: the arm would approach a spot that far from it.  On the simulated canopy such
-    fruit are mostly phantoms (docs/fusion.md, "Confirmed by σ").
+    fruit are mostly phantoms (docs/fusion-log.md, "Confirmed by σ").
     """
     placed, unplaced = [], []
     for f in fruits:

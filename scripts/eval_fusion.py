@@ -17,7 +17,7 @@ the ``fruit`` key's size (``fusion.mapper.for_fruit_size``; off with ``--no-frui
 
 ``--exact-measurements`` replaces perception by perfect measurements in each view's true frame
 (:func:`exact_observations`), so only the pose error is left: the ceiling of any fusion of these
-pose priors (docs/fusion.md, "Fused against the best single view").
+pose priors (docs/fusion-log.md, "Fused against the best single view").
 """
 from __future__ import annotations
 
@@ -101,7 +101,7 @@ def exact_observations(obs_by_view, session, true_poses, centres, gate_m: float 
     rectified stereo pixels, bearing and range), keeps its σ's, and is placed in the world
     through the view's *reported* pose; the rest (phantoms) are dropped.  What is left of the
     error is the pose error alone, so a map of these shows how far any fusion of these views'
-    pose priors can go (docs/fusion.md, "Fused against the best single view")."""
+    pose priors can go (docs/fusion-log.md, "Fused against the best single view")."""
     from dataclasses import replace as _replace
 
     from pipeline.estimate import project_ideal, rectified_rig
