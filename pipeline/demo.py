@@ -92,6 +92,12 @@ class DemoConfig:
         could not confirm (not one the robot found empty, and not within ``try_clear_radii`` of its
         radius of a picked one's centre).  An approach costs seconds; a fruit left on the tree
         costs the fruit (one mostly hidden behind leaves is seen well once, if ever).
+    look_when_empty : when the arm finds no fruit at a map fruit's place, the camera looks at that
+        place, as after a pick (a view centred on it from the side the rig saw it from): a fruit
+        placed from a partly hidden fit is often 5–9 cm off along its line of sight, and a close
+        view of its real place measures it afresh.  Off by default: over demo seeds 1–32 it picked
+        as many fruit as without it (1023 of 1024) and found 163 places empty against 149
+        (docs/demo.md, "A look at each place found empty").
     try_clear_radii : a candidate this close to a picked fruit (in its own radii) is that fruit,
         seen before it was picked, and gets no try.  Touching fruit have their centres about two
         radii apart, so 2 left out the neighbour of a picked fruit (demo seed 9: f02, 1.92 radii
@@ -130,6 +136,7 @@ class DemoConfig:
     verify_views: int = 2  # close views per tentative fruit …
     verify_shift_m: float = 0.03  # … this far to either side of the one centred on it
     try_unconfirmed: bool = True  # before leaving, one approach to each candidate nothing confirmed
+    look_when_empty: bool = False  # a view of the place where the arm found no fruit (opt-in, docs/demo.md)
     try_clear_radii: float = 1.5  # … except within this many of its radii of a picked fruit
     roadmap_milestones: int | None = 500  # planner roadmap size (None: PlannerConfig's time budget)
 

@@ -58,7 +58,8 @@ def reappeared_at_empty_places(fruits, scene, picks, view_index: dict, gate: flo
 
 
 def pick_view_id(step_no: int) -> str:
-    """Id of the view taken of the emptied place after pick step ``step_no``."""
+    """Id of the view taken after pick step ``step_no`` of the emptied place, or of the place the
+    arm found no fruit at (``DemoConfig.look_when_empty``)."""
     return f"p{step_no:03d}"
 
 
@@ -504,7 +505,8 @@ class DemoRun:
 
     def pick(self, step_no: int, fid: str) -> None:
         """Go to map fruit ``fid``: pick it if a fruit is there (remove it from the scene, move its
-        neighbours, look at the spot again), else mark it lost; then replan."""
+        neighbours, look at the spot again), else mark it lost (and, with ``look_when_empty``, look
+        at the place); then replan."""
         store, log, result, manifest, config = self.store, self.log, self.result, self.manifest, self.config
         self.step_no = step_no
         fruit = {f.id: f for f in store.fruits(include_picked=True, include_lost=True)}[fid]
@@ -521,6 +523,17 @@ class DemoRun:
             result.lost.append(fid)
             log.set_time(view=len(self.session.views) - 1, pick=step_no)
             log.text(f"step {step_no}: no fruit at {fid}; marked lost", level="WARN")
+            if config.look_when_empty:
+                # the camera is there: a view of the place (a fruit placed off along its line of
+                # sight is seen where it really is), unless the place lies behind every scan view
+                # (a phantom placed far off), which gives the view no side to look from
+                try:
+                    T_true = verification_pose(fruit.position, self.scan_poses, config.view_distance_m)
+                except DemoError:
+                    log.text(f"step {step_no}: no scan view looks towards {fid}'s place; not looked at")
+                else:
+                    self.render_and_see(T_true, pick_view_id(step_no), rng,
+                                        np.random.default_rng([self.seed, 4, step_no]), step_no)
         else:
             store.mark_picked(fid)
             result.picked.append(fid)

@@ -243,6 +243,54 @@ def test_small_demo_end_to_end(tmp_path, detector, monkeypatch):
         run_demo(out, 6, config, echo=lines.append)
 
 
+@pytest.mark.parametrize("no_side", [False, True])
+def test_a_place_found_empty_is_looked_at(tmp_path, detector, monkeypatch, no_side):
+    """When the arm finds no fruit at a map fruit's place, the camera takes a view of that place
+    (``look_when_empty``), which the map takes in; the fruit the map had placed there was marked
+    lost.  The first pick is made to find its place empty (its fruit stays on the tree).  A place
+    no scan view looks towards (``no_side``) is not looked at, and the run goes on."""
+    import pipeline.demo_run as demo_run
+    from fusion.store import MapStore
+    from pipeline.demo import DemoError
+    from pipeline.session import load_session
+
+    real = demo_run._true_fruit_of
+    forced = []
+    if no_side:
+        real_pose = demo_run.verification_pose
+
+        def no_view_of_the_empty_place(position, *args, **kw):
+            import sys
+            if sys._getframe(1).f_code.co_name == "pick" and forced and len(forced) == 1:
+                forced.append("refused")
+                raise DemoError("no scan view looks towards the fruit")
+            return real_pose(position, *args, **kw)
+
+        monkeypatch.setattr(demo_run, "verification_pose", no_view_of_the_empty_place)
+
+    def first_pick_finds_nothing(fruit, scene, *args, **kw):
+        import sys
+        if not forced and sys._getframe(1).f_code.co_name == "pick":
+            forced.append(fruit.id)
+            return None
+        return real(fruit, scene, *args, **kw)
+
+    monkeypatch.setattr(demo_run, "_true_fruit_of", first_pick_finds_nothing)
+    out = tmp_path / "out"
+    config = DemoConfig(**SMALL, max_sweeps=0, verify_tentative=False, try_unconfirmed=False, detector=detector,
+                        dense=False, mask_edges=False, look_when_empty=True)
+    result = run_demo(out, 5, config, echo=lambda *_: None)
+    assert result.status == "done" and forced
+    first = json.loads((out / "run.json").read_text())["steps"][0]
+    assert (first["step"], first["map_id"], first["truth_id"]) == (1, forced[0], None)
+    assert forced[0] in result.lost
+    assert ("p001" in {v.id for v in load_session(out / "session").views}) is not no_side
+    with MapStore(out / "map.sqlite") as store:
+        assert store.has_view("demo", "p001") is not no_side
+        assert {f.id: f.status for f in store.fruits(include_lost=True)}[forced[0]] == "lost"
+    assert forced[1:] == (["refused"] if no_side else [])
+
+
 @pytest.mark.slow
 def test_demo_stopped_mid_pick_continues_and_counts_the_whole_run(tmp_path, detector, monkeypatch):
     """A run that stops inside a pick (after the map marked the fruit picked, before the step was
