@@ -532,8 +532,7 @@ class DemoRun:
                 except DemoError:
                     log.text(f"step {step_no}: no scan view looks towards {fid}'s place; not looked at")
                 else:
-                    self.render_and_see(T_true, pick_view_id(step_no), rng,
-                                        np.random.default_rng([self.seed, 4, step_no]), step_no)
+                    self.see_place(T_true, step_no, rng)
         else:
             store.mark_picked(fid)
             result.picked.append(fid)
@@ -547,9 +546,7 @@ class DemoRun:
             record["true_position"] = true_centre.tolist()
             self.picked_places.append(true_centre)
             # one new view: the emptied spot, from the side the rig saw the fruit from
-            T_true = verification_pose(true_centre, self.scan_poses, config.view_distance_m)
-            self.render_and_see(T_true, pick_view_id(step_no), rng, np.random.default_rng([self.seed, 4, step_no]),
-                                step_no)
+            self.see_place(verification_pose(true_centre, self.scan_poses, config.view_distance_m), step_no, rng)
             log.text(f"step {step_no}: picked {fid} (true {truth_id}); moved {len(moves)} neighbour(s)")
         if fid in self.trying:
             self.trying.discard(fid)
@@ -565,6 +562,12 @@ class DemoRun:
         self.order, self.skipped = self.plan_now(fid, picked=truth_id is not None)
         self.bar.update(1)
         self.bar.total = max(self.bar.total or 0, self.bar.n + len(self.order))
+
+    def see_place(self, T_true: np.ndarray, step_no: int, rng_pose) -> None:
+        """The view of pick step ``step_no``'s place from ``T_true`` (id :func:`pick_view_id`, its
+        pose error from ``rng_pose``, its render seeded by the step), rendered and seen."""
+        self.render_and_see(T_true, pick_view_id(step_no), rng_pose, np.random.default_rng([self.seed, 4, step_no]),
+                            step_no)
 
     def unverified_tentative(self) -> list:
         """Map fruit seen in one view only, not yet looked at from close by.

@@ -145,7 +145,7 @@ def map_perception(method: str = "best", *, dense: bool = True, mask_edges: bool
                    **fields) -> PerceptionConfig:
     """The perception of ``citrusmap map`` and the demo, in one place so that the map, the demo,
     the benchmarks and the evaluation scripts perceive alike: ``method`` with the dense estimates
-    and the right-mask estimates on (docs/fusion.md has what each gains; ``--no-dense`` /
+    and the right-mask estimates on (docs/fusion-log.md has what each gains; ``--no-dense`` /
     ``--no-mask-edges`` give ``dense`` / ``mask_edges`` False).  ``fields`` are further
     :class:`PerceptionConfig` fields, e.g. ``keep_masks=True``."""
     return PerceptionConfig(method=method, dense=dense, mask_edges=mask_edges, **fields)

@@ -261,7 +261,7 @@ def test_a_place_found_empty_is_looked_at(tmp_path, detector, monkeypatch, no_si
 
         def no_view_of_the_empty_place(position, *args, **kw):
             import sys
-            if sys._getframe(1).f_code.co_name == "pick" and forced and len(forced) == 1:
+            if sys._getframe(1).f_code.co_name == "pick" and len(forced) == 1:
                 forced.append("refused")
                 raise DemoError("no scan view looks towards the fruit")
             return real_pose(position, *args, **kw)
